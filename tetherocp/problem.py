@@ -1,0 +1,374 @@
+"""Problem files: TOML descriptions of a tether, its orbit and its current law.
+
+A problem file names every physical quantity with its unit in the key::
+
+    [tether]
+    model = "flexible"          # or "dumbbell"
+    segments = 8                # flexible only
+    length_m = 10000.0
+    subsatellite_mass_kg = 50.0
+    tether_mass_kg = 10.0
+
+    [orbit]
+    radius_m = 6870e3
+    inclination_deg = 45.0
+    perigee_deg = 0.0           # optional, default 0
+    mu_m3_s2 = 3.986004418e14   # optional
+    dipole_T_m3 = 8.0e15        # optional
+
+    [current]
+    law = "harmonic"            # "constant" or "harmonic": mean + amplitude sin(k nu)
+    mean_A = 1.0
+    amplitude_A = 0.25
+    harmonic = 2                # k, optional, default 2
+
+The dumbbell may give the dimensionless current directly (``mean_eps``,
+``amplitude_eps``) or in amperes, converted with ε̄ = f_e I μ_m / (μ (m_s + m_t/3)),
+f_e = ``current_factor`` (default 1/2). :func:`load_problem` validates everything and
+raises :class:`ProblemError` naming the key, the value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+
+from tetherocp.constants import DIPOLE_T_M3, F_E_UNIFORM, MU_EARTH_M3_S2
+from tetherocp.models import TetherModel, TetherParameters, build_model
+
+
+class ProblemError(ValueError):
+    """A problem or scenario file is missing a key, has an unknown key or a bad value."""
+
+
+# Each key: (type, check, explanation of what is allowed, default or _REQUIRED).
+_REQUIRED = object()
+
+
+def _positive(v):
+    return v > 0
+
+
+def _nonnegative(v):
+    return v >= 0
+
+
+def _finite(v):
+    return math.isfinite(v)
+
+
+def _inclination(v):
+    return 0 <= v <= 180
+
+
+_TETHER = {
+    "model": (str, lambda v: v in ("dumbbell", "flexible"), "'dumbbell' or 'flexible'", _REQUIRED),
+    "segments": (int, lambda v: 1 <= v <= 200, "an integer from 1 to 200", None),
+    "length_m": (float, _positive, "a length > 0 m", _REQUIRED),
+    "subsatellite_mass_kg": (float, _positive, "a mass > 0 kg", _REQUIRED),
+    "tether_mass_kg": (float, _nonnegative, "a mass >= 0 kg", _REQUIRED),
+}
+_ORBIT = {
+    "radius_m": (float, lambda v: v > 6.4e6, "an orbit radius > 6.4e6 m (above the Earth)",
+                 _REQUIRED),
+    "inclination_deg": (float, _inclination, "an angle in [0, 180] deg", _REQUIRED),
+    "perigee_deg": (float, _finite, "a finite angle in deg", 0.0),
+    "mu_m3_s2": (float, _positive, "a gravitational parameter > 0 m^3/s^2", MU_EARTH_M3_S2),
+    "dipole_T_m3": (float, _finite, "a finite dipole strength in T m^3", DIPOLE_T_M3),
+}
+_CURRENT = {
+    "law": (str, lambda v: v in ("constant", "harmonic"), "'constant' or 'harmonic'", _REQUIRED),
+    "mean_A": (float, _finite, "a finite current in A", None),
+    "amplitude_A": (float, _finite, "a finite current amplitude in A", None),
+    "mean_eps": (float, _finite, "a finite dimensionless current", None),
+    "amplitude_eps": (float, _finite, "a finite dimensionless amplitude", None),
+    "harmonic": (int, lambda v: 0 <= v <= 100, "an integer from 0 to 100", 2),
+    "current_factor": (float, lambda v: 0 < v <= 1, "a factor in (0, 1]", F_E_UNIFORM),
+}
+_TOP = {"name": str, "description": str}
+_TABLES = {"tether": _TETHER, "orbit": _ORBIT, "current": _CURRENT}
+
+
+@dataclass(frozen=True)
+class CurrentLaw:
+    """Open-loop control law u(ν) = mean + amplitude · sin(harmonic · ν).
+
+    Attributes
+    ----------
+    mean, amplitude : float
+        In the model's control unit: ε̄ (dimensionless) for the dumbbell, A for the
+        flexible tether.
+    harmonic : int
+        k, the number of current cycles per orbit.
+    unit : str
+        ``"eps"`` or ``"A"``.
+    """
+
+    mean: float
+    amplitude: float
+    harmonic: int
+    unit: str
+
+    def expression(self, nu):
+        """The law as a CasADi expression (or float) of ν."""
+        return self.mean + self.amplitude * ca.sin(self.harmonic * nu)
+
+    def __call__(self, nu):
+        return self.expression(nu)
+
+    @cached_property
+    def function(self) -> ca.Function:
+        """``(nu) -> u`` as a casadi.Function."""
+        nu = ca.SX.sym("nu")
+        return ca.Function("current_law", [nu], [self.expression(nu)], ["nu"], ["u"])
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A validated, immutable problem.
+
+    Attributes
+    ----------
+    name : str
+        Short name (the file stem unless the file gives one).
+    kind : str
+        ``"dumbbell"`` or ``"flexible"``.
+    params : TetherParameters
+        Physical parameters in SI units.
+    current : CurrentLaw
+        The reference (open-loop) current law in the model's control unit.
+    text : str
+        The problem as TOML text (the file's text, or a regenerated one after
+        :meth:`with_value`), stored with every result.
+    source : str
+        Where the problem came from (a path, or ``"<string>"``).
+    """
+
+    name: str
+    kind: str
+    params: TetherParameters
+    current: CurrentLaw
+    text: str = field(repr=False)
+    source: str = "<string>"
+    description: str = ""
+    data: dict = field(repr=False, compare=False, default_factory=dict)
+
+    @cached_property
+    def model(self) -> TetherModel:
+        """The symbolic model (built on first use, then cached)."""
+        return build_model(self.params, self.kind)
+
+    def value(self, key: str) -> Any:
+        """A validated value by dotted key, e.g. ``"current.mean_A"``."""
+        table, _, name = key.partition(".")
+        try:
+            return self.data[table][name]
+        except KeyError:
+            raise ProblemError(f"{self.source}: no key {key!r} in this problem") from None
+
+    def with_value(self, key: str, value: Any) -> Problem:
+        """A copy of the problem with one dotted key changed and re-validated.
+
+        Parameters
+        ----------
+        key : str
+            ``"table.key"``, e.g. ``"current.mean_A"`` or ``"orbit.inclination_deg"``.
+        value : Any
+            The new value.
+        """
+        table, _, name = key.partition(".")
+        if table not in _TABLES or name not in _TABLES[table]:
+            allowed = ", ".join(f"{t}.{k}" for t, spec in _TABLES.items() for k in spec)
+            raise ProblemError(f"unknown parameter {key!r}; allowed: {allowed}")
+        data = copy.deepcopy(self.data)
+        data.setdefault(table, {})[name] = value
+        if self.name:
+            data["name"] = self.name
+        return _from_data(data, to_toml(data), self.source)
+
+
+def to_toml(data: dict) -> str:
+    """Serialise a problem dictionary (top-level strings and tables of scalars) as TOML."""
+    lines = []
+    for key, value in data.items():
+        if not isinstance(value, dict):
+            lines.append(f"{key} = {_toml_value(value)}")
+    for key, value in data.items():
+        if isinstance(value, dict):
+            lines.append(f"\n[{key}]")
+            lines.extend(f"{k} = {_toml_value(v)}" for k, v in value.items())
+    return "\n".join(lines) + "\n"
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def load_problem(path: str | Path) -> Problem:
+    """Read and validate a problem file.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        A TOML problem file.
+
+    Raises
+    ------
+    ProblemError
+        If the file cannot be read or parsed, or any key is missing, unknown, of the
+        wrong type or out of range; the message names the file, the key, the value and
+        what is allowed.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProblemError(f"{path}: cannot read problem file ({exc})") from None
+    problem = parse_problem(text, source=str(path))
+    if not problem.name:
+        problem = replace(problem, name=path.stem)
+    return problem
+
+
+def parse_problem(text: str, source: str = "<string>") -> Problem:
+    """Validate problem TOML ``text``; see :func:`load_problem`."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProblemError(f"{source}: not valid TOML ({exc})") from None
+    return _from_data(data, text, source)
+
+
+def _check(source: str, where: str, key: str, value, spec):
+    kind, ok, allowed, _ = spec
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if not isinstance(value, kind) or isinstance(value, bool):
+        raise ProblemError(
+            f"{source}: [{where}] {key} = {value!r} has type {type(value).__name__}; "
+            f"expected {allowed}"
+        )
+    if not ok(value):
+        raise ProblemError(f"{source}: [{where}] {key} = {value!r} is not allowed; expected {allowed}")
+    return value
+
+
+def _table(source: str, data: dict, name: str) -> dict:
+    spec = _TABLES[name]
+    raw = data.get(name)
+    if raw is None:
+        raise ProblemError(f"{source}: missing table [{name}]")
+    if not isinstance(raw, dict):
+        raise ProblemError(f"{source}: {name} = {raw!r} must be a table [{name}]")
+    for key in raw:
+        if key not in spec:
+            raise ProblemError(
+                f"{source}: unknown key [{name}] {key}; allowed keys: {', '.join(spec)}"
+            )
+    out = {}
+    for key, entry in spec.items():
+        if key in raw:
+            out[key] = _check(source, name, key, raw[key], entry)
+        elif entry[3] is _REQUIRED:
+            raise ProblemError(f"{source}: missing key [{name}] {key} ({entry[2]})")
+        elif entry[3] is not None:
+            out[key] = entry[3]
+    return out
+
+
+def _from_data(data: dict, text: str, source: str) -> Problem:
+    if not isinstance(data, dict):
+        raise ProblemError(f"{source}: a problem file must be a TOML document of tables")
+    for key, value in data.items():
+        if key in _TABLES:
+            continue
+        if key not in _TOP:
+            allowed = ", ".join(list(_TOP) + [f"[{t}]" for t in _TABLES])
+            raise ProblemError(f"{source}: unknown key {key!r}; allowed: {allowed}")
+        if not isinstance(value, _TOP[key]):
+            raise ProblemError(f"{source}: {key} = {value!r} must be a string")
+    tether = _table(source, data, "tether")
+    orbit = _table(source, data, "orbit")
+    current = _table(source, data, "current")
+
+    kind = tether["model"]
+    if kind == "flexible" and "segments" not in tether:
+        raise ProblemError(f"{source}: missing key [tether] segments (flexible model)")
+    if kind == "dumbbell" and tether.get("segments", 1) != 1:
+        raise ProblemError(
+            f"{source}: [tether] segments = {tether['segments']!r} is not allowed for the "
+            "dumbbell; expected 1 or no key"
+        )
+    params = TetherParameters(
+        length_m=tether["length_m"],
+        subsatellite_mass_kg=tether["subsatellite_mass_kg"],
+        tether_mass_kg=tether["tether_mass_kg"],
+        radius_m=orbit["radius_m"],
+        inclination_deg=orbit["inclination_deg"],
+        perigee_deg=orbit["perigee_deg"],
+        segments=tether.get("segments", 1),
+        mu_m3_s2=orbit["mu_m3_s2"],
+        dipole_T_m3=orbit["dipole_T_m3"],
+    )
+    law = _current_law(source, kind, current, params)
+    validated = {k: v for k, v in data.items() if k in _TOP}
+    validated.update(tether=tether, orbit=orbit, current=current)
+    return Problem(
+        name=data.get("name", ""),
+        kind=kind,
+        params=params,
+        current=law,
+        text=text,
+        source=source,
+        description=data.get("description", ""),
+        data=validated,
+    )
+
+
+def _current_law(source: str, kind: str, current: dict, params: TetherParameters) -> CurrentLaw:
+    amps = [k for k in ("mean_A", "amplitude_A") if k in current]
+    epss = [k for k in ("mean_eps", "amplitude_eps") if k in current]
+    if amps and epss:
+        raise ProblemError(
+            f"{source}: [current] mixes {amps[0]} and {epss[0]}; give the current either in "
+            "amperes (_A) or as the dimensionless eps (_eps)"
+        )
+    if kind == "flexible" and epss:
+        raise ProblemError(
+            f"{source}: [current] {epss[0]} is not allowed for the flexible model; expected "
+            "mean_A (and amplitude_A) in amperes"
+        )
+    unit = "eps" if epss else "A"
+    mean_key, amp_key = f"mean_{unit}", f"amplitude_{unit}"
+    if mean_key not in current:
+        raise ProblemError(f"{source}: missing key [current] {mean_key} (or mean_eps/mean_A)")
+    if current["law"] == "constant" and current.get(amp_key, 0.0) != 0.0:
+        raise ProblemError(
+            f"{source}: [current] {amp_key} = {current[amp_key]!r} is not allowed with "
+            "law = 'constant'; expected 0 or no key (or law = 'harmonic')"
+        )
+    if current["law"] == "harmonic" and amp_key not in current:
+        raise ProblemError(f"{source}: missing key [current] {amp_key} (law = 'harmonic')")
+    mean, amplitude = current[mean_key], current.get(amp_key, 0.0)
+    if kind == "dumbbell" and unit == "A":
+        # ε̄ = f_e I μ_m / (μ (m_s + m_t/3)): the rod's inertia, not the tension mass.
+        scale = (
+            current["current_factor"]
+            * params.dipole_T_m3
+            / (params.mu_m3_s2 * (params.subsatellite_mass_kg + params.tether_mass_kg / 3))
+        )
+        return CurrentLaw(mean * scale, amplitude * scale, current["harmonic"], "eps")
+    return CurrentLaw(mean, amplitude, current["harmonic"], unit)
