@@ -5,8 +5,8 @@ objects for the right-hand side, the sensors, tensions, positions and energy fun
 """
 
 from tetherocp.models.base import TetherModel, line_angles, state_names
-from tetherocp.models.dumbbell import build_dumbbell
-from tetherocp.models.flexible import build_flexible, lumped_masses
+from tetherocp.models.dumbbell import build_dumbbell, dumbbell_expressions
+from tetherocp.models.flexible import build_flexible, flexible_expressions, lumped_masses
 from tetherocp.models.parameters import TetherParameters
 from tetherocp.models.propagation import propagate, rk4_step
 
@@ -16,9 +16,12 @@ __all__ = [
     "build_dumbbell",
     "build_flexible",
     "build_model",
+    "dumbbell_expressions",
+    "flexible_expressions",
     "line_angles",
     "lumped_masses",
     "propagate",
+    "rhs_expression",
     "rk4_step",
     "state_names",
 ]
@@ -30,4 +33,16 @@ def build_model(params: TetherParameters, kind: str) -> TetherModel:
         return build_dumbbell(params)
     if kind == "flexible":
         return build_flexible(params)
+    raise ValueError(f"unknown model kind {kind!r}; expected 'dumbbell' or 'flexible'")
+
+
+def rhs_expression(kind: str, params: TetherParameters, x, nu, u):
+    """dx/dν as an expression of the symbols ``x``, ``nu``, ``u`` (see ``build_model``).
+
+    ``params`` may carry symbolic ``inclination_deg`` / ``perigee_deg``.
+    """
+    if kind == "dumbbell":
+        return dumbbell_expressions(params, x, nu, u)["rhs"]
+    if kind == "flexible":
+        return flexible_expressions(params, x, nu, u)["rhs"]
     raise ValueError(f"unknown model kind {kind!r}; expected 'dumbbell' or 'flexible'")

@@ -33,7 +33,7 @@ def dumbbell_accelerations(q, q_rate, nu, eps, inclination_rad, perigee_rad):
     theta, phi = q[0], q[1]
     dtheta, dphi = q_rate[0], q_rate[1]
     u = perigee_rad + nu
-    si, ci = np.sin(inclination_rad), np.cos(inclination_rad)
+    si, ci = ca.sin(inclination_rad), ca.cos(inclination_rad)
     st, ct = ca.sin(theta), ca.cos(theta)
     sp, cp = ca.sin(phi), ca.cos(phi)
     tp = sp / cp
@@ -55,6 +55,38 @@ def dumbbell_tension_factor(q, q_rate):
     return q_rate[1] ** 2 + (q_rate[0] + 1) ** 2 * cp2 + 3 * ca.cos(theta) ** 2 * cp2 - 1
 
 
+def dumbbell_expressions(params: TetherParameters, x, nu, eps) -> dict:
+    """Expressions of the dumbbell model for symbols ``x``, ``nu``, ``eps``.
+
+    ``params.inclination_deg`` and ``params.perigee_deg`` may be CasADi symbols.
+
+    Returns
+    -------
+    dict
+        ``rhs``, ``tension``, ``measure``, ``tip``, ``tip_rate``, ``energy``, ``jacobi``
+        and ``tension_mass`` (kg).
+    """
+    q, q_rate = x[0:2], x[2:4]
+    i_rad, w_rad = params.inclination_rad, params.perigee_rad
+    length = params.length_m
+    xdot = ca.vertcat(q_rate, dumbbell_accelerations(q, q_rate, nu, eps, i_rad, w_rad))
+    # Eq. (3): the end mass m_s plus half the tether, at the rod's full length.
+    tension_mass = params.subsatellite_mass_kg + 0.5 * params.tether_mass_kg
+    tension = tension_mass * params.omega_rad_s**2 * length * dumbbell_tension_factor(q, q_rate)
+    e, _, _ = triad(q[0], q[1])
+    e_rate = direction_rate(q[0], q[1], q_rate[0], q_rate[1])
+    return {
+        "rhs": xdot,
+        "tension": tension,
+        "measure": tension * e,
+        "tip": length * e,
+        "tip_rate": length * e_rate,
+        "energy": energy_rate(x, nu, i_rad, w_rad),
+        "jacobi": tension_mass * (0.5 * ca.sumsqr(e_rate) + hill_potential(e)),
+        "tension_mass": tension_mass,
+    }
+
+
 def build_dumbbell(params: TetherParameters) -> TetherModel:
     """Build the dumbbell model's Functions.
 
@@ -73,44 +105,29 @@ def build_dumbbell(params: TetherParameters) -> TetherModel:
     x = ca.SX.sym("x", 4)
     nu = ca.SX.sym("nu")
     eps = ca.SX.sym("eps")
-    q, q_rate = x[0:2], x[2:4]
-    i_rad, w_rad = params.inclination_rad, params.perigee_rad
-    length = params.length_m
-
-    xdot = ca.vertcat(q_rate, dumbbell_accelerations(q, q_rate, nu, eps, i_rad, w_rad))
-
-    # Eq. (3): the end mass m_s plus half the tether, at the rod's full length.
-    tension_mass = params.subsatellite_mass_kg + 0.5 * params.tether_mass_kg
-    tension = tension_mass * params.omega_rad_s**2 * length * dumbbell_tension_factor(q, q_rate)
-    e, _, _ = triad(q[0], q[1])
-    e_rate = direction_rate(q[0], q[1], q_rate[0], q_rate[1])
-    tension_vector = tension * e
-
-    r_tip = length * e
+    ex = dumbbell_expressions(params, x, nu, eps)
+    r_tip = ex["tip"]
     positions = ca.horzcat(r_tip, ca.DM.zeros(3, 1))
-    energy = energy_rate(x, nu, i_rad, w_rad)
-    jacobi = tension_mass * (0.5 * ca.sumsqr(e_rate) + hill_potential(e))
-
     inputs, names = [x, nu, eps], ["x", "nu", "eps"]
     return TetherModel(
         kind="dumbbell",
         params=params,
         n=1,
-        masses=np.array([tension_mass]),
+        masses=np.array([ex["tension_mass"]]),
         state_names=state_names(1),
         control_name="eps",
-        rhs=ca.Function("dumbbell_rhs", inputs, [xdot], names, ["xdot"]),
-        measure=ca.Function("dumbbell_measure", inputs, [tension_vector], names, ["y"]),
-        tensions=ca.Function("dumbbell_tensions", inputs, [tension], names, ["T"]),
+        rhs=ca.Function("dumbbell_rhs", inputs, [ex["rhs"]], names, ["xdot"]),
+        measure=ca.Function("dumbbell_measure", inputs, [ex["measure"]], names, ["y"]),
+        tensions=ca.Function("dumbbell_tensions", inputs, [ex["tension"]], names, ["T"]),
         positions=ca.Function("dumbbell_positions", [x], [positions], ["x"], ["r"]),
-        tip=ca.Function("dumbbell_tip", [x], [r_tip, length * e_rate], ["x"], ["r", "v"]),
+        tip=ca.Function("dumbbell_tip", [x], [r_tip, ex["tip_rate"]], ["x"], ["r", "v"]),
         midpoint=ca.Function("dumbbell_midpoint", [x], [0.5 * r_tip], ["x"], ["r"]),
         # The rod is straight: the tip line and the tangent are the state itself.
         libration=ca.Function("dumbbell_libration", [x], [x], ["x"], ["angles"]),
         tangent=ca.Function("dumbbell_tangent", [x], [x], ["x"], ["angles"]),
-        energy_rate=ca.Function("dumbbell_E", [x, nu], [energy], ["x", "nu"], ["E"]),
+        energy_rate=ca.Function("dumbbell_E", [x, nu], [ex["energy"]], ["x", "nu"], ["E"]),
         tangent_energy_rate=ca.Function(
-            "dumbbell_Etan", [x, nu], [energy], ["x", "nu"], ["E"]
+            "dumbbell_Etan", [x, nu], [ex["energy"]], ["x", "nu"], ["E"]
         ),
-        jacobi=ca.Function("dumbbell_jacobi", [x], [jacobi], ["x"], ["J"]),
+        jacobi=ca.Function("dumbbell_jacobi", [x], [ex["jacobi"]], ["x"], ["J"]),
     )

@@ -72,25 +72,20 @@ def solve_tridiagonal(lower, diag, upper, rhs):
     return sol
 
 
-def build_flexible(params: TetherParameters) -> TetherModel:
-    """Build the flexible model's Functions.
+def flexible_expressions(params: TetherParameters, x, nu, current) -> dict:
+    """Expressions of the flexible model for symbols ``x``, ``nu``, ``current``.
 
-    Parameters
-    ----------
-    params : TetherParameters
-        Physical parameters; ``segments`` is n ≥ 1 (equal segment lengths L/n).
+    ``params.inclination_deg`` and ``params.perigee_deg`` may themselves be CasADi
+    symbols (continuation in the field geometry); everything else must be numeric.
 
     Returns
     -------
-    TetherModel
-        ``rhs(x, nu, current_A)``; ``measure(x, nu, current_A)`` = [T_x, T_y, T_z of
-        segment n at the main satellite, N; tip x, y, z, m] (Eq. 18 without biases); and
-        the other Functions of :class:`~tetherocp.models.base.TetherModel`.
+    dict
+        ``rhs``, ``tensions``, ``measure``, ``positions``, ``tip``, ``tip_rate``,
+        ``midpoint``, ``libration``, ``tangent``, ``energy``, ``tangent_energy``,
+        ``jacobi``, and ``masses`` (numpy).
     """
     n = params.segments
-    x = ca.SX.sym("x", 4 * n)
-    nu = ca.SX.sym("nu")
-    current = ca.SX.sym("current_A")
     theta, phi = x[0:n], x[n : 2 * n]
     theta_rate, phi_rate = x[2 * n : 3 * n], x[3 * n : 4 * n]
 
@@ -167,33 +162,66 @@ def build_flexible(params: TetherParameters) -> TetherModel:
     jacobi = sum(
         masses[k] * (0.5 * ca.sumsqr(r_rate[k]) + hill_potential(r[k])) for k in range(n)
     )
-    y = ca.vertcat(tension_main, tip)
+    return {
+        "rhs": xdot,
+        "tensions": tensions,
+        "measure": ca.vertcat(tension_main, tip),
+        "positions": positions,
+        "tip": tip,
+        "tip_rate": tip_rate,
+        "midpoint": midpoint,
+        "libration": libration,
+        "tangent": tangent,
+        "energy": energy_rate(libration, nu, i_rad, w_rad),
+        "tangent_energy": energy_rate(tangent, nu, i_rad, w_rad),
+        "jacobi": jacobi,
+        "masses": masses,
+    }
 
-    inputs, names = [x, nu, current], ["x", "nu", "current_A"]
+
+def build_flexible(params: TetherParameters) -> TetherModel:
+    """Build the flexible model's Functions.
+
+    Parameters
+    ----------
+    params : TetherParameters
+        Physical parameters; ``segments`` is n ≥ 1 (equal segment lengths L/n).
+
+    Returns
+    -------
+    TetherModel
+        ``rhs(x, nu, current_A)``; ``measure(x, nu, current_A)`` = [T_x, T_y, T_z of
+        segment n at the main satellite, N; tip x, y, z, m] (Eq. 18 without biases); and
+        the other Functions of :class:`~tetherocp.models.base.TetherModel`.
+    """
+    n = params.segments
+    x = ca.SX.sym("x", 4 * n)
+    nu = ca.SX.sym("nu")
+    current = ca.SX.sym("current_A")
+    ex = flexible_expressions(params, x, nu, current)
+
+    def fn(name, inputs, names, outputs, out_names):
+        return ca.Function(f"flexible{n}_{name}", inputs, outputs, names, out_names)
+
+    full, full_names = [x, nu, current], ["x", "nu", "current_A"]
     return TetherModel(
         kind="flexible",
         params=params,
         n=n,
-        masses=masses,
+        masses=ex["masses"],
         state_names=state_names(n) if n > 1 else _flexible_names_n1(),
         control_name="current_A",
-        rhs=ca.Function(f"flexible{n}_rhs", inputs, [xdot], names, ["xdot"]),
-        measure=ca.Function(f"flexible{n}_measure", inputs, [y], names, ["y"]),
-        tensions=ca.Function(f"flexible{n}_tensions", inputs, [tensions], names, ["T"]),
-        positions=ca.Function(f"flexible{n}_positions", [x], [positions], ["x"], ["r"]),
-        tip=ca.Function(f"flexible{n}_tip", [x], [tip, tip_rate], ["x"], ["r", "v"]),
-        midpoint=ca.Function(f"flexible{n}_midpoint", [x], [midpoint], ["x"], ["r"]),
-        libration=ca.Function(f"flexible{n}_libration", [x], [libration], ["x"], ["angles"]),
-        tangent=ca.Function(f"flexible{n}_tangent", [x], [tangent], ["x"], ["angles"]),
-        energy_rate=ca.Function(
-            f"flexible{n}_E", [x, nu], [energy_rate(libration, nu, i_rad, w_rad)],
-            ["x", "nu"], ["E"],
-        ),
-        tangent_energy_rate=ca.Function(
-            f"flexible{n}_Etan", [x, nu], [energy_rate(tangent, nu, i_rad, w_rad)],
-            ["x", "nu"], ["E"],
-        ),
-        jacobi=ca.Function(f"flexible{n}_jacobi", [x], [jacobi], ["x"], ["J"]),
+        rhs=fn("rhs", full, full_names, [ex["rhs"]], ["xdot"]),
+        measure=fn("measure", full, full_names, [ex["measure"]], ["y"]),
+        tensions=fn("tensions", full, full_names, [ex["tensions"]], ["T"]),
+        positions=fn("positions", [x], ["x"], [ex["positions"]], ["r"]),
+        tip=fn("tip", [x], ["x"], [ex["tip"], ex["tip_rate"]], ["r", "v"]),
+        midpoint=fn("midpoint", [x], ["x"], [ex["midpoint"]], ["r"]),
+        libration=fn("libration", [x], ["x"], [ex["libration"]], ["angles"]),
+        tangent=fn("tangent", [x], ["x"], [ex["tangent"]], ["angles"]),
+        energy_rate=fn("E", [x, nu], ["x", "nu"], [ex["energy"]], ["E"]),
+        tangent_energy_rate=fn("Etan", [x, nu], ["x", "nu"], [ex["tangent_energy"]], ["E"]),
+        jacobi=fn("jacobi", [x], ["x"], [ex["jacobi"]], ["J"]),
     )
 
 

@@ -58,15 +58,17 @@ class TetherParameters:
         """Orbital period 2π/ω, s."""
         return 2.0 * math.pi / self.omega_rad_s
 
+    # Plain arithmetic rather than math.radians: the model builders also accept CasADi
+    # symbols for the angles (continuation builds the field with a symbolic inclination).
     @property
     def inclination_rad(self) -> float:
         """Inclination i, rad."""
-        return math.radians(self.inclination_deg)
+        return self.inclination_deg * (math.pi / 180.0)
 
     @property
     def perigee_rad(self) -> float:
         """Argument of perigee ϖ, rad."""
-        return math.radians(self.perigee_deg)
+        return self.perigee_deg * (math.pi / 180.0)
 
     @property
     def field_scale_T(self) -> float:
