@@ -1,0 +1,261 @@
+"""Plain-Python multi-rate driver for :class:`~tetherocp.estimation.SquareRootUKF`.
+
+The filter predicts at every step and fuses a measurement only at the steps where one
+arrives (the paper propagates at 1 s and fuses every 10 s). Each step calls the filter's
+CasADi Functions; this module only orchestrates and checks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["FilterResult", "NonFiniteFilterError", "run_filter"]
+
+
+class NonFiniteFilterError(FloatingPointError):
+    """A state, factor or measurement became non-finite during :func:`run_filter`.
+
+    Attributes
+    ----------
+    step : int
+        Step index (0 ... steps) at which it happened.
+    stage : str
+        ``"initial"``, ``"predict"`` or ``"update"``.
+    """
+
+    def __init__(self, step: int, stage: str, detail: str) -> None:
+        self.step = int(step)
+        self.stage = stage
+        super().__init__(f"run_filter: non-finite values at step {step} in {stage}: {detail}")
+
+
+@dataclass
+class FilterResult:
+    """Output of :func:`run_filter` (``N = steps + 1`` rows, row k is time step k).
+
+    Attributes
+    ----------
+    x : numpy.ndarray, shape (N, nx)
+        Estimate after the (optional) update at each step; row 0 is ``x0`` (updated if
+        a measurement is given at step 0).
+    P_diag : numpy.ndarray, shape (N, nx)
+        Diagonal of ``P = S S^T`` (variances, in the state's units squared).
+    S : numpy.ndarray or None, shape (N, nx, nx)
+        Lower-triangular factors, only if ``store_factors=True``.
+    S_final : numpy.ndarray, shape (nx, nx)
+        Factor at the last step.
+    innovations : numpy.ndarray, shape (N, ny)
+        ``y - yhat`` of the rows used at each update; NaN elsewhere.
+    nis : numpy.ndarray, shape (N,)
+        Normalised innovation squared ``nu^T (Sy Sy^T)^{-1} nu`` at update steps; NaN
+        elsewhere.
+    update_steps : numpy.ndarray of int
+        Steps at which an update was made.
+    fallback_steps : list of (int, str)
+        ``(step, "predict" | "update")`` for every call that returned ``ok == 0``.
+    """
+
+    x: np.ndarray
+    P_diag: np.ndarray
+    S: np.ndarray | None
+    S_final: np.ndarray
+    innovations: np.ndarray
+    nis: np.ndarray
+    update_steps: np.ndarray
+    fallback_steps: list[tuple[int, str]] = field(default_factory=list)
+
+    @property
+    def fallback_count(self) -> int:
+        """Number of predict/update calls that used the fallback factorisation."""
+        return len(self.fallback_steps)
+
+    @property
+    def update_count(self) -> int:
+        """Number of measurement updates made."""
+        return int(len(self.update_steps))
+
+
+def _per_step(a, n: int, shape: tuple[int, ...], what: str) -> np.ndarray:
+    """Broadcast a constant (``shape``) or per-step (``(n,) + shape``) input to ``(n,)+shape``."""
+    if a is None:
+        if int(np.prod(shape)) != 0:
+            raise ValueError(f"run_filter: {what} is required (shape {shape})")
+        return np.zeros((n, *shape))
+    a = np.asarray(a, dtype=float)
+    if a.shape == shape:
+        return np.broadcast_to(a, (n, *shape))
+    if a.shape == (n, *shape):
+        return a
+    raise ValueError(f"run_filter: {what} must have shape {shape} or {(n, *shape)}, got {a.shape}")
+
+
+def _measurement_array(measurements, n: int, ny: int) -> np.ndarray:
+    """Normalise ``measurements`` (dict or array) to an ``(n, ny)`` array with NaN gaps."""
+    if isinstance(measurements, Mapping):
+        Y = np.full((n, ny), np.nan)
+        for k, y in measurements.items():
+            k = int(k)
+            if not 0 <= k < n:
+                raise ValueError(f"run_filter: measurement step {k} outside [0, {n - 1}]")
+            y = np.asarray(y, dtype=float).reshape(-1)
+            if y.shape != (ny,):
+                raise ValueError(f"run_filter: measurement at step {k} must have {ny} entries, "
+                                 f"got {y.shape}")
+            Y[k] = y
+        return Y
+    Y = np.asarray(measurements, dtype=float)
+    if Y.shape != (n, ny):
+        raise ValueError(f"run_filter: measurements must be a dict or an array of shape "
+                         f"{(n, ny)} (NaN = no measurement), got {Y.shape}")
+    return Y
+
+
+def _check_finite(step: int, stage: str, **arrays) -> None:
+    for name, a in arrays.items():
+        if not np.all(np.isfinite(a)):
+            raise NonFiniteFilterError(step, stage, f"{name} is not finite")
+
+
+def _nis(nu: np.ndarray, Sy: np.ndarray) -> float:
+    """``nu^T (Sy Sy^T)^{-1} nu`` via one triangular solve."""
+    z = np.linalg.solve(np.tril(Sy), nu)
+    return float(z @ z)
+
+
+def run_filter(ukf, x0, S0, steps: int, p_f, sqrtQ, measurements, p_h, sqrtR,
+               progress: bool = False, store_factors: bool = False) -> FilterResult:
+    """Run a square-root UKF over ``steps`` predict steps with sparse measurements.
+
+    At step k = 1 ... steps the filter predicts from k - 1 with ``p_f[k - 1]`` and then,
+    if a measurement exists at k, updates with it; a measurement at step 0 updates the
+    initial estimate.
+
+    Parameters
+    ----------
+    ukf : SquareRootUKF
+        The filter (its ``predict``, ``update`` and ``update_for`` are called).
+    x0 : array-like, shape (nx,)
+        Initial estimate.
+    S0 : array-like, shape (nx, nx)
+        Lower-triangular factor of the initial covariance.
+    steps : int
+        Number of predict steps.
+    p_f : array-like, shape (steps, np_f) or (np_f,), or None if np_f == 0
+        Process-model parameters; row k takes the state from step k to k + 1.
+    sqrtQ : array-like, shape (nq, nq) or (steps, nq, nq)
+        Lower-triangular process-noise root (nq = nx additive, nv augmented).
+    measurements : array-like (steps + 1, ny) or dict {step: y[ny]}
+        Row/entry k is the measurement at step k. A row of NaN means no measurement; a
+        row with some NaN entries is a sensor subset: the finite entries are fused with
+        ``ukf.update_for(rows)``. ``+-inf`` is an error.
+    p_h : array-like, shape (steps + 1, np_h) or (np_h,), or None if np_h == 0
+        Measurement-model parameters at each step.
+    sqrtR : array-like, shape (nr, nr) or (steps + 1, nr, nr)
+        Lower-triangular measurement-noise root of the FULL measurement vector (nr = ny
+        additive, nw augmented). For a subset the driver factors ``R[rows][:, rows]``.
+    progress : bool, default False
+        Show a tqdm progress bar.
+    store_factors : bool, default False
+        Keep every factor in ``FilterResult.S`` (``(steps + 1) nx^2`` floats).
+
+    Returns
+    -------
+    FilterResult
+
+    Raises
+    ------
+    NonFiniteFilterError
+        (a ``FloatingPointError``) naming the step and the stage when an input, the
+        state or a factor is not finite.
+    ValueError
+        On inconsistent shapes.
+    """
+    steps = int(steps)
+    if steps < 0:
+        raise ValueError(f"run_filter: steps must be >= 0, got {steps}")
+    nx, ny, n = ukf.nx, ukf.ny, steps + 1
+    nq = ukf.nv if ukf.augmented else nx
+    nr = ukf.nw if ukf.augmented else ny
+    x = np.asarray(x0, dtype=float).reshape(-1)
+    S = np.tril(np.asarray(S0, dtype=float))
+    if x.shape != (nx,) or S.shape != (nx, nx):
+        raise ValueError(f"run_filter: x0 must have shape ({nx},) and S0 ({nx}, {nx}), "
+                         f"got {x.shape} and {S.shape}")
+    _check_finite(0, "initial", x0=x, S0=S)
+    PF = _per_step(p_f, steps, (ukf.np_f,), "p_f")
+    PH = _per_step(p_h, n, (ukf.np_h,), "p_h")
+    SQ = _per_step(sqrtQ, steps, (nq, nq), "sqrtQ")
+    SR = _per_step(sqrtR, n, (nr, nr), "sqrtR")
+    Y = _measurement_array(measurements, n, ny)
+
+    X_out = np.empty((n, nx))
+    Pd = np.empty((n, nx))
+    S_all = np.empty((n, nx, nx)) if store_factors else None
+    innov = np.full((n, ny), np.nan)
+    nis = np.full(n, np.nan)
+    upd_steps: list[int] = []
+    fallbacks: list[tuple[int, str]] = []
+
+    def record(k: int) -> None:
+        X_out[k] = x
+        Pd[k] = np.einsum("ij,ij->i", S, S)
+        if S_all is not None:
+            S_all[k] = S
+
+    def update(k: int) -> None:
+        nonlocal x, S
+        yk = Y[k]
+        if np.any(np.isinf(yk)):
+            raise NonFiniteFilterError(k, "update", f"measurement y = {yk} has infinite entries")
+        rows = np.flatnonzero(np.isfinite(yk))
+        if rows.size == 0:
+            return
+        if rows.size == ny:
+            F, sr = ukf.update, SR[k]
+        else:
+            F = ukf.update_for(tuple(rows.tolist()))
+            if ukf.augmented:
+                sr = SR[k]
+            else:
+                Lr = np.tril(SR[k])
+                sr = np.linalg.cholesky((Lr @ Lr.T)[np.ix_(rows, rows)])
+        _check_finite(k, "update", p_h=PH[k], sqrtR=sr)
+        xn, Sn, ok, nu, Sy = (np.asarray(o) for o in F(x, S, yk[rows], PH[k], sr))
+        xn, Sn, Sy, nu = xn.reshape(-1), np.tril(Sn), np.tril(Sy), nu.reshape(-1)
+        _check_finite(k, "update", x=xn, S=Sn, innovation=nu, Sy=Sy)
+        if float(ok.item()) == 0.0:
+            fallbacks.append((k, "update"))
+        x, S = xn, Sn
+        innov[k, rows] = nu
+        nis[k] = _nis(nu, Sy)
+        upd_steps.append(k)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=steps, desc=f"{ukf.name} filter", unit="step")
+    try:
+        update(0)
+        record(0)
+        for k in range(1, n):
+            _check_finite(k, "predict", p_f=PF[k - 1], sqrtQ=SQ[k - 1])
+            xn, Sn, ok = (np.asarray(o) for o in ukf.predict(x, S, PF[k - 1], SQ[k - 1]))
+            xn, Sn = xn.reshape(-1), np.tril(Sn)
+            _check_finite(k, "predict", x=xn, S=Sn)
+            if float(ok.item()) == 0.0:
+                fallbacks.append((k, "predict"))
+            x, S = xn, Sn
+            update(k)
+            record(k)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return FilterResult(x=X_out, P_diag=Pd, S=S_all, S_final=S.copy(), innovations=innov,
+                        nis=nis, update_steps=np.asarray(upd_steps, dtype=int),
+                        fallback_steps=fallbacks)
