@@ -10,12 +10,18 @@ run_filter
     Plain-Python multi-rate driver around a :class:`SquareRootUKF`.
 """
 
-from tetherocp.estimation.runner import FilterResult, NonFiniteFilterError, run_filter
+from tetherocp.estimation.runner import (
+    FilterResult,
+    FilterStepper,
+    NonFiniteFilterError,
+    run_filter,
+)
 from tetherocp.estimation.sigma import SigmaPoints, SigmaWeights
 from tetherocp.estimation.srukf import SquareRootUKF
 
 __all__ = [
     "FilterResult",
+    "FilterStepper",
     "NonFiniteFilterError",
     "SigmaPoints",
     "SigmaWeights",

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["FilterResult", "NonFiniteFilterError", "run_filter"]
+__all__ = ["FilterResult", "FilterStepper", "NonFiniteFilterError", "run_filter"]
 
 
 class NonFiniteFilterError(FloatingPointError):
@@ -125,6 +125,99 @@ def _nis(nu: np.ndarray, Sy: np.ndarray) -> float:
     return float(z @ z)
 
 
+class FilterStepper:
+    """The filter's running estimate, advanced one predict or update at a time.
+
+    :func:`run_filter` and the closed-loop simulation both step the filter through this
+    object, so the checks (finite values, fallback counting, sensor subsets) live in one
+    place.
+
+    Parameters
+    ----------
+    ukf : SquareRootUKF
+        The filter.
+    x0 : array-like, shape (nx,)
+        Initial estimate.
+    S0 : array-like, shape (nx, nx)
+        Lower-triangular factor of the initial covariance.
+
+    Attributes
+    ----------
+    x, S : numpy.ndarray
+        Current estimate and factor.
+    update_steps : list of int
+        Steps at which a measurement was fused.
+    fallback_steps : list of (int, str)
+        ``(step, "predict" | "update")`` for every call that returned ``ok == 0``.
+    """
+
+    def __init__(self, ukf, x0, S0) -> None:
+        self.ukf = ukf
+        self.x = np.asarray(x0, dtype=float).reshape(-1)
+        self.S = np.tril(np.asarray(S0, dtype=float))
+        nx = ukf.nx
+        if self.x.shape != (nx,) or self.S.shape != (nx, nx):
+            raise ValueError(f"filter: x0 must have shape ({nx},) and S0 ({nx}, {nx}), "
+                             f"got {self.x.shape} and {self.S.shape}")
+        _check_finite(0, "initial", x0=self.x, S0=self.S)
+        self.update_steps: list[int] = []
+        self.fallback_steps: list[tuple[int, str]] = []
+
+    def variances(self) -> np.ndarray:
+        """Diagonal of P = S S^T."""
+        return np.einsum("ij,ij->i", self.S, self.S)
+
+    def predict(self, k: int, p_f, sqrtQ) -> None:
+        """Predict to step ``k`` with process parameters ``p_f`` and noise root ``sqrtQ``."""
+        _check_finite(k, "predict", p_f=p_f, sqrtQ=sqrtQ)
+        xn, Sn, ok = (np.asarray(o) for o in self.ukf.predict(self.x, self.S, p_f, sqrtQ))
+        xn, Sn = xn.reshape(-1), np.tril(Sn)
+        _check_finite(k, "predict", x=xn, S=Sn)
+        if float(ok.item()) == 0.0:
+            self.fallback_steps.append((k, "predict"))
+        self.x, self.S = xn, Sn
+
+    def update(self, k: int, y, p_h, sqrtR):
+        """Fuse measurement ``y`` at step ``k`` (NaN entries are sensors not read).
+
+        Parameters
+        ----------
+        sqrtR : array-like
+            Lower-triangular noise root of the FULL measurement vector; a subset's root
+            is the Cholesky factor of ``R[rows][:, rows]``.
+
+        Returns
+        -------
+        tuple or None
+            ``(rows, innovation, nis)`` when something was fused, else None.
+        """
+        ukf, ny = self.ukf, self.ukf.ny
+        yk = np.asarray(y, dtype=float).reshape(-1)
+        if np.any(np.isinf(yk)):
+            raise NonFiniteFilterError(k, "update", f"measurement y = {yk} has infinite entries")
+        rows = np.flatnonzero(np.isfinite(yk))
+        if rows.size == 0:
+            return None
+        if rows.size == ny:
+            F, sr = ukf.update, sqrtR
+        else:
+            F = ukf.update_for(tuple(rows.tolist()))
+            if ukf.augmented:
+                sr = sqrtR
+            else:
+                Lr = np.tril(sqrtR)
+                sr = np.linalg.cholesky((Lr @ Lr.T)[np.ix_(rows, rows)])
+        _check_finite(k, "update", p_h=p_h, sqrtR=sr)
+        xn, Sn, ok, nu, Sy = (np.asarray(o) for o in F(self.x, self.S, yk[rows], p_h, sr))
+        xn, Sn, Sy, nu = xn.reshape(-1), np.tril(Sn), np.tril(Sy), nu.reshape(-1)
+        _check_finite(k, "update", x=xn, S=Sn, innovation=nu, Sy=Sy)
+        if float(ok.item()) == 0.0:
+            self.fallback_steps.append((k, "update"))
+        self.x, self.S = xn, Sn
+        self.update_steps.append(k)
+        return rows, nu, _nis(nu, Sy)
+
+
 def run_filter(ukf, x0, S0, steps: int, p_f, sqrtQ, measurements, p_h, sqrtR,
                progress: bool = False, store_factors: bool = False) -> FilterResult:
     """Run a square-root UKF over ``steps`` predict steps with sparse measurements.
@@ -176,15 +269,11 @@ def run_filter(ukf, x0, S0, steps: int, p_f, sqrtQ, measurements, p_h, sqrtR,
     steps = int(steps)
     if steps < 0:
         raise ValueError(f"run_filter: steps must be >= 0, got {steps}")
-    nx, ny, n = ukf.nx, ukf.ny, steps + 1
+    ny, n = ukf.ny, steps + 1
+    nx = ukf.nx
     nq = ukf.nv if ukf.augmented else nx
     nr = ukf.nw if ukf.augmented else ny
-    x = np.asarray(x0, dtype=float).reshape(-1)
-    S = np.tril(np.asarray(S0, dtype=float))
-    if x.shape != (nx,) or S.shape != (nx, nx):
-        raise ValueError(f"run_filter: x0 must have shape ({nx},) and S0 ({nx}, {nx}), "
-                         f"got {x.shape} and {S.shape}")
-    _check_finite(0, "initial", x0=x, S0=S)
+    stepper = FilterStepper(ukf, x0, S0)
     PF = _per_step(p_f, steps, (ukf.np_f,), "p_f")
     PH = _per_step(p_h, n, (ukf.np_h,), "p_h")
     SQ = _per_step(sqrtQ, steps, (nq, nq), "sqrtQ")
@@ -196,42 +285,18 @@ def run_filter(ukf, x0, S0, steps: int, p_f, sqrtQ, measurements, p_h, sqrtR,
     S_all = np.empty((n, nx, nx)) if store_factors else None
     innov = np.full((n, ny), np.nan)
     nis = np.full(n, np.nan)
-    upd_steps: list[int] = []
-    fallbacks: list[tuple[int, str]] = []
 
     def record(k: int) -> None:
-        X_out[k] = x
-        Pd[k] = np.einsum("ij,ij->i", S, S)
+        X_out[k] = stepper.x
+        Pd[k] = stepper.variances()
         if S_all is not None:
-            S_all[k] = S
+            S_all[k] = stepper.S
 
     def update(k: int) -> None:
-        nonlocal x, S
-        yk = Y[k]
-        if np.any(np.isinf(yk)):
-            raise NonFiniteFilterError(k, "update", f"measurement y = {yk} has infinite entries")
-        rows = np.flatnonzero(np.isfinite(yk))
-        if rows.size == 0:
-            return
-        if rows.size == ny:
-            F, sr = ukf.update, SR[k]
-        else:
-            F = ukf.update_for(tuple(rows.tolist()))
-            if ukf.augmented:
-                sr = SR[k]
-            else:
-                Lr = np.tril(SR[k])
-                sr = np.linalg.cholesky((Lr @ Lr.T)[np.ix_(rows, rows)])
-        _check_finite(k, "update", p_h=PH[k], sqrtR=sr)
-        xn, Sn, ok, nu, Sy = (np.asarray(o) for o in F(x, S, yk[rows], PH[k], sr))
-        xn, Sn, Sy, nu = xn.reshape(-1), np.tril(Sn), np.tril(Sy), nu.reshape(-1)
-        _check_finite(k, "update", x=xn, S=Sn, innovation=nu, Sy=Sy)
-        if float(ok.item()) == 0.0:
-            fallbacks.append((k, "update"))
-        x, S = xn, Sn
-        innov[k, rows] = nu
-        nis[k] = _nis(nu, Sy)
-        upd_steps.append(k)
+        fused = stepper.update(k, Y[k], PH[k], SR[k])
+        if fused is not None:
+            rows, nu, nis[k] = fused
+            innov[k, rows] = nu
 
     bar = None
     if progress:
@@ -242,13 +307,7 @@ def run_filter(ukf, x0, S0, steps: int, p_f, sqrtQ, measurements, p_h, sqrtR,
         update(0)
         record(0)
         for k in range(1, n):
-            _check_finite(k, "predict", p_f=PF[k - 1], sqrtQ=SQ[k - 1])
-            xn, Sn, ok = (np.asarray(o) for o in ukf.predict(x, S, PF[k - 1], SQ[k - 1]))
-            xn, Sn = xn.reshape(-1), np.tril(Sn)
-            _check_finite(k, "predict", x=xn, S=Sn)
-            if float(ok.item()) == 0.0:
-                fallbacks.append((k, "predict"))
-            x, S = xn, Sn
+            stepper.predict(k, PF[k - 1], SQ[k - 1])
             update(k)
             record(k)
             if bar is not None:
@@ -256,6 +315,7 @@ def run_filter(ukf, x0, S0, steps: int, p_f, sqrtQ, measurements, p_h, sqrtR,
     finally:
         if bar is not None:
             bar.close()
-    return FilterResult(x=X_out, P_diag=Pd, S=S_all, S_final=S.copy(), innovations=innov,
-                        nis=nis, update_steps=np.asarray(upd_steps, dtype=int),
-                        fallback_steps=fallbacks)
+    return FilterResult(x=X_out, P_diag=Pd, S=S_all, S_final=stepper.S.copy(),
+                        innovations=innov, nis=nis,
+                        update_steps=np.asarray(stepper.update_steps, dtype=int),
+                        fallback_steps=stepper.fallback_steps)
