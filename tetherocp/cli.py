@@ -1,19 +1,25 @@
 """The ``tetherocp`` command line.
 
 Every command reports a one-line reason and exits non-zero on bad input (status 2) or on
-failure (status 1); no command leaves a partial output file behind.
+failure (status 1); no command leaves a partial output file behind (files are written
+atomically, after the computation succeeded).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from tetherocp import __version__
 from tetherocp.problem import ProblemError, load_problem
 
 EXIT_FAILURE = 1
 EXIT_BAD_INPUT = 2
+
+
+class CommandError(RuntimeError):
+    """A command failed for a reason worth one line (exit status 1)."""
 
 
 def _cmd_demo(args) -> int:
@@ -31,29 +37,208 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_periodic(args) -> int:
+    from tetherocp.periodic.orbit import SolveError, solve
+
+    problem = load_problem(args.problem)
+    methods = ("collocation",) if args.no_integration else ("collocation", "integration")
+    try:
+        orbit = solve(problem, nodes=args.nodes, guess=args.guess, stability=methods)
+    except SolveError as exc:
+        raise CommandError(str(exc)) from None
+    orbit.save(args.output)
+    print(f"{problem.name}: {orbit.status} in {orbit.iterations} iterations, "
+          f"{orbit.solve_seconds:.2f} s ({orbit.solver}, N = {args.nodes})")
+    _print_stability(orbit)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def _print_stability(orbit) -> None:
+    import numpy as np
+
+    for s in orbit.stability.values():
+        mus = ", ".join(f"{abs(m):.6g}" for m in s.multipliers[:6])
+        more = " …" if len(s.multipliers) > 6 else ""
+        print(f"  |μ| by {s.method}: {mus}{more}  (max {s.max_modulus:.8g}, {s.seconds:.2f} s)")
+    if len(orbit.stability) > 1:
+        a, b = (np.sort_complex(s.multipliers) for s in orbit.stability.values())
+        print(f"  methods agree to {np.max(np.abs(a - b)):.2e}")
+    amp = orbit.amplitudes_deg()
+    print(f"  amplitude: in-plane {amp['in_plane_deg']:.3f} deg, "
+          f"out-of-plane {amp['out_of_plane_deg']:.3f} deg")
+
+
+def _cmd_show(args) -> int:
+    from tetherocp.io import file_schema
+
+    schema = file_schema(args.file)
+    if schema.startswith("tetherocp.orbit"):
+        from tetherocp.periodic.orbit import load
+
+        orbit = load(args.file)
+        print(f"{args.file}: periodic orbit ({schema})")
+        print(f"  problem: {orbit.problem.name} — {orbit.problem.description}")
+        print(f"  model: {orbit.problem.model!r}")
+        print(f"  current: {orbit.problem.current}")
+        print(f"  solver: {orbit.solver}, status {orbit.status}, {orbit.iterations} iterations, "
+              f"{orbit.solve_seconds:.3f} s, N = {orbit.nodes - 1}, residual {orbit.max_residual:.2e}")
+        _print_stability(orbit)
+        return 0
+    if schema.startswith("tetherocp.branch"):
+        from tetherocp.periodic.continuation import load_branch
+
+        load_branch(args.file).print_summary()
+        return 0
+    if schema.startswith("tetherocp.run"):
+        from tetherocp.simulation.runfile import load_run
+
+        run = load_run(args.file)
+        a = run.attrs
+        print(f"{args.file}: run ({schema}) of scenario {a.get('scenario_name')}")
+        print(f"  mode {a.get('mode')}, truth n = {a.get('truth_n')}, filter n = {a.get('filter_n')}, "
+              f"filter step {a.get('step_s')} s, measurements every {a.get('measurement_interval_s')} s")
+        for key, value in sorted(run.metrics.items()):
+            print(f"  {key}: {value:.6g}")
+        return 0
+    raise CommandError(f"{args.file}: no viewer for schema {schema!r}")
+
+
+def _cmd_plot(args) -> int:
+    from tetherocp.io import file_schema
+
+    schema = file_schema(args.file)
+    out = args.output or str(Path(args.file).with_suffix(".png"))
+    if schema.startswith("tetherocp.orbit"):
+        from tetherocp.periodic.orbit import load
+        from tetherocp.plots import plot_orbit
+
+        plot_orbit(load(args.file), out)
+    elif schema.startswith("tetherocp.branch"):
+        from tetherocp.periodic.continuation import load_branch
+        from tetherocp.plots import plot_branch
+
+        plot_branch(load_branch(args.file), out)
+    elif schema.startswith("tetherocp.run"):
+        from tetherocp.plots import plot_run
+        from tetherocp.simulation.runfile import load_run
+
+        plot_run(load_run(args.file), out)
+    else:
+        raise CommandError(f"{args.file}: no plot for schema {schema!r}")
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_run(args) -> int:
+    from tetherocp.estimation import NonFiniteFilterError
+    from tetherocp.scenario import load_scenario
+    from tetherocp.simulation import run_scenario
+    from tetherocp.simulation.runfile import save_run
+
+    scenario = load_scenario(args.scenario)
+    for item in args.set or []:
+        key, _, value = item.partition("=")
+        scenario = scenario.with_value(key.strip(), _parse_value(value))
+    if args.command == "estimate" and scenario["control"]["mode"] != "open":
+        raise ProblemError(f"{args.scenario}: control.mode = {scenario['control']['mode']!r}; "
+                           "'tetherocp estimate' runs open-loop scenarios (use 'simulate')")
+    try:
+        result = run_scenario(scenario, progress=not args.quiet)
+    except (NonFiniteFilterError, FloatingPointError) as exc:
+        raise CommandError(f"{scenario.name}: {exc}") from None
+    save_run(result, args.output)
+    m = result.metrics
+    print(f"{scenario.name}: {m['orbits']:.2f} orbits in {m['wall_seconds']:.1f} s, "
+          f"{int(m['updates'])} updates, {int(m['fallbacks'])} factorisation fallbacks")
+    print(f"  mean position error over the final {scenario['run']['metric_orbits']:g} orbits: "
+          f"tip {m['tip_error_mean_m']:.3f} m, midpoint {m['midpoint_error_mean_m']:.3f} m")
+    if "theta_error_mean_deg" in m:
+        print(f"  mean angle error: in-plane {m['theta_error_mean_deg']:.3f} deg, out-of-plane "
+              f"{m['phi_error_mean_deg']:.3f} deg; {100 * m['within_99_bounds']:.1f} % of state "
+              "errors within the filter's 99 % bounds")
+    if "current_convergence_orbits" in m:
+        print(f"  current within 5 % of the reference after {m['current_convergence_orbits']:.2f} "
+              "orbits")
+    print(f"wrote {args.output}")
+    return 0
+
+
+def _parse_value(text: str):
+    import tomllib
+
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every sub-command."""
     parser = argparse.ArgumentParser(
         prog="tetherocp",
         description="Periodic orbits, estimation and control of electrodynamic tethers.",
+        epilog="Exit status: 0 success, 1 failure (solver, divergence), 2 bad input.",
     )
     parser.add_argument("--version", action="version", version=f"tetherocp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    demo = sub.add_parser(
+    p = sub.add_parser(
         "demo", help="run the built-in default job",
         description="Propagate the paper's Fig. 9 flexible tether (or PROBLEM) open loop "
         "from the local vertical, print a summary and write a figure under OUT.",
     )
-    demo.add_argument("problem", nargs="?", help="problem TOML (default: flexible_n8_fig9)")
-    demo.add_argument("--out", default="out", help="output folder (default: out)")
-    demo.add_argument("--orbits", type=float, default=3.0, help="duration in orbits (default 3)")
-    demo.set_defaults(func=_cmd_demo)
+    p.add_argument("problem", nargs="?", help="problem TOML (default: flexible_n8_fig9)")
+    p.add_argument("--out", default="out", help="output folder (default: out)")
+    p.add_argument("--orbits", type=float, default=3.0, help="duration in orbits (default 3)")
+    p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser(
+        "periodic", help="solve a periodic libration orbit and its stability",
+        description="Find the 2π-periodic orbit of PROBLEM by Legendre–Gauss–Lobatto "
+        "collocation, compute its monodromy matrix (collocated variational equation, and "
+        "independently by integration) and Floquet multipliers, and store it as HDF5.",
+    )
+    p.add_argument("problem", help="problem TOML")
+    p.add_argument("-o", "--output", required=True, help="output HDF5 file")
+    p.add_argument("--nodes", type=int, default=150, help="polynomial degree N (default 150)")
+    p.add_argument("--guess", help="orbit HDF5 to start from (default: the equilibrium)")
+    p.add_argument("--no-integration", action="store_true",
+                   help="skip the integrated monodromy (faster for large n)")
+    p.set_defaults(func=_cmd_periodic)
+
+    p = sub.add_parser("show", help="summarise an HDF5 file (orbit, branch or run)",
+                       description="Print the problem, solver status, multipliers and "
+                       "amplitudes of an orbit file, or the settings and metrics of a run.")
+    p.add_argument("file", help="HDF5 file written by tetherocp")
+    p.set_defaults(func=_cmd_show)
+
+    p = sub.add_parser("plot", help="plot an HDF5 file (orbit, branch or run)",
+                       description="Draw the standard figure of an orbit (orbital frame, "
+                       "like Figs. 4 and 9), a branch (max |μ| and amplitude against the "
+                       "parameter) or a run (truth, estimates, errors, current).")
+    p.add_argument("file", help="HDF5 file written by tetherocp")
+    p.add_argument("-o", "--output", help="PNG file (default: FILE with .png)")
+    p.set_defaults(func=_cmd_plot)
+
+    for name, text in (("estimate", "run an open-loop estimation scenario"),
+                       ("simulate", "run a closed-loop scenario (filter + controller + truth)")):
+        p = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ", and "
+                           "store truth, estimates, covariances, current, measurements and "
+                           "metrics as HDF5.")
+        p.add_argument("scenario", help="scenario TOML (see problems/)")
+        p.add_argument("-o", "--output", required=True, help="output HDF5 run file")
+        p.add_argument("--set", action="append", metavar="TABLE.KEY=VALUE",
+                       help="override a scenario setting, e.g. --set sensors.tension_std_N=4")
+        p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+        p.set_defaults(func=_cmd_run)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``tetherocp`` console script."""
+    from tetherocp.io import FileFormatError
+
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
@@ -61,11 +246,14 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     try:
         return args.func(args)
-    except ProblemError as exc:
+    except (ProblemError, FileFormatError, ValueError) as exc:
         print(f"tetherocp: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except CommandError as exc:
+        print(f"tetherocp: failed: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
     except KeyboardInterrupt:
-        print("tetherocp: interrupted", file=sys.stderr)
+        print("tetherocp: interrupted; no output written", file=sys.stderr)
         return 130
 
 

@@ -51,3 +51,113 @@ def plot_tip_midpoint(nu, tip_m, mid_m, path, title: str = "") -> Path:
     if title:
         fig.suptitle(title)
     return save(fig, path)
+
+
+def plot_orbit(orbit, path, samples: int = 400) -> Path:
+    """A periodic orbit in the orbital frame (like the paper's Figs. 4 and 9).
+
+    Panels: the tip path and tether shapes in the orbital plane (x radial, y along-track)
+    and across it (z), the libration angles of the tip line and the current, over one orbit.
+    """
+    model = orbit.problem.model
+    nu = np.linspace(0.0, 2 * np.pi, samples)
+    xs = orbit.interpolate(nu)
+    # map() stacks each sample's 3 × (n+1) block side by side: 3 × (samples·(n+1)).
+    pos = np.asarray(model.positions.map(samples)(xs.T))
+    pos = pos.reshape(3, samples, model.n + 1) / 1e3  # km
+    lib = np.asarray(model.libration.map(samples)(xs.T)).T
+    fig, axes = plt.subplots(2, 2, figsize=(10, 8))
+    ax = axes[0, 0]
+    for j in range(0, samples, samples // 8):
+        ax.plot(pos[1, j], pos[0, j], color="0.6", lw=0.8, marker="." if model.n > 1 else None)
+    ax.plot(pos[1, :, 0], pos[0, :, 0], lw=1.2, label="tip")
+    if model.n > 1:
+        mid = np.asarray(model.midpoint.map(samples)(xs.T)).T / 1e3
+        ax.plot(mid[:, 1], mid[:, 0], lw=1.0, label="midpoint")
+    ax.set_xlabel("y (along-track), km")
+    ax.set_ylabel("x (radial), km")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend()
+    ax.set_title("orbital plane")
+    ax = axes[0, 1]
+    for j in range(0, samples, samples // 8):
+        ax.plot(pos[2, j], pos[0, j], color="0.6", lw=0.8)
+    ax.plot(pos[2, :, 0], pos[0, :, 0], lw=1.2)
+    ax.set_xlabel("z (orbit normal), km")
+    ax.set_ylabel("x (radial), km")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title("across the orbital plane")
+    ax = axes[1, 0]
+    ax.plot(nu, np.degrees(lib[:, 0]), label="θ (in-plane)")
+    ax.plot(nu, np.degrees(lib[:, 1]), label="φ (out-of-plane)")
+    ax.set_xlabel("true anomaly ν, rad")
+    ax.set_ylabel("tip-line angle, deg")
+    ax.legend()
+    ax = axes[1, 1]
+    law = orbit.problem.current
+    ax.plot(nu, law.mean + law.amplitude * np.sin(law.harmonic * nu))
+    ax.set_xlabel("true anomaly ν, rad")
+    ax.set_ylabel("ε̄" if orbit.problem.kind == "dumbbell" else "current, A")
+    for a in axes.ravel():
+        a.grid(alpha=0.3)
+    mu = orbit.max_multiplier if orbit.stability else float("nan")
+    fig.suptitle(f"{orbit.problem.name}: periodic orbit, N = {orbit.nodes - 1}, max |μ| = {mu:.4g}")
+    return save(fig, path)
+
+
+def plot_run(run, path) -> Path:
+    """Standard figure of a run file: truth vs estimate, errors with 99 % bounds, current."""
+    orbits = run["time/nu"] / (2 * np.pi)
+    tip_t, tip_e = run["truth/tip_m"], run["estimate/tip_m"]
+    mid_t, mid_e = run["truth/midpoint_m"], run["estimate/midpoint_m"]
+    has_ref = "reference/tip_m" in run
+    fig, axes = plt.subplots(3, 2, figsize=(11, 10), sharex=True)
+    for col, (true, est, label) in enumerate(((tip_t, tip_e, "tip"), (mid_t, mid_e, "midpoint"))):
+        ax = axes[0, col]
+        ax.plot(orbits, true[:, 1], lw=0.8, label="y truth")
+        ax.plot(orbits, est[:, 1], "--", lw=0.8, label="y estimate")
+        ax.plot(orbits, true[:, 2], lw=0.8, label="z truth")
+        ax.plot(orbits, est[:, 2], "--", lw=0.8, label="z estimate")
+        if has_ref:
+            ref = run[f"reference/{'tip_m' if col == 0 else 'midpoint_m'}"]
+            ax.plot(orbits, ref[:, 1], ":", color="0.4", lw=0.8, label="y reference")
+            ax.plot(orbits, ref[:, 2], ":", color="0.7", lw=0.8, label="z reference")
+        ax.set_ylabel(f"{label} position, m")
+        ax.legend(fontsize=7, ncol=2)
+        ax = axes[1, col]
+        err = est - true
+        for i, name in enumerate("xyz"):
+            ax.plot(orbits, err[:, i], lw=0.7, label=name)
+        ax.plot(orbits, np.linalg.norm(err, axis=1), color="k", lw=0.8, label="|error|")
+        scale = np.percentile(np.abs(err[len(err) // 5 :]), 99.5) if len(err) > 10 else 1.0
+        ax.set_ylim(-3 * scale - 1e-9, 3 * scale + 1e-9)
+        ax.set_ylabel(f"{label} estimation error, m")
+        ax.legend(fontsize=7, ncol=4)
+    ax = axes[2, 0]
+    x_t, pd = run["truth/x"], run["estimate/p_diag"]
+    if "estimate/state_error" in run:
+        err = run["estimate/state_error"]
+        n = x_t.shape[1] // 4
+        bound = 2.5758 * np.sqrt(pd)
+        for j, name in ((0, "θ"), (n, "φ")):
+            d = np.degrees(err[:, j])
+            line = ax.plot(orbits, d, lw=0.7, label=f"{name} error")[0]
+            ax.plot(orbits, np.degrees(bound[:, j]), "--", lw=0.6, color=line.get_color())
+            ax.plot(orbits, -np.degrees(bound[:, j]), "--", lw=0.6, color=line.get_color())
+        ax.set_ylabel("segment 1 angle error, deg (dashed: 99 %)" if n > 1
+                      else "angle error, deg (dashed: 99 %)")
+        b = np.degrees(bound[len(bound) // 5 :, [0, n]])
+        lim = 2 * np.percentile(b, 99) if b.size else 1.0
+        ax.set_ylim(-lim, lim)
+        ax.legend(fontsize=7)
+    ax.set_xlabel("orbits")
+    ax = axes[2, 1]
+    ax.plot(orbits, run["control/u"], lw=0.7, label="applied")
+    ax.plot(orbits, run["control/u_ref"], lw=0.9, label="reference")
+    ax.set_ylabel("ε̄" if run.attrs.get("control_unit") == "1 (eps)" else "current, A")
+    ax.set_xlabel("orbits")
+    ax.legend(fontsize=7)
+    for a in axes.ravel():
+        a.grid(alpha=0.3)
+    fig.suptitle(f"{run.attrs.get('scenario_name', '')} ({run.attrs.get('mode', '')})")
+    return save(fig, path)

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tetherocp.kernel import Kernel
+
 __all__ = ["FilterResult", "FilterStepper", "NonFiniteFilterError", "run_filter"]
 
 
@@ -160,6 +162,9 @@ class FilterStepper:
             raise ValueError(f"filter: x0 must have shape ({nx},) and S0 ({nx}, {nx}), "
                              f"got {self.x.shape} and {self.S.shape}")
         _check_finite(0, "initial", x0=self.x, S0=self.S)
+        # Buffer-bound kernels: a Python call of a Function costs more than a small step.
+        self._predict = Kernel(ukf.predict)
+        self._updates: dict[tuple[int, ...], Kernel] = {}
         self.update_steps: list[int] = []
         self.fallback_steps: list[tuple[int, str]] = []
 
@@ -170,8 +175,8 @@ class FilterStepper:
     def predict(self, k: int, p_f, sqrtQ) -> None:
         """Predict to step ``k`` with process parameters ``p_f`` and noise root ``sqrtQ``."""
         _check_finite(k, "predict", p_f=p_f, sqrtQ=sqrtQ)
-        xn, Sn, ok = (np.asarray(o) for o in self.ukf.predict(self.x, self.S, p_f, sqrtQ))
-        xn, Sn = xn.reshape(-1), np.tril(Sn)
+        xn, Sn, ok = self._predict(self.x, self.S, p_f, sqrtQ)
+        Sn = np.tril(Sn)
         _check_finite(k, "predict", x=xn, S=Sn)
         if float(ok.item()) == 0.0:
             self.fallback_steps.append((k, "predict"))
@@ -198,18 +203,21 @@ class FilterStepper:
         rows = np.flatnonzero(np.isfinite(yk))
         if rows.size == 0:
             return None
+        key = tuple(rows.tolist())
+        if key not in self._updates:
+            self._updates[key] = Kernel(ukf.update if rows.size == ny else ukf.update_for(key))
+        F = self._updates[key]
         if rows.size == ny:
-            F, sr = ukf.update, sqrtR
+            sr = sqrtR
         else:
-            F = ukf.update_for(tuple(rows.tolist()))
             if ukf.augmented:
                 sr = sqrtR
             else:
                 Lr = np.tril(sqrtR)
                 sr = np.linalg.cholesky((Lr @ Lr.T)[np.ix_(rows, rows)])
         _check_finite(k, "update", p_h=p_h, sqrtR=sr)
-        xn, Sn, ok, nu, Sy = (np.asarray(o) for o in F(self.x, self.S, yk[rows], p_h, sr))
-        xn, Sn, Sy, nu = xn.reshape(-1), np.tril(Sn), np.tril(Sy), nu.reshape(-1)
+        xn, Sn, ok, nu, Sy = F(self.x, self.S, yk[rows], p_h, sr)
+        xn, Sn, Sy, nu = xn.reshape(-1), np.tril(Sn), np.tril(np.atleast_2d(Sy)), nu.reshape(-1)
         _check_finite(k, "update", x=xn, S=Sn, innovation=nu, Sy=Sy)
         if float(ok.item()) == 0.0:
             self.fallback_steps.append((k, "update"))

@@ -48,6 +48,8 @@ class TetherModel:
     positions : casadi.Function
         ``(x) -> r``: 3 × (n+1) positions of the masses in the orbital frame, m, mass 1
         first and the main satellite (origin) last.
+    velocities : casadi.Function
+        ``(x) -> v``: 3 × (n+1) ν-rates of those positions, m per unit ν.
     tip : casadi.Function
         ``(x) -> (r, v)``: tip position, m, and its rate d/dν, m per unit ν.
     midpoint : casadi.Function
@@ -75,6 +77,7 @@ class TetherModel:
     measure: ca.Function
     tensions: ca.Function
     positions: ca.Function
+    velocities: ca.Function
     tip: ca.Function
     midpoint: ca.Function
     libration: ca.Function

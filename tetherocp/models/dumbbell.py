@@ -10,7 +10,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from tetherocp.models.base import TetherModel, state_names
+from tetherocp.models.base import TetherModel, line_angles, state_names
 from tetherocp.models.energy import energy_rate, hill_potential
 from tetherocp.models.geometry import direction_rate, triad
 from tetherocp.models.parameters import TetherParameters
@@ -107,7 +107,9 @@ def build_dumbbell(params: TetherParameters) -> TetherModel:
     eps = ca.SX.sym("eps")
     ex = dumbbell_expressions(params, x, nu, eps)
     r_tip = ex["tip"]
+    line = line_angles(r_tip, ex["tip_rate"])
     positions = ca.horzcat(r_tip, ca.DM.zeros(3, 1))
+    velocities = ca.horzcat(ex["tip_rate"], ca.DM.zeros(3, 1))
     inputs, names = [x, nu, eps], ["x", "nu", "eps"]
     return TetherModel(
         kind="dumbbell",
@@ -120,11 +122,13 @@ def build_dumbbell(params: TetherParameters) -> TetherModel:
         measure=ca.Function("dumbbell_measure", inputs, [ex["measure"]], names, ["y"]),
         tensions=ca.Function("dumbbell_tensions", inputs, [ex["tension"]], names, ["T"]),
         positions=ca.Function("dumbbell_positions", [x], [positions], ["x"], ["r"]),
+        velocities=ca.Function("dumbbell_velocities", [x], [velocities], ["x"], ["v"]),
         tip=ca.Function("dumbbell_tip", [x], [r_tip, ex["tip_rate"]], ["x"], ["r", "v"]),
         midpoint=ca.Function("dumbbell_midpoint", [x], [0.5 * r_tip], ["x"], ["r"]),
-        # The rod is straight: the tip line and the tangent are the state itself.
-        libration=ca.Function("dumbbell_libration", [x], [x], ["x"], ["angles"]),
-        tangent=ca.Function("dumbbell_tangent", [x], [x], ["x"], ["angles"]),
+        # The rod is straight: the tip line and the tangent are the rod's direction, in the
+        # canonical angles (φ in [−π/2, π/2]) so that (θ + π, π − φ) reads as (θ, φ).
+        libration=ca.Function("dumbbell_libration", [x], [line], ["x"], ["angles"]),
+        tangent=ca.Function("dumbbell_tangent", [x], [line], ["x"], ["angles"]),
         energy_rate=ca.Function("dumbbell_E", [x, nu], [ex["energy"]], ["x", "nu"], ["E"]),
         tangent_energy_rate=ca.Function(
             "dumbbell_Etan", [x, nu], [ex["energy"]], ["x", "nu"], ["E"]

@@ -154,6 +154,7 @@ def flexible_expressions(params: TetherParameters, x, nu, current) -> dict:
         r[k] = r[k + 1] + p[k]
         r_rate[k] = r_rate[k + 1] + p_rate[k]
     positions = ca.horzcat(*r) * length
+    velocities = ca.horzcat(*r_rate) * length
     tip, tip_rate = r[0] * length, r_rate[0] * length
     midpoint = _arc_point(r, seg, 0.5) * length
 
@@ -167,6 +168,7 @@ def flexible_expressions(params: TetherParameters, x, nu, current) -> dict:
         "tensions": tensions,
         "measure": ca.vertcat(tension_main, tip),
         "positions": positions,
+        "velocities": velocities,
         "tip": tip,
         "tip_rate": tip_rate,
         "midpoint": midpoint,
@@ -215,6 +217,7 @@ def build_flexible(params: TetherParameters) -> TetherModel:
         measure=fn("measure", full, full_names, [ex["measure"]], ["y"]),
         tensions=fn("tensions", full, full_names, [ex["tensions"]], ["T"]),
         positions=fn("positions", [x], ["x"], [ex["positions"]], ["r"]),
+        velocities=fn("velocities", [x], ["x"], [ex["velocities"]], ["v"]),
         tip=fn("tip", [x], ["x"], [ex["tip"], ex["tip_rate"]], ["r", "v"]),
         midpoint=fn("midpoint", [x], ["x"], [ex["midpoint"]], ["r"]),
         libration=fn("libration", [x], ["x"], [ex["libration"]], ["angles"]),

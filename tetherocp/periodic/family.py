@@ -1,0 +1,86 @@
+"""A problem's right-hand side as a family in its continuous parameters.
+
+Periodic orbits are solved, and continued, with the NLP built once per model structure and
+node count; what changes between solves — the current law's mean and amplitude, the orbit
+inclination, the argument of perigee — enters as the parameter vector
+
+    p = [mean, amplitude, inclination_deg, perigee_deg]
+
+of ``rhs(x, nu, p)``, with mean and amplitude in the model's control unit (ε̄ for the
+dumbbell, A for the flexible tether).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import casadi as ca
+import numpy as np
+
+from tetherocp.models import rhs_expression
+from tetherocp.problem import Problem, ProblemError
+
+#: Order of the entries of p.
+PARAMETERS = ("mean", "amplitude", "inclination_deg", "perigee_deg")
+
+
+def family_rhs(problem: Problem) -> ca.Function:
+    """``(x, nu, p) -> xdot`` for the problem's model structure (kind, n, masses, orbit)."""
+    x = ca.SX.sym("x", 4 * problem.params.segments)
+    nu = ca.SX.sym("nu")
+    p = ca.SX.sym("p", len(PARAMETERS))
+    params = replace(problem.params, inclination_deg=p[2], perigee_deg=p[3])
+    u = p[0] + p[1] * ca.sin(problem.current.harmonic * nu)
+    xdot = rhs_expression(problem.kind, params, x, nu, u)
+    return ca.Function("family_rhs", [x, nu, p], [xdot], ["x", "nu", "p"], ["xdot"])
+
+
+def family_parameters(problem: Problem) -> np.ndarray:
+    """The problem's own p."""
+    return np.array([
+        problem.current.mean,
+        problem.current.amplitude,
+        problem.params.inclination_deg,
+        problem.params.perigee_deg,
+    ])
+
+
+def structure_key(problem: Problem) -> tuple:
+    """What the family's Function depends on besides p (a cache key)."""
+    params = replace(problem.params, inclination_deg=0.0, perigee_deg=0.0)
+    return (problem.kind, params, problem.current.harmonic)
+
+
+def parameter_index(problem: Problem, key: str) -> tuple[int, float]:
+    """Where a problem key sits in p, and the factor from the key's unit to p's.
+
+    Parameters
+    ----------
+    problem : Problem
+        The problem (the dumbbell's ampere keys convert to ε̄).
+    key : str
+        ``current.mean_A``, ``current.amplitude_A``, ``current.mean_eps``,
+        ``current.amplitude_eps``, ``orbit.inclination_deg`` or ``orbit.perigee_deg``.
+    """
+    if key in ("orbit.inclination_deg", "orbit.perigee_deg"):
+        return PARAMETERS.index(key.split(".")[1]), 1.0
+    table, _, name = key.partition(".")
+    if table == "current" and name in ("mean_A", "amplitude_A", "mean_eps", "amplitude_eps"):
+        slot, unit = name.split("_")
+        if problem.kind == "flexible" and unit == "eps":
+            raise ProblemError(f"{key}: the flexible model's current is in amperes (use _A)")
+        factor = 1.0
+        if problem.kind == "dumbbell" and unit == "A":
+            # Same conversion as the problem file's: ε̄ per ampere.
+            data = problem.data["current"]
+            if "mean_A" not in data:
+                raise ProblemError(f"{key}: this dumbbell problem gives its current as eps")
+            factor = problem.current.mean / data["mean_A"] if data["mean_A"] else None
+            if factor is None:
+                raise ProblemError(f"{key}: cannot infer the eps-per-ampere factor (mean_A = 0)")
+        if problem.kind == "dumbbell" and unit == "eps" and "mean_A" in problem.data["current"]:
+            raise ProblemError(f"{key}: this dumbbell problem gives its current in amperes")
+        return PARAMETERS.index(slot), factor
+    allowed = ("current.mean_A, current.amplitude_A, current.mean_eps, current.amplitude_eps, "
+               "orbit.inclination_deg, orbit.perigee_deg")
+    raise ProblemError(f"cannot continue in {key!r}; continuation parameters: {allowed}")

@@ -1,0 +1,390 @@
+"""Periodic libration orbits of a problem: solve, check stability, store and load.
+
+``solve(problem)`` finds the 2π-periodic orbit of the problem's forced model by LGL
+collocation (:mod:`tetherocp.periodic.collocation`), computes its monodromy matrix from the
+collocated variational equation and, independently, by integrating the variational
+equations along the orbit, and returns a :class:`PeriodicOrbit`. ``save``/``load`` keep it
+in a self-describing HDF5 file (README, "HDF5 format").
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from tetherocp.io import FileFormatError, atomic_h5, ipopt_version, open_h5
+from tetherocp.periodic.collocation import CollocationResult, PeriodicCollocation
+from tetherocp.periodic.family import family_parameters, family_rhs, structure_key
+from tetherocp.periodic.floquet import floquet_multipliers, monodromy_by_integration
+from tetherocp.problem import Problem, ProblemError, parse_problem
+
+ORBIT_SCHEMA = "tetherocp.orbit/1"
+PERIOD = 2.0 * np.pi
+
+_COLLOCATIONS: dict[tuple, PeriodicCollocation] = {}
+
+
+class SolveError(RuntimeError):
+    """The periodic-orbit solver did not converge."""
+
+
+@dataclass
+class Stability:
+    """Monodromy matrix and Floquet multipliers of an orbit by one method.
+
+    Attributes
+    ----------
+    method : str
+        ``"collocation"`` (variational equation on the orbit's nodes) or
+        ``"integration"`` (variational equations integrated at rtol = atol = 1e-12).
+    monodromy : numpy.ndarray
+        Φ(2π), shape (nx, nx).
+    multipliers : numpy.ndarray
+        Eigenvalues of Φ(2π), complex, sorted by decreasing modulus.
+    seconds : float
+        Wall time of the computation, s.
+    """
+
+    method: str
+    monodromy: np.ndarray
+    multipliers: np.ndarray
+    seconds: float = 0.0
+
+    @property
+    def max_modulus(self) -> float:
+        """Largest |μ|: the orbit is unstable when it exceeds 1."""
+        return float(np.max(np.abs(self.multipliers)))
+
+
+@dataclass
+class PeriodicOrbit:
+    """A 2π-periodic orbit at the LGL nodes.
+
+    Attributes
+    ----------
+    problem : Problem
+        The problem it solves.
+    nu : numpy.ndarray
+        True anomaly at the N+1 nodes, rad.
+    tau : numpy.ndarray
+        LGL nodes on [−1, 1].
+    x : numpy.ndarray
+        States at the nodes, shape (N+1, nx), DESIGN order; x[0] = x[N].
+    current : numpy.ndarray
+        Control at the nodes (ε̄ for the dumbbell, A for the flexible tether).
+    status : str
+        Solver status (e.g. ``"Solve_Succeeded"``).
+    iterations : int
+        Solver iterations.
+    solve_seconds : float
+        Wall time of the solve, s.
+    max_residual : float
+        Largest collocation residual left by the solver.
+    solver : str
+        ``"ipopt"`` or ``"newton"``.
+    stability : dict of str to Stability
+        By method; ``"collocation"`` first when present.
+    """
+
+    problem: Problem
+    nu: np.ndarray
+    tau: np.ndarray
+    x: np.ndarray
+    current: np.ndarray
+    status: str
+    iterations: int
+    solve_seconds: float
+    max_residual: float
+    solver: str = "ipopt"
+    stability: dict[str, Stability] = field(default_factory=dict)
+
+    @property
+    def nodes(self) -> int:
+        """N + 1, the number of LGL nodes."""
+        return int(self.nu.size)
+
+    @property
+    def success(self) -> bool:
+        """Whether the solver reported convergence."""
+        return self.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+    @property
+    def multipliers(self) -> np.ndarray:
+        """Floquet multipliers of the first stored method."""
+        return next(iter(self.stability.values())).multipliers
+
+    @property
+    def max_multiplier(self) -> float:
+        """Largest |μ| of the first stored method."""
+        return next(iter(self.stability.values())).max_modulus
+
+    def interpolate(self, nu) -> np.ndarray:
+        """States at arbitrary ν (wrapped into one period) by barycentric interpolation.
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape (K, nx).
+        """
+        from tetherocp.periodic.lgl import barycentric_interpolate
+
+        nu = np.mod(np.atleast_1d(np.asarray(nu, dtype=float)), PERIOD)
+        return barycentric_interpolate(self.tau, self.x, nu / np.pi - 1.0)
+
+    def amplitudes_deg(self) -> dict[str, float]:
+        """Peak in-plane and out-of-plane libration angles of the tip line, deg."""
+        model = self.problem.model
+        lib = np.asarray(model.libration.map(self.nodes)(self.x.T)).T
+        return {
+            "in_plane_deg": float(np.degrees(np.max(np.abs(lib[:, 0])))),
+            "out_of_plane_deg": float(np.degrees(np.max(np.abs(lib[:, 1])))),
+        }
+
+    def periodicity_error(self, rtol: float = 1e-12) -> float:
+        """Max |x(2π) − x(0)| after integrating one period from x(0) at ``rtol``."""
+        from tetherocp.models import propagate
+
+        model = self.problem.model
+        xs = propagate(model.rhs, self.x[0], [0.0, PERIOD], self.problem.current.function,
+                       rtol=rtol, atol=rtol)
+        return float(np.max(np.abs(xs[-1] - self.x[0])))
+
+    def save(self, path: str | Path) -> Path:
+        """Write the orbit to ``path`` atomically (see the README's HDF5 format)."""
+        return save(self, path)
+
+
+def collocation_for(problem: Problem, nodes: int, solver: str | None = None) -> PeriodicCollocation:
+    """The (cached) collocation NLP for the problem's model structure and node count.
+
+    Parameters that vary within a family — current mean and amplitude, inclination,
+    perigee — are NLP parameters, so re-solving them never rebuilds it.
+    """
+    key = (structure_key(problem), int(nodes), solver)
+    if key not in _COLLOCATIONS:
+        rhs = family_rhs(problem)
+        kwargs = {"solver": solver} if solver else {}
+        _COLLOCATIONS[key] = PeriodicCollocation(
+            rhs, rhs.size1_in(0), nodes=nodes, period=PERIOD, n_param=rhs.size1_in(2), **kwargs
+        )
+    return _COLLOCATIONS[key]
+
+
+def _guess_states(problem: Problem, colloc: PeriodicCollocation, guess) -> np.ndarray | None:
+    """Guess at the collocation nodes from None, an orbit, a file, or an array."""
+    nx = 4 * problem.params.segments
+    nu = np.asarray(colloc.nu)
+    if guess is None:
+        return None
+    if isinstance(guess, str | Path):
+        guess = load(guess)
+    if isinstance(guess, PeriodicOrbit):
+        if guess.x.shape[1] != nx:
+            raise ProblemError(
+                f"guess orbit has {guess.x.shape[1]} states; this problem needs {nx}"
+            )
+        return guess.interpolate(nu)
+    arr = np.asarray(guess, dtype=float)
+    if arr.shape == (nx,):
+        return np.tile(arr, (nu.size, 1))
+    if arr.shape != (nu.size, nx):
+        raise ValueError(f"guess must have shape ({nu.size}, {nx}) or ({nx},), got {arr.shape}")
+    return arr
+
+
+def solve(problem: Problem, nodes: int = 150, guess=None, solver: str | None = None,
+          stability: tuple[str, ...] = ("collocation", "integration"),
+          homotopy_steps: int = 8) -> PeriodicOrbit:
+    """Find the problem's 2π-periodic orbit.
+
+    Parameters
+    ----------
+    problem : Problem
+        Dumbbell or flexible problem with its current law.
+    nodes : int
+        N, the polynomial degree; the orbit has N+1 LGL nodes (the paper used 150).
+    guess : None, PeriodicOrbit, path or array, optional
+        Initial guess: None starts from the equilibrium (the straight, vertical tether)
+        and, if that fails, continues the current from zero in ``homotopy_steps`` steps;
+        a stored orbit (object or HDF5 path, interpolated to the new nodes); or states.
+    solver : str, optional
+        Back end of :class:`~tetherocp.periodic.collocation.PeriodicCollocation`.
+    stability : tuple of str
+        Monodromy methods to compute: ``"collocation"`` and/or ``"integration"``.
+    homotopy_steps : int
+        Steps of the current homotopy used when the direct solve fails.
+
+    Raises
+    ------
+    SolveError
+        If the solver does not converge (the message gives its status).
+    """
+    colloc = collocation_for(problem, nodes, solver)
+    p = family_parameters(problem)
+    nx = colloc.nx
+    x_guess = _guess_states(problem, colloc, guess)
+    start = time.perf_counter()
+    result = colloc.solve(x_guess if x_guess is not None else np.zeros((nodes + 1, nx)), p)
+    iterations = result.iterations
+    if not result.success and guess is None:
+        # The equilibrium is the exact orbit at zero current: continue from there.
+        x_prev = np.zeros((nodes + 1, nx))
+        for s in np.linspace(0.0, 1.0, homotopy_steps + 1)[1:]:
+            ps = p.copy()
+            ps[:2] *= s
+            result = colloc.solve(x_prev, ps)
+            iterations += result.iterations
+            if not result.success:
+                break
+            x_prev = result.x
+    if not result.success:
+        raise SolveError(
+            f"{problem.name}: periodic orbit not found at N = {nodes} ({result.solver}: "
+            f"{result.status} after {result.iterations} iterations, residual "
+            f"{result.max_residual:.2e})"
+        )
+    seconds = time.perf_counter() - start
+    orbit = _orbit_from(problem, result, iterations, seconds)
+    orbit.stability = compute_stability(orbit, colloc, p, stability)
+    return orbit
+
+
+def _orbit_from(problem: Problem, result: CollocationResult, iterations: int,
+                seconds: float) -> PeriodicOrbit:
+    law = problem.current
+    return PeriodicOrbit(
+        problem=problem,
+        nu=np.asarray(result.nu, dtype=float),
+        tau=np.asarray(result.tau, dtype=float),
+        x=np.asarray(result.x, dtype=float),
+        current=law.mean + law.amplitude * np.sin(law.harmonic * np.asarray(result.nu)),
+        status=result.status,
+        iterations=int(iterations),
+        solve_seconds=float(seconds),
+        max_residual=float(result.max_residual),
+        solver=result.solver,
+    )
+
+
+def compute_stability(orbit: PeriodicOrbit, colloc: PeriodicCollocation | None = None,
+                      p=None, methods: tuple[str, ...] = ("collocation", "integration")
+                      ) -> dict[str, Stability]:
+    """Monodromy and multipliers of ``orbit`` by each of ``methods``."""
+    problem = orbit.problem
+    colloc = colloc or collocation_for(problem, orbit.nodes - 1)
+    p = family_parameters(problem) if p is None else p
+    out: dict[str, Stability] = {}
+    for method in methods:
+        start = time.perf_counter()
+        if method == "collocation":
+            m = colloc.monodromy(orbit.x, p)
+        elif method == "integration":
+            m = monodromy_by_integration(colloc.rhs, orbit.x[0], p, PERIOD)
+        else:
+            raise ValueError(f"unknown stability method {method!r}")
+        out[method] = Stability(method, np.asarray(m), floquet_multipliers(m),
+                                time.perf_counter() - start)
+    return out
+
+
+def save(orbit: PeriodicOrbit, path: str | Path) -> Path:
+    """Write ``orbit`` to an HDF5 file atomically (schema ``tetherocp.orbit/1``)."""
+    path = Path(path)
+    with atomic_h5(path, ORBIT_SCHEMA, orbit.problem.text) as f:
+        f.attrs["ipopt_version"] = ipopt_version()
+        f.attrs["problem_name"] = orbit.problem.name
+        write_orbit_group(f.create_group("orbit"), orbit)
+        if orbit.stability:
+            write_stability_group(f.create_group("stability"), orbit.stability)
+    return path
+
+
+def write_orbit_group(g, orbit: PeriodicOrbit) -> None:
+    """Datasets and attributes of one orbit into HDF5 group ``g``."""
+    g.create_dataset("nu", data=orbit.nu).attrs["unit"] = "rad"
+    g.create_dataset("tau", data=orbit.tau).attrs["unit"] = "1"
+    ds = g.create_dataset("x", data=orbit.x)
+    ds.attrs["unit"] = "rad (angles), rad per unit true anomaly (rates)"
+    cur = g.create_dataset("current", data=orbit.current)
+    cur.attrs["unit"] = "1 (eps)" if orbit.problem.kind == "dumbbell" else "A"
+    g.attrs["nodes"] = orbit.nodes
+    g.attrs["ipopt_status"] = orbit.status
+    g.attrs["solver"] = orbit.solver
+    g.attrs["iterations"] = orbit.iterations
+    g.attrs["solve_seconds"] = orbit.solve_seconds
+    g.attrs["max_residual"] = orbit.max_residual
+    g.attrs["state_names"] = list(orbit.problem.model.state_names)
+
+
+def write_stability_group(g, stability: dict[str, Stability]) -> None:
+    """The first method's monodromy and multipliers at the group level, each method in a
+    subgroup of its own."""
+    first = next(iter(stability.values()))
+    g.attrs["method"] = first.method
+    g.create_dataset("monodromy", data=first.monodromy)
+    g.create_dataset("multipliers", data=first.multipliers.astype(complex))
+    for s in stability.values():
+        sub = g.create_group(s.method)
+        sub.attrs["method"] = s.method
+        sub.attrs["seconds"] = s.seconds
+        sub.create_dataset("monodromy", data=s.monodromy)
+        sub.create_dataset("multipliers", data=s.multipliers.astype(complex))
+    if len(stability) > 1:
+        mus = [np.sort_complex(s.multipliers) for s in stability.values()]
+        g.attrs["max_multiplier_difference"] = float(np.max(np.abs(mus[0] - mus[1])))
+
+
+def read_orbit_group(g, problem: Problem) -> PeriodicOrbit:
+    """A :class:`PeriodicOrbit` from HDF5 group ``g`` written by :func:`write_orbit_group`."""
+    return PeriodicOrbit(
+        problem=problem,
+        nu=g["nu"][()],
+        tau=g["tau"][()],
+        x=g["x"][()],
+        current=g["current"][()],
+        status=str(g.attrs["ipopt_status"]),
+        iterations=int(g.attrs["iterations"]),
+        solve_seconds=float(g.attrs["solve_seconds"]),
+        max_residual=float(g.attrs.get("max_residual", np.nan)),
+        solver=str(g.attrs.get("solver", "ipopt")),
+    )
+
+
+def read_stability_group(g) -> dict[str, Stability]:
+    """Stability by method from HDF5 group ``g``."""
+    out = {}
+    for name in g:
+        if isinstance(g[name], h5py.Group):
+            sub = g[name]
+            out[name] = Stability(str(sub.attrs["method"]), sub["monodromy"][()],
+                                  sub["multipliers"][()], float(sub.attrs.get("seconds", 0.0)))
+    first = str(g.attrs.get("method", ""))
+    if first in out:
+        out = {first: out.pop(first), **out}
+    return out
+
+
+def load(path: str | Path) -> PeriodicOrbit:
+    """Read an orbit file written by :func:`save`.
+
+    Raises
+    ------
+    FileFormatError
+        If the file is not a tetherocp orbit file.
+    """
+    with open_h5(path, "tetherocp.orbit") as f:
+        try:
+            problem = parse_problem(str(f.attrs["problem"]), source=f"{path}:problem")
+            name = str(f.attrs.get("problem_name", ""))
+            if name and not problem.name:
+                problem = replace(problem, name=name)
+            orbit = read_orbit_group(f["orbit"], problem)
+            if "stability" in f:
+                orbit.stability = read_stability_group(f["stability"])
+        except (KeyError, ProblemError) as exc:
+            raise FileFormatError(f"{path}: incomplete orbit file ({exc})") from None
+    return orbit

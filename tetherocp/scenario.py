@@ -1,0 +1,242 @@
+"""Scenario files: an experiment around a problem (truth, sensors, filter, controller).
+
+A scenario names the problem it runs (a path relative to the scenario file) and, where the
+experiment tracks or repeats a periodic orbit, the stored reference orbit::
+
+    name = "case1"
+    problem = "flexible_n8_case1.toml"
+    reference = "../solutions/flexible_n8_case4.h5"    # optional
+
+    [run]
+    orbits = 10.0
+    seed = 1
+
+    [truth]
+    segments = 8                # optional: the truth model's n (default: the problem's)
+    initial = "equilibrium"     # "equilibrium", "reference" or "repeat_reference"
+    perturbation_std_rad = 0.1  # N(0, σ) on every state component
+    in_plane_offset_deg = 0.0   # added to every θ_j
+    out_of_plane_offset_deg = 0.0
+
+    [sensors]
+    tension_std_N = 0.25
+    gps_std_m = 10.0            # flexible only
+
+    [filter]
+    segments = 8
+    step_s = 1.0
+    measurement_interval_s = 10.0
+    process_noise_angle = 1e-5  # angle states
+    process_noise_rate = 1e-1   # rate states
+    process_noise_units = "per_unit_nu"  # Q·Δν added per step, or "per_step": Q itself
+    initial_covariance_scale = 100.0   # P0 = scale · Q, or initial_std = …
+    initial_error_std = 0.1            # estimate error N(0, σ), same units as the state
+
+    [control]
+    mode = "open"               # "open", "exact" or "filtered"
+    k1 = 2.0
+    k2 = 1.0
+
+Like problem files, every key is validated and an error names the key, value and what is
+allowed (:class:`~tetherocp.problem.ProblemError`).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from tetherocp.problem import Problem, ProblemError, load_problem
+
+
+def _num(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+_SPEC = {
+    "run": {
+        "orbits": (lambda v: _num(v) and 0 < v <= 1000, "a number of orbits in (0, 1000]", 5.0),
+        "metric_orbits": (lambda v: _num(v) and v > 0, "a number of orbits > 0", 4.0),
+        "record_every_s": (lambda v: _num(v) and v > 0, "an interval > 0 s", 10.0),
+        "seed": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
+                 "an integer >= 0", 0),
+    },
+    "truth": {
+        "segments": (lambda v: isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 200,
+                     "an integer from 1 to 200", None),
+        "initial": (lambda v: v in ("equilibrium", "reference", "repeat_reference"),
+                    "'equilibrium', 'reference' or 'repeat_reference'", "equilibrium"),
+        "perturbation_std_rad": (lambda v: _num(v) and v >= 0, "a standard deviation >= 0", 0.0),
+        "in_plane_offset_deg": (_num, "a finite angle in deg", 0.0),
+        "out_of_plane_offset_deg": (_num, "a finite angle in deg", 0.0),
+        "rtol": (lambda v: _num(v) and 0 < v < 1e-3, "a tolerance in (0, 1e-3)", 1e-12),
+    },
+    "sensors": {
+        "tension_std_N": (lambda v: _num(v) and v > 0, "a standard deviation > 0 N", 1.0),
+        "gps_std_m": (lambda v: _num(v) and v > 0, "a standard deviation > 0 m", 10.0),
+    },
+    "filter": {
+        "segments": (lambda v: isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 200,
+                     "an integer from 1 to 200", None),
+        "step_s": (lambda v: _num(v) and 0 < v <= 600, "a step in (0, 600] s", 1.0),
+        "measurement_interval_s": (lambda v: _num(v) and 0 < v <= 6000,
+                                   "an interval in (0, 6000] s", 10.0),
+        "process_noise_angle": (lambda v: _num(v) and v >= 0, "a variance >= 0 (rad^2)", 1e-5),
+        "process_noise_rate": (lambda v: _num(v) and v >= 0, "a variance >= 0", 1e-1),
+        "process_noise_units": (lambda v: v in ("per_unit_nu", "per_step"),
+                                "'per_unit_nu' (spectral density) or 'per_step'", "per_unit_nu"),
+        "initial_covariance_scale": (lambda v: _num(v) and v > 0, "a factor > 0", None),
+        "initial_std": (lambda v: _num(v) and v > 0, "a standard deviation > 0", None),
+        "initial_error_std": (lambda v: _num(v) and v >= 0, "a standard deviation >= 0", 0.1),
+        "alpha": (lambda v: _num(v) and 0 < v <= 1, "a number in (0, 1]", 0.5),
+        "beta": (lambda v: _num(v) and v >= 0, "a number >= 0", 2.0),
+        "kappa": (_num, "a finite number (default 3 - L)", None),
+    },
+    "control": {
+        "mode": (lambda v: v in ("open", "exact", "filtered"), "'open', 'exact' or 'filtered'",
+                 "open"),
+        "k1": (_num, "a finite gain", 0.0),
+        "k2": (_num, "a finite gain", 0.0),
+        "control_step_s": (lambda v: _num(v) and 0 < v <= 600, "a step in (0, 600] s", 1.0),
+        "current_min": (_num, "a finite bound in the control's unit", None),
+        "current_max": (_num, "a finite bound in the control's unit", None),
+    },
+}
+_TOP = ("name", "description", "problem", "reference")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario.
+
+    Attributes
+    ----------
+    name : str
+        The scenario's name (file stem by default).
+    problem : Problem
+        The physical problem (the truth model's, before ``truth.segments``).
+    reference_path : pathlib.Path or None
+        Stored periodic orbit the experiment repeats or tracks.
+    settings : dict
+        Validated tables ``run``, ``truth``, ``sensors``, ``filter``, ``control`` with
+        defaults filled in.
+    text : str
+        The scenario's TOML text.
+    source : str
+        Where it came from.
+    """
+
+    name: str
+    problem: Problem
+    reference_path: Path | None
+    settings: dict
+    text: str
+    source: str
+    description: str = ""
+
+    def __getitem__(self, table: str) -> dict:
+        return self.settings[table]
+
+    def with_value(self, key: str, value) -> Scenario:
+        """A copy with one ``table.key`` setting changed and re-validated."""
+        table, _, name = key.partition(".")
+        if table not in _SPEC or name not in _SPEC[table]:
+            allowed = ", ".join(f"{t}.{k}" for t, spec in _SPEC.items() for k in spec)
+            raise ProblemError(f"unknown scenario setting {key!r}; allowed: {allowed}")
+        ok, allowed, default = _SPEC[table][name]
+        if not ok(value):
+            raise ProblemError(f"{self.source}: [{table}] {name} = {value!r} is not allowed; "
+                               f"expected {allowed}")
+        settings = {t: dict(v) for t, v in self.settings.items()}
+        settings[table][name] = float(value) if isinstance(default, float) else value
+        return replace(self, settings=settings)
+
+    def truth_problem(self) -> Problem:
+        """The truth model's problem (``truth.segments`` applied)."""
+        n = self.settings["truth"].get("segments")
+        if n is None or n == self.problem.params.segments:
+            return self.problem
+        return self.problem.with_value("tether.segments", n)
+
+    def filter_problem(self) -> Problem:
+        """The filter model's problem (``filter.segments`` applied)."""
+        n = self.settings["filter"].get("segments")
+        if n is None or n == self.problem.params.segments:
+            return self.problem
+        return self.problem.with_value("tether.segments", n)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file.
+
+    Raises
+    ------
+    ProblemError
+        On a missing or unreadable file, invalid TOML, or a missing, unknown or
+        out-of-range key (naming it), in the scenario or in the problem it names.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProblemError(f"{path}: cannot read scenario file ({exc})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProblemError(f"{path}: not valid TOML ({exc})") from None
+    for key, value in data.items():
+        if key not in _TOP and key not in _SPEC:
+            allowed = ", ".join(list(_TOP) + [f"[{t}]" for t in _SPEC])
+            raise ProblemError(f"{path}: unknown key {key!r}; allowed: {allowed}")
+        if key in _TOP and not isinstance(value, str):
+            raise ProblemError(f"{path}: {key} = {value!r} must be a string")
+    if "problem" not in data:
+        raise ProblemError(f"{path}: missing key 'problem' (path of the problem TOML)")
+    problem = load_problem(path.parent / data["problem"])
+    reference = path.parent / data["reference"] if "reference" in data else None
+    settings = {}
+    for table, spec in _SPEC.items():
+        raw = data.get(table, {})
+        if not isinstance(raw, dict):
+            raise ProblemError(f"{path}: {table} = {raw!r} must be a table [{table}]")
+        for key in raw:
+            if key not in spec:
+                raise ProblemError(
+                    f"{path}: unknown key [{table}] {key}; allowed keys: {', '.join(spec)}"
+                )
+        out = {}
+        for key, (ok, allowed, default) in spec.items():
+            if key in raw:
+                value = raw[key]
+                if not ok(value):
+                    raise ProblemError(
+                        f"{path}: [{table}] {key} = {value!r} is not allowed; expected {allowed}"
+                    )
+                out[key] = float(value) if isinstance(value, int) and isinstance(default, float) \
+                    else value
+            elif default is not None:
+                out[key] = default
+        settings[table] = out
+    if problem.kind == "dumbbell":
+        for table in ("truth", "filter"):
+            if settings[table].get("segments", 1) != 1:
+                raise ProblemError(f"{path}: [{table}] segments is not allowed for the dumbbell")
+    needs_reference = settings["truth"]["initial"] != "equilibrium" or \
+        settings["control"]["mode"] != "open"
+    if needs_reference and reference is None:
+        raise ProblemError(
+            f"{path}: missing key 'reference' (a periodic-orbit HDF5 file), needed by "
+            f"truth.initial = {settings['truth']['initial']!r} / control.mode = "
+            f"{settings['control']['mode']!r}"
+        )
+    return Scenario(
+        name=data.get("name", path.stem),
+        problem=problem,
+        reference_path=reference,
+        settings=settings,
+        text=text,
+        source=str(path),
+        description=data.get("description", ""),
+    )

@@ -1,0 +1,15 @@
+"""Closed-loop and estimation runs: truth model, sensors, SR-UKF and energy-rate feedback."""
+
+from tetherocp.simulation.experiment import Experiment, build_experiment
+from tetherocp.simulation.loop import RunResult, run
+from tetherocp.simulation.metrics import compute_metrics
+
+__all__ = ["Experiment", "RunResult", "build_experiment", "compute_metrics", "run",
+           "run_scenario"]
+
+
+def run_scenario(scenario, progress: bool = False, reference=None) -> RunResult:
+    """Build and run a scenario; the result carries its metrics."""
+    result = run(build_experiment(scenario, reference), progress=progress)
+    result.metrics = compute_metrics(result)
+    return result

@@ -1,0 +1,159 @@
+"""The multi-rate run: truth, sensors, square-root UKF and energy-rate feedback.
+
+At each filter step k (true anomaly ν_k = k h):
+
+1. a measurement arrives every ``measure_every`` steps: the truth's sensors plus noise,
+   fused by the filter (the control in the sensor model is the one applied up to ν_k);
+2. the controller computes u_k from the truth (``exact``), from the filter's current
+   estimate (``filtered``: the estimate is the model's prediction forward from the last
+   fused measurement — the paper's option 3), or u_k = u_ref(ν_k) (``open``);
+3. the truth and the filter's process model advance to ν_{k+1} with u_k held.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tetherocp.estimation import FilterStepper
+from tetherocp.kernel import Kernel
+from tetherocp.simulation.experiment import Experiment
+
+
+@dataclass
+class RunResult:
+    """Recorded samples of a run (every ``record_every`` filter steps, and the last).
+
+    Attributes
+    ----------
+    experiment : Experiment
+        What was run.
+    step : numpy.ndarray
+        Filter-step index of each sample.
+    nu : numpy.ndarray
+        True anomaly, rad.
+    x_true, x_est : numpy.ndarray
+        Truth and estimate states (their own models' layouts).
+    p_diag : numpy.ndarray
+        Diagonal of the filter covariance.
+    u, u_ref : numpy.ndarray
+        Applied and reference control (ε̄ or A) over the step starting at the sample.
+    y : numpy.ndarray
+        Measurement fused at the sample (NaN rows where none).
+    fallback_count, update_count : int
+        Filter factorisation fallbacks, and measurements fused.
+    wall_seconds : float
+        Wall time of the loop, s.
+    """
+
+    experiment: Experiment
+    step: np.ndarray
+    nu: np.ndarray
+    x_true: np.ndarray
+    x_est: np.ndarray
+    p_diag: np.ndarray
+    u: np.ndarray
+    u_ref: np.ndarray
+    y: np.ndarray
+    fallback_count: int = 0
+    update_count: int = 0
+    wall_seconds: float = 0.0
+    metrics: dict = field(default_factory=dict)
+
+    @property
+    def t_s(self) -> np.ndarray:
+        """Time since the start, s."""
+        return self.nu / self.experiment.scenario.problem.params.omega_rad_s
+
+
+def run(exp: Experiment, progress: bool = False) -> RunResult:
+    """Run ``exp`` to the end.
+
+    Raises
+    ------
+    tetherocp.estimation.NonFiniteFilterError
+        If the filter's state or factor becomes non-finite (the message names the step).
+    FloatingPointError
+        If the truth state becomes non-finite (the message names the step and time).
+    """
+    truth_model, filter_model = exp.truth_model, exp.filter_model
+    measure = Kernel(truth_model.measure)
+    h, steps = exp.h, exp.steps
+    law = exp.scenario.problem.current
+    noise_std = np.diag(exp.sqrt_r)
+    stepper = FilterStepper(exp.ukf, exp.x_est0, exp.s0)
+    controller = Kernel(exp.controller.function) if exp.controller is not None else None
+
+    samples = list(range(0, steps + 1, exp.record_every))
+    if samples[-1] != steps:
+        samples.append(steps)
+    n_rec = len(samples)
+    rec = {
+        "x_true": np.empty((n_rec, truth_model.nx)),
+        "x_est": np.empty((n_rec, filter_model.nx)),
+        "p_diag": np.empty((n_rec, filter_model.nx)),
+        "u": np.empty(n_rec),
+        "u_ref": np.empty(n_rec),
+        "y": np.full((n_rec, exp.ukf.ny), np.nan),
+    }
+    slot = 0
+    x_true = exp.x_true0.copy()
+    # A repeated reference is known in advance: interpolate it once for every step.
+    repeated = exp.reference.interpolate(np.arange(steps + 1) * h) if exp.truth is None else None
+    u_prev = float(law.expression(0.0))
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=steps, desc=exp.scenario.name, unit="step", mininterval=0.5)
+    start = time.perf_counter()
+    try:
+        for k in range(steps + 1):
+            nu = k * h
+            if repeated is not None:
+                x_true = repeated[k]
+            y = None
+            if k % exp.measure_every == 0:
+                clean = measure(x_true, nu, u_prev)
+                y = clean + noise_std * exp.rng.standard_normal(clean.size)
+                stepper.update(k, y, [nu, u_prev], exp.sqrt_r)
+            u_ref = float(law.expression(nu))
+            if controller is None:
+                u = u_ref
+            else:
+                x_fb = x_true if exp.mode == "exact" else stepper.x
+                u = float(controller(x_fb, nu, exp.gains))
+            if slot < n_rec and samples[slot] == k:
+                rec["x_true"][slot] = x_true
+                rec["x_est"][slot] = stepper.x
+                rec["p_diag"][slot] = stepper.variances()
+                rec["u"][slot], rec["u_ref"][slot] = u, u_ref
+                if y is not None:
+                    rec["y"][slot] = y
+                slot += 1
+            if k == steps:
+                break
+            if exp.truth is not None:
+                x_true = exp.truth.step(x_true, nu, u)
+                if not np.all(np.isfinite(x_true)):
+                    raise FloatingPointError(
+                        f"truth state non-finite at step {k + 1} (t = "
+                        f"{(k + 1) * exp.scenario['filter']['step_s']:.0f} s); the tether has "
+                        "diverged"
+                    )
+            stepper.predict(k + 1, [nu, u], exp.sqrt_q)
+            u_prev = u
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - start
+    return RunResult(
+        experiment=exp, step=np.asarray(samples), nu=np.asarray(samples) * h, **rec,
+        fallback_count=len(stepper.fallback_steps), update_count=len(stepper.update_steps),
+        wall_seconds=wall,
+    )

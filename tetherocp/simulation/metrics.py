@@ -1,0 +1,149 @@
+"""Figures of merit of a run, in the paper's terms.
+
+* Position errors are compared in Cartesian coordinates (paper Eqs. 40–41), so estimates
+  that differ from the truth by multiples of 2π in an angle count as equal, and truth and
+  filter models of different n are comparable: the tip and the tether midpoint (arc length
+  L/2) of each model, in m.
+* "Mean absolute position error" is the mean over the samples of the Euclidean norm of the
+  position error, over the final ``metric_orbits`` orbits of the run.
+* Angle errors are those of the tip line's canonical angles, wrapped into (−π, π]; the
+  state errors checked against the filter's 99 % bounds are taken on the angle branch
+  nearest the truth (e(θ + π, π − φ) = e(θ, φ)).
+* The current converges at the first time after which the one-orbit running mean of
+  |u − u_ref| / |u_ref| stays below 5 %.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tetherocp.simulation.loop import RunResult
+
+#: Threshold of the relative current deviation that counts as converged.
+CURRENT_TOLERANCE = 0.05
+#: 99 % two-sided bound of a Gaussian, in standard deviations.
+BOUND_99 = 2.5758293035489
+
+
+def mapped(fn, states: np.ndarray, out: int = 0) -> np.ndarray:
+    """Evaluate a model Function of x over many states; rows are samples."""
+    res = fn.map(states.shape[0])(states.T)
+    if isinstance(res, tuple | list):
+        res = res[out]
+    return np.asarray(res).T
+
+
+def wrap(angle):
+    """Angles wrapped into (−π, π]."""
+    return -np.mod(-np.asarray(angle) + np.pi, 2 * np.pi) + np.pi
+
+
+def align_aliases(x_est: np.ndarray, x_true: np.ndarray, n: int) -> np.ndarray:
+    """Estimate states moved, segment by segment, to the angle branch nearest the truth.
+
+    e(θ + π, π − φ) = e(θ, φ): the two branches are the same tether, so a filter that
+    converged on the other branch has not erred. Angles are also wrapped to within π of
+    the truth.
+    """
+    est = np.array(x_est, dtype=float)
+    th, ph = slice(0, n), slice(n, 2 * n)
+    dth, dph = slice(2 * n, 3 * n), slice(3 * n, 4 * n)
+    alt = est.copy()
+    alt[:, th] += np.pi
+    alt[:, ph] = np.pi - alt[:, ph]
+    alt[:, dph] = -alt[:, dph]
+    for cand in (est, alt):
+        cand[:, : 2 * n] = x_true[:, : 2 * n] + wrap(cand[:, : 2 * n] - x_true[:, : 2 * n])
+    d_est = np.abs(est[:, th] - x_true[:, th]) + np.abs(est[:, ph] - x_true[:, ph])
+    d_alt = np.abs(alt[:, th] - x_true[:, th]) + np.abs(alt[:, ph] - x_true[:, ph])
+    use_alt = d_alt < d_est
+    for block in (th, ph, dth, dph):
+        est[:, block] = np.where(use_alt, alt[:, block], est[:, block])
+    return est
+
+
+def positions(result: RunResult) -> dict[str, np.ndarray]:
+    """Tip and midpoint of truth and estimate, m, each of shape (K, 3)."""
+    tm, fm = result.experiment.truth_model, result.experiment.filter_model
+    return {
+        "tip_true": mapped(tm.tip, result.x_true),
+        "tip_est": mapped(fm.tip, result.x_est),
+        "mid_true": mapped(tm.midpoint, result.x_true),
+        "mid_est": mapped(fm.midpoint, result.x_est),
+    }
+
+
+def cartesian_tip_errors(result: RunResult) -> np.ndarray:
+    """Errors of the nondimensional tip coordinates (x, y, z, x', y', z'), Eqs. (40)–(41)."""
+    tm, fm = result.experiment.truth_model, result.experiment.filter_model
+    length = result.experiment.scenario.problem.params.length_m
+    true = np.hstack([mapped(tm.tip, result.x_true, 0), mapped(tm.tip, result.x_true, 1)])
+    est = np.hstack([mapped(fm.tip, result.x_est, 0), mapped(fm.tip, result.x_est, 1)])
+    return (est - true) / length
+
+
+def current_convergence_orbits(nu: np.ndarray, u: np.ndarray, u_ref: np.ndarray,
+                               tolerance: float = CURRENT_TOLERANCE) -> float:
+    """Orbits until the one-orbit running mean of |u/u_ref − 1| stays below ``tolerance``.
+
+    Returns NaN if it never does.
+    """
+    orbits = nu / (2 * np.pi)
+    dev = np.abs(u - u_ref) / np.maximum(np.abs(u_ref), 1e-12)
+    per_orbit = max(1, int(np.searchsorted(orbits, 1.0)))
+    if dev.size < per_orbit:
+        return float("nan")
+    kernel = np.ones(per_orbit) / per_orbit
+    running = np.convolve(dev, kernel, mode="valid")  # window starting at each sample
+    above = np.nonzero(running >= tolerance)[0]
+    if above.size == 0:
+        return 0.0
+    first_ok = above[-1] + 1
+    if first_ok >= running.size:
+        return float("nan")
+    return float(orbits[first_ok])
+
+
+def compute_metrics(result: RunResult) -> dict[str, float]:
+    """All scalar metrics of a run (see the module notes)."""
+    exp = result.experiment
+    run_cfg = exp.scenario["run"]
+    orbits = result.nu / (2 * np.pi)
+    final = orbits >= orbits[-1] - run_cfg["metric_orbits"] - 1e-9
+    pos = positions(result)
+    tip_err = np.linalg.norm(pos["tip_est"] - pos["tip_true"], axis=1)
+    mid_err = np.linalg.norm(pos["mid_est"] - pos["mid_true"], axis=1)
+    out = {
+        "tip_error_mean_m": float(np.mean(tip_err[final])),
+        "midpoint_error_mean_m": float(np.mean(mid_err[final])),
+        "tip_error_max_m": float(np.max(tip_err[final])),
+        "fallbacks": float(result.fallback_count),
+        "updates": float(result.update_count),
+        "wall_seconds": float(result.wall_seconds),
+        "orbits": float(orbits[-1]),
+    }
+    cart = cartesian_tip_errors(result)
+    for name, col in zip(("x", "y", "z", "dx", "dy", "dz"), cart.T, strict=True):
+        out[f"tip_{name}_error_std"] = float(np.std(col[final]))
+    if exp.truth_model.n == exp.filter_model.n:
+        n = exp.filter_model.n
+        err = align_aliases(result.x_est, result.x_true, n) - result.x_true
+        lib_t = mapped(exp.truth_model.libration, result.x_true)
+        lib_e = mapped(exp.filter_model.libration, result.x_est)
+        lib_err = wrap(lib_e[:, :2] - lib_t[:, :2])
+        out["theta_error_mean_deg"] = float(np.degrees(np.mean(np.abs(lib_err[final, 0]))))
+        out["phi_error_mean_deg"] = float(np.degrees(np.mean(np.abs(lib_err[final, 1]))))
+        sigma = np.sqrt(result.p_diag)
+        out["within_99_bounds"] = float(np.mean(np.abs(err[final]) <= BOUND_99 * sigma[final]))
+    if exp.reference is not None:
+        ref = exp.reference
+        ref_tip = mapped(ref.problem.model.tip, ref.interpolate(result.nu))
+        ref_mid = mapped(ref.problem.model.midpoint, ref.interpolate(result.nu))
+        out["tip_deviation_final_m"] = float(np.max(np.linalg.norm(
+            pos["tip_true"] - ref_tip, axis=1)[orbits >= orbits[-1] - 1]))
+        out["midpoint_deviation_final_m"] = float(np.max(np.linalg.norm(
+            pos["mid_true"] - ref_mid, axis=1)[orbits >= orbits[-1] - 1]))
+    if exp.mode != "open":
+        out["current_convergence_orbits"] = current_convergence_orbits(
+            result.nu, result.u, result.u_ref)
+    return out

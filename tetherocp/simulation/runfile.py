@@ -1,0 +1,111 @@
+"""Run files: a run's samples, settings and metrics in HDF5 (schema ``tetherocp.run/1``).
+
+Layout::
+
+    /                 attrs: schema, versions, created, problem (TOML), scenario (TOML),
+                      scenario_name, mode, truth_n, filter_n, step_s, measurement_interval_s
+    /time             nu (rad), t_s (s), step
+    /truth            x, tip_m, midpoint_m
+    /estimate         x, p_diag, tip_m, midpoint_m, state_error (same n only)
+    /control          u, u_ref  (attr unit: "1 (eps)" or "A")
+    /measurements     y (NaN rows where nothing was fused)
+    /reference        x, tip_m, midpoint_m (when the run has a reference orbit)
+    /metrics          attrs: every scalar of tetherocp.simulation.metrics
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tetherocp.io import atomic_h5, open_h5
+from tetherocp.simulation.loop import RunResult
+from tetherocp.simulation.metrics import align_aliases, mapped, positions
+
+RUN_SCHEMA = "tetherocp.run/1"
+_GZIP = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
+
+
+def save_run(result: RunResult, path: str | Path) -> Path:
+    """Write ``result`` atomically to ``path``."""
+    exp = result.experiment
+    sc = exp.scenario
+    pos = positions(result)
+    unit = "1 (eps)" if exp.filter_model.kind == "dumbbell" else "A"
+    with atomic_h5(path, RUN_SCHEMA, sc.problem.text) as f:
+        f.attrs["scenario"] = sc.text
+        f.attrs["scenario_name"] = sc.name
+        f.attrs["mode"] = exp.mode
+        f.attrs["control_unit"] = unit
+        f.attrs["truth_n"] = exp.truth_model.n
+        f.attrs["filter_n"] = exp.filter_model.n
+        f.attrs["step_s"] = sc["filter"]["step_s"]
+        f.attrs["measurement_interval_s"] = sc["filter"]["measurement_interval_s"]
+        g = f.create_group("time")
+        g.create_dataset("nu", data=result.nu).attrs["unit"] = "rad"
+        g.create_dataset("t_s", data=result.t_s).attrs["unit"] = "s"
+        g.create_dataset("step", data=result.step)
+        g = f.create_group("truth")
+        g.create_dataset("x", data=result.x_true, **_GZIP)
+        g.attrs["state_names"] = list(exp.truth_model.state_names)
+        g.create_dataset("tip_m", data=pos["tip_true"], **_GZIP)
+        g.create_dataset("midpoint_m", data=pos["mid_true"], **_GZIP)
+        g = f.create_group("estimate")
+        g.create_dataset("x", data=result.x_est, **_GZIP)
+        g.create_dataset("p_diag", data=result.p_diag, **_GZIP)
+        g.attrs["state_names"] = list(exp.filter_model.state_names)
+        g.create_dataset("tip_m", data=pos["tip_est"], **_GZIP)
+        g.create_dataset("midpoint_m", data=pos["mid_est"], **_GZIP)
+        if exp.truth_model.n == exp.filter_model.n:
+            err = align_aliases(result.x_est, result.x_true, exp.filter_model.n) - result.x_true
+            ds = g.create_dataset("state_error", data=err, **_GZIP)
+            ds.attrs["note"] = "estimate - truth on the angle branch nearest the truth"
+        g = f.create_group("control")
+        g.create_dataset("u", data=result.u).attrs["unit"] = unit
+        g.create_dataset("u_ref", data=result.u_ref).attrs["unit"] = unit
+        f.create_group("measurements").create_dataset("y", data=result.y, **_GZIP)
+        if exp.reference is not None:
+            ref = exp.reference
+            xr = ref.interpolate(result.nu)
+            g = f.create_group("reference")
+            g.attrs["problem_name"] = ref.problem.name
+            g.create_dataset("x", data=xr, **_GZIP)
+            g.create_dataset("tip_m", data=mapped(ref.problem.model.tip, xr), **_GZIP)
+            g.create_dataset("midpoint_m", data=mapped(ref.problem.model.midpoint, xr), **_GZIP)
+        g = f.create_group("metrics")
+        for key, value in result.metrics.items():
+            g.attrs[key] = value
+    return Path(path)
+
+
+@dataclass
+class RunFile:
+    """A run file read back: arrays by HDF5 path, root attributes and metrics."""
+
+    path: Path
+    attrs: dict
+    metrics: dict
+    data: dict
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        return self.data[key]
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.data
+
+
+def load_run(path: str | Path) -> RunFile:
+    """Read every dataset of a run file into memory."""
+    data: dict[str, np.ndarray] = {}
+    with open_h5(path, "tetherocp.run") as f:
+        attrs = dict(f.attrs)
+        metrics = dict(f["metrics"].attrs) if "metrics" in f else {}
+
+        def visit(name, obj):
+            if hasattr(obj, "shape"):
+                data[name] = obj[()]
+
+        f.visititems(visit)
+    return RunFile(Path(path), attrs, metrics, data)
