@@ -1,0 +1,370 @@
+"""Model-agnostic periodic-orbit core on systems with known answers.
+
+Oracles: the analytic periodic solution and monodromy of a forced linear oscillator;
+for the forced damped Duffing oscillator, an independent 1e-12 integration of the orbit
+and of its variational equations, and Liouville's formula det(Phi(T)) = exp(-c T) (the
+trace of the Jacobian is the constant -c). Tolerances are stated with their reason.
+"""
+
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.linalg import expm
+
+from tetherocp.periodic import (
+    PeriodicCollocation,
+    floquet_exponents,
+    floquet_multipliers,
+    monodromy_by_integration,
+)
+
+TWO_PI = 2 * np.pi
+SOLVERS = ["ipopt", "newton"]
+
+# --------------------------------------------------------------------------- systems
+W0 = 1.37  # not an integer: x'' + w0^2 x = a sin(2 nu) has a unique 2 pi-periodic orbit
+
+
+def linear_oscillator():
+    x = ca.SX.sym("x", 2)
+    nu = ca.SX.sym("nu")
+    p = ca.SX.sym("p", 1)  # p = [a], forcing amplitude
+    xdot = ca.vertcat(x[1], -(W0**2) * x[0] + p[0] * ca.sin(2 * nu))
+    return ca.Function("linosc", [x, nu, p], [xdot])
+
+
+def linear_exact(nu, a):
+    amp = a / (W0**2 - 4.0)
+    return np.stack([amp * np.sin(2 * nu), 2 * amp * np.cos(2 * nu)], axis=-1)
+
+
+C_D, K_D, B_D = 0.2, 1.0, 1.0  # Duffing damping, stiffness, cubic stiffness
+
+
+def duffing():
+    x = ca.SX.sym("x", 2)
+    nu = ca.SX.sym("nu")
+    p = ca.SX.sym("p", 1)  # p = [F], forcing amplitude
+    xdot = ca.vertcat(x[1], -C_D * x[1] - K_D * x[0] - B_D * x[0] ** 3 + p[0] * ca.cos(nu))
+    return ca.Function("duffing", [x, nu, p], [xdot])
+
+
+def duffing_numpy(nu, y, force):
+    return [y[1], -C_D * y[1] - K_D * y[0] - B_D * y[0] ** 3 + force * np.cos(nu)]
+
+
+F_D = 2.0  # strongly nonlinear (amplitude ~1.46, cubic term ~3x the linear one)
+
+
+@pytest.fixture(scope="module")
+def duffing_reference():
+    """Orbit (Newton, N = 150) and integrated monodromy, shared by several tests."""
+    rhs = duffing()
+    pc = PeriodicCollocation(rhs, 2, nodes=150, n_param=1, solver="newton")
+    res = pc.solve(np.zeros(2), [F_D])
+    assert res.success, res.status
+    m_int = monodromy_by_integration(rhs, res.x[0], [F_D], TWO_PI)
+    return rhs, res, m_int
+
+
+# --------------------------------------------------------------------------- linear
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_linear_forced_oscillator_orbit_and_monodromy(solver):
+    a = 0.7
+    pc = PeriodicCollocation(linear_oscillator(), 2, nodes=60, n_param=1, solver=solver)
+    res = pc.solve(np.zeros((61, 2)), [a])
+    assert res.success and res.status == "Solve_Succeeded"
+    assert res.x.shape == (61, 2) and res.nu.shape == (61,)
+    assert res.nu[0] == 0 and res.nu[-1] == pytest.approx(TWO_PI, rel=1e-15)
+    # The exact orbit is entire in nu, so at N = 60 the LGL truncation error is far
+    # below round-off; what remains is the residual round-off (~1e-12) amplified by the
+    # O(1) inverse of the collocation operator: 1e-10 has a safety factor of ~100.
+    np.testing.assert_allclose(res.x, linear_exact(res.nu, a), rtol=0, atol=1e-10)
+    assert np.array_equal(res.x[0], res.x[-1])
+    assert res.max_residual < 1e-10
+    # Between the nodes, the barycentric interpolant is as accurate.
+    nu = np.linspace(0, TWO_PI, 97)
+    np.testing.assert_allclose(res.interpolate(nu), linear_exact(nu, a), atol=1e-10)
+
+    # Monodromy: Phi(2 pi) = expm(A 2 pi) for the constant A = [[0, 1], [-w0^2, 0]].
+    a_mat = np.array([[0.0, 1.0], [-(W0**2), 0.0]])
+    exact = expm(a_mat * TWO_PI)
+    # The fundamental solution is entire too: 1e-10 is round-off with margin.
+    np.testing.assert_allclose(pc.monodromy(res.x, [a]), exact, rtol=0, atol=1e-10)
+    # Independent integration at rtol = atol = 1e-12 over one period: global error
+    # ~1e-11 for this O(1) rotation.
+    for method, tol in (("dop853", 1e-10), ("cvodes", 1e-9)):
+        m_int = monodromy_by_integration(linear_oscillator(), res.x[0], [a], method=method)
+        np.testing.assert_allclose(m_int, exact, rtol=0, atol=tol, err_msg=method)
+    # Multipliers of a conservative linear system: exp(+-i w0 2 pi), modulus 1.
+    mu = floquet_multipliers(exact)
+    np.testing.assert_allclose(np.abs(mu), 1.0, atol=1e-12)
+    # Exponents log(mu)/T: real part 0, imaginary part +-w0 modulo 1 (principal log).
+    exps = floquet_exponents(mu, TWO_PI)
+    np.testing.assert_allclose(exps.real, 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.sort(exps.imag), [-(W0 - 1), W0 - 1], atol=1e-12)
+
+
+def test_rhs_without_parameters():
+    # n_param = 0 works with an empty p input and with a two-input (x, nu) Function.
+    x = ca.SX.sym("x", 2)
+    nu = ca.SX.sym("nu")
+    xdot = ca.vertcat(x[1], -(W0**2) * x[0] + 0.7 * ca.sin(2 * nu))
+    for rhs in (ca.Function("f3", [x, nu, ca.SX.sym("p", 0)], [xdot]),
+                ca.Function("f2", [x, nu], [xdot])):
+        pc = PeriodicCollocation(rhs, 2, nodes=40, solver="newton")
+        res = pc.solve(np.zeros(2))
+        assert res.success
+        np.testing.assert_allclose(res.x, linear_exact(res.nu, 0.7), atol=1e-10)
+
+
+# --------------------------------------------------------------------------- Duffing
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_duffing_orbit_is_periodic_under_integration(solver):
+    pc = PeriodicCollocation(duffing(), 2, nodes=80, n_param=1, solver=solver)
+    res = pc.solve(np.zeros(2), [F_D])
+    assert res.success, res.status
+    sol = solve_ivp(duffing_numpy, (0, TWO_PI), res.x[0], args=(F_D,), method="DOP853",
+                    rtol=1e-12, atol=1e-12, dense_output=True)
+    # Integration error ~1e-11 plus the collocation error at N = 80 (~1e-12 from the
+    # convergence study): 1e-9 is a safe bound that a wrong orbit misses by far (a
+    # non-periodic start point with the same amplitude returns O(1) away).
+    np.testing.assert_allclose(sol.y[:, -1], res.x[0], rtol=0, atol=1e-9)
+    nu = np.linspace(0, TWO_PI, 50)
+    np.testing.assert_allclose(res.interpolate(nu), sol.sol(nu).T, rtol=0, atol=1e-9)
+    # The node-0 rows were not imposed; their defect is a discretisation indicator and
+    # must be small on a resolved orbit (1e-8 at N = 80 here, 4e-3 at N = 40).
+    assert res.node0_defect < 1e-6
+
+
+def test_duffing_multipliers_and_liouville(duffing_reference):
+    rhs, res, m_int = duffing_reference
+    pc = PeriodicCollocation(rhs, 2, nodes=150, n_param=1, solver="newton")
+    m_col = pc.monodromy(res.x, [F_D])
+    mu_col, mu_int = floquet_multipliers(m_col), floquet_multipliers(m_int)
+    # Both are ~1e-11 accurate (spectral collocation at N = 150; 1e-12 integration).
+    np.testing.assert_allclose(mu_col, mu_int, rtol=0, atol=1e-8)
+    # Liouville: det Phi(T) = exp(int tr A) = exp(-c T) exactly, for any orbit.
+    # Relative 1e-10: round-off of a 2x2 determinant of O(1) entries plus the ~1e-11
+    # discretisation / integration errors.
+    liouville = np.exp(-C_D * TWO_PI)
+    assert np.linalg.det(m_col) == pytest.approx(liouville, rel=1e-10)
+    assert np.linalg.det(m_int) == pytest.approx(liouville, rel=1e-10)
+    assert abs(np.prod(mu_col) - liouville) < 1e-10
+    # Sorted by modulus, complex dtype.
+    assert mu_col.dtype == complex and np.all(np.diff(np.abs(mu_col)) <= 1e-12)
+
+
+def test_monodromy_linear_solvers_agree(duffing_reference):
+    rhs, res, _ = duffing_reference
+    pc = PeriodicCollocation(rhs, 2, nodes=150, n_param=1, solver="newton")
+    m_dense = pc.monodromy(res.x, [F_D], method="dense")
+    m_gmres = pc.monodromy(res.x, [F_D], method="gmres")
+    assert pc.last_monodromy_stats.get("gmres_iterations", 0) > 0
+    assert "dense_factorizations" not in pc.last_monodromy_stats
+    # GMRES is run to 1e-14 relative residual: agreement to round-off level.
+    np.testing.assert_allclose(m_gmres, m_dense, rtol=0, atol=1e-11)
+
+
+def test_multipliers_converge_with_node_count(duffing_reference):
+    rhs, _, m_ref = duffing_reference
+    mu_ref = floquet_multipliers(m_ref)
+    errs = {}
+    for n in (20, 40, 80, 150):
+        pc = PeriodicCollocation(rhs, 2, nodes=n, n_param=1, solver="newton")
+        res = pc.solve(np.zeros(2), [F_D])
+        assert res.success, (n, res.status)
+        errs[n] = np.max(np.abs(floquet_multipliers(pc.monodromy(res.x, [F_D])) - mu_ref))
+    # Spectral convergence (analytic orbit): observed 2e-2, 3e-5, 1e-11, 1e-11. Each
+    # doubling must gain >= 100x until the ~1e-11 floor of the integrated reference.
+    assert errs[40] < 1e-2 * errs[20]
+    assert errs[80] < 1e-9
+    assert errs[150] < 1e-9
+    assert errs[20] > 1e-4  # coarse grid visibly under-resolved: the study is not vacuous
+
+
+# --------------------------------------------------------------------------- Jacobians
+def _reference_jacobian(pc, rhs, z, p):
+    """Plain CasADi AD of an independently written residual (all nodes, drop row 0)."""
+    n, nx = pc.n, pc.nx
+    zs = ca.SX.sym("z", nx, n)
+    xs = ca.horzcat(zs[:, -1], zs)  # X_0 = X_N
+    d = ca.DM(pc.grid.D)
+    fs = ca.horzcat(*[rhs(xs[:, k], pc.nu[k], p) for k in range(n + 1)])
+    r = (ca.mtimes(xs, d.T) - pc.period / 2 * fs)[:, 1:]
+    lam = ca.SX.sym("lam", nx * n)
+    jac = ca.Function("J", [zs], [ca.jacobian(ca.vec(r), ca.vec(zs))])
+    hess = ca.Function("H", [zs, lam], [ca.hessian(ca.dot(lam, ca.vec(r)), ca.vec(zs))[0]])
+    return np.array(jac(z)), hess
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_assembled_jacobian_matches_ad(solver):
+    # The Jacobian is assembled (kron(D, I) - (T/2) blockdiag(A_k)) rather than taken by
+    # AD, and for IPOPT passed through CasADi's custom_jacobian: check it, and IPOPT's
+    # Lagrangian Hessian, against plain AD at a random point (pure round-off: 1e-12
+    # relative to the largest entry ~N^2).
+    rhs = duffing()
+    pc = PeriodicCollocation(rhs, 2, nodes=8, n_param=1, solver=solver)
+    rng = np.random.default_rng(3)
+    z = rng.standard_normal((2, pc.n))
+    p = [0.8]
+    j_ref, hess_ref = _reference_jacobian(pc, rhs, z, p)
+    scale = np.max(np.abs(j_ref))
+    if solver == "ipopt":
+        jac_g = pc.nlpsol.get_function("nlp_jac_g")
+        j = np.array(jac_g(z.T.ravel(), p)[1])
+        lam = rng.standard_normal(2 * pc.n)
+        h = np.array(pc.nlpsol.get_function("nlp_hess_l")(z.T.ravel(), p, 0.0, lam))
+        h_ref = np.triu(np.array(hess_ref(z, lam)))
+        np.testing.assert_allclose(np.triu(h), h_ref, rtol=0, atol=1e-12)
+    else:
+        a = np.array(pc._f_jac(z, p)[1])
+        j = pc._assemble(pc._d_per, a)
+    np.testing.assert_allclose(j, j_ref, rtol=0, atol=1e-12 * scale)
+
+
+def test_dropping_node0_rows_makes_newton_and_monodromy_consistent():
+    # Why node 0's rows are dropped: the periodic Jacobian J differs from the monodromy
+    # (initial-value) matrix K only in the wrap column block, so by the matrix determinant
+    # lemma det J = det K det(I - Phi_N) exactly, at any point (not only on an orbit):
+    # J is singular exactly when the collocated monodromy has a multiplier 1.
+    rhs = duffing()
+    pc = PeriodicCollocation(rhs, 2, nodes=12, n_param=1, solver="newton")
+    rng = np.random.default_rng(7)
+    z = rng.standard_normal((pc.n, 2))
+    x_nodes = np.vstack([z[-1:], z])
+    a = np.array(pc._f_jac(z.T, [0.8])[1])
+    sign_j, logdet_j = np.linalg.slogdet(pc._assemble(pc._d_per, a))
+    sign_k, logdet_k = np.linalg.slogdet(pc._assemble(pc._d_ivp, a))
+    sign_m, logdet_m = np.linalg.slogdet(np.eye(2) - pc.monodromy(x_nodes, [0.8]))
+    assert sign_j == sign_k * sign_m
+    # log-determinants of ~24x24 matrices with entries up to ~N^2: round-off ~1e-12.
+    assert logdet_j == pytest.approx(logdet_k + logdet_m, abs=1e-9)
+
+
+def test_gmres_several_right_hand_sides():
+    from tetherocp.periodic.collocation import _gmres
+
+    rng = np.random.default_rng(0)
+    a = 3 * np.eye(60) + rng.standard_normal((60, 60)) / 8
+    b = rng.standard_normal((60, 3))
+    b[:, 1] = 0.0  # an already-solved column must stay exactly zero
+    tol = np.full(3, 1e-12)
+    x, ok, its = _gmres(lambda v: a @ v, lambda v: v / 3, b, tol, maxiter=60)
+    assert ok and 0 < its <= 60
+    assert np.all(x[:, 1] == 0.0)
+    # 2-norm residual <= 1e-12 per column, and a has condition number ~3: x to ~1e-12.
+    np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=0, atol=1e-11)
+
+
+def test_newton_linear_solvers_and_gmres_fallback():
+    rhs = duffing()
+    sols = {}
+    for ls in ("dense", "gmres"):
+        pc = PeriodicCollocation(rhs, 2, nodes=80, n_param=1, solver="newton",
+                                 options={"linear_solver": ls})
+        sols[ls] = pc.solve(np.zeros(2), [F_D])
+        assert sols[ls].success
+    assert sols["gmres"].stats["gmres_iterations"] > 0
+    # Same Newton iterates up to the GMRES forcing term: same converged orbit to
+    # the conditioning of the problem times the residual tolerance.
+    np.testing.assert_allclose(sols["gmres"].x, sols["dense"].x, rtol=0, atol=1e-10)
+    # A Krylov space too small to converge must fall back to LU, not fail.
+    pc._gmres_maxiter = 1
+    res = pc.solve(np.zeros(2), [F_D])
+    assert res.success and res.stats["gmres_fallbacks"] >= 1
+    np.testing.assert_allclose(res.x, sols["dense"].x, rtol=0, atol=1e-10)
+
+
+# --------------------------------------------------------------------------- re-solve
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_resolve_without_rebuild_and_warm_start(solver):
+    pc = PeriodicCollocation(duffing(), 2, nodes=60, n_param=1, solver=solver)
+    nlp = pc.nlpsol
+    first = pc.solve(np.zeros(2), [F_D])
+    assert first.success and first.iterations >= 4  # cold start needs several steps
+    # Continuation step in p: warm start from the neighbouring orbit.
+    second = pc.solve(first.x, [F_D + 0.05])
+    assert second.success
+    assert second.iterations <= 3  # quadratic convergence from an O(0.05) guess
+    assert np.max(np.abs(second.x - first.x)) > 1e-3  # p really changed the orbit
+    # Warm start at the solution itself: nothing (Newton) or one step (IPOPT) to do.
+    third = pc.solve(second.x, [F_D + 0.05])
+    assert third.success and third.iterations <= 1
+    assert pc.n_builds == 1
+    assert pc.nlpsol is nlp  # the same casadi solver object (None for Newton)
+    assert (nlp is None) == (solver == "newton")
+
+
+def test_ipopt_and_newton_agree():
+    rhs = duffing()
+    out = [PeriodicCollocation(rhs, 2, nodes=60, n_param=1, solver=s).solve(np.zeros(2), [F_D])
+           for s in SOLVERS]
+    # Both solve the same square system to max|r| <= 1e-10.
+    np.testing.assert_allclose(out[0].x, out[1].x, rtol=0, atol=1e-10)
+
+
+# --------------------------------------------------------------------------- failures
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_iteration_limit_reports_failure(solver):
+    pc = PeriodicCollocation(duffing(), 2, nodes=40, n_param=1, solver=solver,
+                             options={"max_iter": 1})
+    res = pc.solve(np.zeros(2), [F_D])
+    assert not res.success
+    assert res.status == "Maximum_Iterations_Exceeded"
+    assert res.iterations == 1
+    assert res.max_residual > 1e-6
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_nan_guess_reports_failure(solver):
+    pc = PeriodicCollocation(duffing(), 2, nodes=20, n_param=1, solver=solver)
+    guess = np.zeros((21, 2))
+    guess[5, 1] = np.nan
+    res = pc.solve(guess, [F_D])
+    assert not res.success and res.status == "Invalid_Guess" and res.iterations == 0
+    res = pc.solve(np.zeros(2), [np.nan])
+    assert not res.success and res.status == "Invalid_Guess"
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_no_periodic_orbit_reports_failure(solver):
+    # x' = 1 + x^2 + 0.1 cos(nu) > 0.9: x(2 pi) > x(0) always, no periodic orbit exists.
+    x = ca.SX.sym("x", 1)
+    nu = ca.SX.sym("nu")
+    rhs = ca.Function("riccati", [x, nu, ca.SX.sym("p", 0)], [1 + x**2 + 0.1 * ca.cos(nu)])
+    pc = PeriodicCollocation(rhs, 1, nodes=20, solver=solver, options={"max_iter": 30})
+    res = pc.solve(np.zeros(1))
+    assert not res.success
+    assert isinstance(res.status, str) and res.status
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_nan_from_model_reports_failure(solver):
+    # sqrt of a negative state: the model itself returns NaN at the guess.
+    x = ca.SX.sym("x", 1)
+    nu = ca.SX.sym("nu")
+    rhs = ca.Function("bad", [x, nu, ca.SX.sym("p", 0)], [ca.sqrt(x) - 1 + 0.1 * ca.cos(nu)])
+    pc = PeriodicCollocation(rhs, 1, nodes=10, solver=solver)
+    res = pc.solve(-np.ones(1))
+    assert not res.success and isinstance(res.status, str)
+
+
+def test_bad_inputs_raise_clear_errors():
+    rhs = duffing()
+    with pytest.raises(ValueError, match="nx"):
+        PeriodicCollocation(rhs, 3, nodes=10, n_param=1)
+    with pytest.raises(ValueError, match="n_param"):
+        PeriodicCollocation(rhs, 2, nodes=10, n_param=2)
+    with pytest.raises(ValueError, match="solver"):
+        PeriodicCollocation(rhs, 2, nodes=10, n_param=1, solver="snopt")
+    with pytest.raises(ValueError, match="unknown Newton options"):
+        PeriodicCollocation(rhs, 2, nodes=10, n_param=1, solver="newton",
+                            options={"max_iterations": 3})
+    pc = PeriodicCollocation(rhs, 2, nodes=10, n_param=1, solver="newton")
+    with pytest.raises(ValueError, match="shape"):
+        pc.solve(np.zeros((10, 2)), [1.0])
+    with pytest.raises(ValueError, match="parameters"):
+        pc.solve(np.zeros(2), [1.0, 2.0])

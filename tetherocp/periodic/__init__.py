@@ -1,0 +1,36 @@
+"""Periodic orbits of forced systems: LGL collocation, monodromy, Floquet multipliers.
+
+Model-agnostic core: everything here works for any CasADi right-hand side
+``(x[nx], nu[1], p[n_param]) -> xdot[nx]`` with a fixed forcing period in ``nu``.
+"""
+
+from .collocation import CollocationResult, PeriodicCollocation
+from .floquet import floquet_exponents, floquet_multipliers, monodromy_by_integration
+from .lgl import (
+    LGLGrid,
+    barycentric_interpolate,
+    barycentric_weights,
+    interpolation_matrix,
+    lgl,
+    lgl_barycentric_weights,
+    lgl_diff_matrix,
+    lgl_nodes,
+    lgl_weights,
+)
+
+__all__ = [
+    "CollocationResult",
+    "LGLGrid",
+    "PeriodicCollocation",
+    "barycentric_interpolate",
+    "barycentric_weights",
+    "floquet_exponents",
+    "floquet_multipliers",
+    "interpolation_matrix",
+    "lgl",
+    "lgl_barycentric_weights",
+    "lgl_diff_matrix",
+    "lgl_nodes",
+    "lgl_weights",
+    "monodromy_by_integration",
+]

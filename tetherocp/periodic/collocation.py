@@ -1,0 +1,778 @@
+"""Legendre–Gauss–Lobatto collocation of forced periodic orbits, and their monodromy.
+
+Transcription
+-------------
+The system ``x' = f(x, nu, p)`` (``' = d/dnu``) is forced with a fixed period ``T`` in the
+independent variable ``nu`` (for the tethers, the true anomaly and ``T = 2 pi``). On the LGL
+nodes ``tau_0 = -1 < ... < tau_N = 1`` with ``nu = (T/2)(tau + 1)`` and differentiation
+matrix ``D``, the collocation conditions are::
+
+    sum_j D[k, j] X_j = (T/2) f(X_k, nu_k, p)        (rows of node k)
+    X_0 = X_N                                         (periodicity)
+
+Periodicity is imposed by identifying ``X_0`` with ``X_N`` (eliminating ``X_0``), which is
+the same as the explicit constraint but saves ``nx`` unknowns. The ``N + 1`` nodes then
+carry ``N * nx`` unknowns and ``(N + 1) * nx`` collocation rows: one node's rows must go.
+
+**The rows of node 0 (``tau = -1``, ``nu = 0``) are dropped.** Reasons:
+
+* With ``X_0 = X_N`` and ``f`` being ``T``-periodic in ``nu``, the rows of nodes ``0`` and
+  ``N`` constrain the same state with the same forcing; for the exact solution they are
+  the same statement ``x'(0) = x'(T)``, so one of the two endpoint row blocks is redundant
+  (dropping an interior node would instead lose information at that node).
+* Dropping node 0 (rather than node ``N``) makes the orbit equations and the monodromy
+  equations the *same* discretisation: the monodromy is obtained by collocating
+  ``Phi' = A(nu) Phi`` at nodes ``1..N`` with ``Phi_0 = I`` given, which is the natural
+  initial-value transcription (no rows at the node where the initial value is imposed).
+  Then the linearisation of the periodic collocation system is singular exactly when the
+  collocated monodromy has a multiplier 1, and Newton on the orbit is shooting-consistent.
+
+The node-0 residual is still computed after a solve as a diagnostic
+(:attr:`CollocationResult.node0_defect`): it is not imposed, so it measures the
+discretisation error and falls spectrally with ``N``.
+
+The problem is forced (non-autonomous) with a fixed period: there is no phase condition.
+
+Numerics
+--------
+Unknowns are ordered node-major, ``z[(k - 1) nx + i] = X_k[i]`` for ``k = 1..N``. The
+Jacobian of the collocation residual is ``kron(D_eff, I_nx) - (T/2) blockdiag(A_k)`` with
+``A_k = df/dx(X_k, nu_k, p)``: the dense ``D`` couples all nodes of one state, ``A_k``
+couples the states at one node. CasADi's AD would recover this Jacobian only through
+``~N nx`` directional derivatives (no two columns can share a colour), so the Jacobian is
+*assembled* from that formula instead: ``A_k`` comes from the per-node Jacobian Function
+mapped over the nodes (``Function.map``, one copy of the expression graph), the
+``kron(D, I)`` part is a constant.
+
+Two back ends solve the square system:
+
+``"ipopt"``
+    IPOPT with exact derivatives (CasADi ``nlpsol``): zero objective, the collocation
+    equations as equality constraints. The residual Function carries the assembled
+    Jacobian via CasADi's ``custom_jacobian`` option; the Lagrangian Hessian (block
+    diagonal, second derivatives of ``f`` only) comes from CasADi's AD of that Jacobian.
+    A zero objective is the right choice for a square system: the feasible set is
+    isolated points, the multipliers stay at 0, so IPOPT performs a Newton iteration on
+    the constraints with its filter line search and the KKT matrix has the correct
+    inertia without regularisation. A regulariser would add nothing but nonzero
+    multipliers (and hence Hessian work). Gradient-based NLP scaling is switched off so
+    that ``tol`` means the max-norm collocation residual, as for the Newton back end.
+``"newton"``
+    A damped Newton iteration (Armijo backtracking on ``||r||_2``) on the same residual
+    with the same assembled Jacobian. The Newton systems are solved either by dense
+    LAPACK LU (``scipy.linalg.lu_factor``; ``O((N nx)^3)``: about 1 s per step for
+    ``N nx = 4800``) or by right-preconditioned GMRES whose preconditioner is the exact
+    inverse of the Jacobian with every ``A_k`` replaced by their node average ``A_bar``:
+    ``kron(D, I) - (T/2) kron(I, A_bar)`` is a Kronecker sum, inverted by one Sylvester
+    solve on precomputed Schur forms (``O(nx N (nx + N))``). The remainder
+    ``(T/2) blockdiag(A_k - A_bar)`` is a compact (smoothing) perturbation after
+    preconditioning, so GMRES needs few iterations (observed 2–10 per Newton step)
+    independent of ``N``. If GMRES does not converge the step falls back to LU.
+    Option ``linear_solver``: ``"auto"`` (LU for ``N nx <= 500``, else GMRES),
+    ``"dense"``, ``"gmres"``.
+
+The monodromy (:meth:`PeriodicCollocation.monodromy`) is one linear solve of size
+``N nx`` with ``nx`` right-hand sides on the same Jacobian blocks (same two linear
+solvers, GMRES run on all columns at once); no optimiser involved.
+
+Why Newton is the default back end (measured on the 2-core development machine, see the
+periodic-core report): at ``N = 150`` IPOPT+MUMPS takes about 0.1–0.2 s for a 4-state
+problem (Newton: about 10 ms) and minutes for a 32-state problem with dense per-node
+coupling, because its KKT matrix ``[H J^T; J 0]`` fills in completely; Newton with GMRES
+takes about 0.2 s there. Both back ends use the same exact CasADi derivatives and the
+same convergence test, and give the same orbits to 1e-10.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sps
+
+from .lgl import barycentric_interpolate, lgl
+
+__all__ = ["CollocationResult", "PeriodicCollocation"]
+
+#: IPOPT options used unless overridden (see the module docstring for the reasons).
+IPOPT_DEFAULTS: dict = {
+    "print_level": 0,
+    "sb": "yes",
+    "tol": 1e-10,
+    "constr_viol_tol": 1e-10,
+    "max_iter": 100,
+    # tol is meant as the unscaled max-norm residual, the same as in the Newton back end.
+    "nlp_scaling_method": "none",
+    # Zero objective: the least-squares multiplier estimate is 0 anyway, skip its KKT solve.
+    "constr_mult_init_max": 0.0,
+    # METIS ordering was the fastest MUMPS ordering on these KKT matrices (measured).
+    "mumps_pivot_order": 5,
+}
+
+#: Newton options and their defaults.
+NEWTON_DEFAULTS: dict = {
+    "tol": 1e-10,  # max-norm collocation residual at which the iteration stops
+    "max_iter": 100,  # Newton steps (Jacobian factorisations)
+    # A full step this small relative to max|x| means round-off is reached: accept if the
+    # residual is below acceptable_tol (the analogue of IPOPT's acceptable level).
+    "step_tol": 1e-14,
+    "acceptable_tol": 1e-7,
+    "armijo": 1e-4,  # sufficient-decrease constant of the backtracking line search
+    "min_step": 2.0**-20,  # smallest line-search step before giving up
+    # "dense" (LAPACK LU of the N nx square Jacobian), "gmres" (Kronecker-sum
+    # preconditioned GMRES, LU fallback) or "auto" (dense up to N nx = 500).
+    "linear_solver": "auto",
+    "verbose": False,
+}
+
+#: Largest N nx for which "auto" uses a dense LU (measured crossover, see the report).
+DENSE_MAX = 500
+
+
+def _gmres(matvec, psolve, b, tol, maxiter=80, restarts=2):
+    """Right-preconditioned GMRES for several right-hand sides at once.
+
+    The columns are independent systems run in lock-step so that every operation is
+    one BLAS call over all columns (the monodromy needs ``nx`` of them).
+
+    Parameters
+    ----------
+    matvec : callable
+        ``(n, nb) -> (n, nb)``, the operator.
+    psolve : callable
+        ``(n, nb) -> (n, nb)``, a fixed approximate inverse (right preconditioner).
+    b : numpy.ndarray, shape (n, nb)
+        Right-hand sides.
+    tol : numpy.ndarray, shape (nb,)
+        Absolute 2-norm residual tolerance per column.
+    maxiter : int
+        Krylov dimension per cycle.
+    restarts : int
+        Restarts after the first cycle.
+
+    Returns
+    -------
+    x : numpy.ndarray, shape (n, nb)
+    converged : bool
+        Whether every column met its tolerance (by the Arnoldi residual estimate,
+        confirmed by a true residual at the start of the next cycle).
+    iterations : int
+        Total Krylov iterations.
+    """
+    n, nb = b.shape
+    x = np.zeros((n, nb))
+    total = 0
+    tiny = np.finfo(float).tiny
+    for cycle in range(restarts + 1):
+        r = b - matvec(x) if cycle else b.copy()
+        beta = np.linalg.norm(r, axis=0)
+        if np.all(beta <= tol):
+            return x, True, total
+        basis = np.empty((maxiter + 1, n, nb))
+        hess = np.zeros((maxiter + 1, maxiter, nb))
+        cs = np.zeros((maxiter, nb))
+        sn = np.zeros((maxiter, nb))
+        g = np.zeros((maxiter + 1, nb))
+        g[0] = beta
+        basis[0] = r / np.where(beta > tiny, beta, 1.0)
+        # Krylov dimension at which each column converged: its solution uses only that
+        # many vectors, so iterating on in lock-step for the other columns (possibly into
+        # a breakdown with a tiny subdiagonal) cannot pollute it.
+        done_at = np.where(beta <= tol, 0, -1)
+        k = 0
+        for j in range(maxiter):
+            w = matvec(psolve(basis[j]))
+            # Classical Gram-Schmidt twice (CGS2): as stable as modified GS, but BLAS-2.
+            for _ in range(2):
+                h = np.einsum("inb,nb->ib", basis[: j + 1], w)
+                w -= np.einsum("inb,ib->nb", basis[: j + 1], h)
+                hess[: j + 1, j] += h
+            hn = np.linalg.norm(w, axis=0)
+            hess[j + 1, j] = hn
+            basis[j + 1] = w / np.where(hn > tiny, hn, 1.0)
+            for i in range(j):  # previous Givens rotations
+                t = cs[i] * hess[i, j] + sn[i] * hess[i + 1, j]
+                hess[i + 1, j] = -sn[i] * hess[i, j] + cs[i] * hess[i + 1, j]
+                hess[i, j] = t
+            den = np.hypot(hess[j, j], hess[j + 1, j])
+            den = np.where(den > tiny, den, 1.0)
+            cs[j] = hess[j, j] / den
+            sn[j] = hess[j + 1, j] / den
+            hess[j, j] = cs[j] * hess[j, j] + sn[j] * hess[j + 1, j]
+            hess[j + 1, j] = 0.0
+            g[j + 1] = -sn[j] * g[j]
+            g[j] = cs[j] * g[j]
+            k = j + 1
+            total += 1
+            done_at[(done_at < 0) & (np.abs(g[j + 1]) <= tol)] = k
+            if np.all(done_at >= 0):
+                break
+        u = np.zeros((n, nb))
+        for c in range(nb):
+            kc = done_at[c] if done_at[c] >= 0 else k
+            if kc > 0:
+                y = sla.solve_triangular(hess[:kc, :kc, c], g[:kc, c], check_finite=False)
+                u[:, c] = basis[:kc, :, c].T @ y
+        x += psolve(u)
+    r = b - matvec(x)
+    return x, bool(np.all(np.linalg.norm(r, axis=0) <= tol)), total
+
+
+class _KronSumPreconditioner:
+    """Exact inverse of ``kron(dmat, I) - kron(I, hA)`` (node-major), a Sylvester solve.
+
+    With ``Z`` the ``nx x N`` matrix of a node-major vector, the operator is
+    ``Z -> Z dmat^T - hA Z``. The real Schur form of ``dmat^T`` is computed once; that of
+    the ``nx x nx`` matrix ``hA`` per update; each application is then a triangular
+    Sylvester solve (LAPACK ``dtrsyl``), ``O(nx N (nx + N))`` flops. Used with ``hA`` the
+    node average of ``(T/2) A_k``: the rest of the Jacobian is then a compact
+    (smoothing) perturbation, and GMRES converges in a number of iterations that does
+    not grow with ``N``.
+    """
+
+    def __init__(self, dmat: np.ndarray, nx: int):
+        self.n = dmat.shape[0]
+        self.nx = nx
+        self.t, self.u = sla.schur(dmat.T, output="real")
+        self.s = self.q = None
+
+    def update(self, ha: np.ndarray):
+        self.s, self.q = sla.schur(ha, output="real")
+
+    def __call__(self, b: np.ndarray) -> np.ndarray:
+        nb = b.shape[1]
+        rmat = b.T.reshape(nb, self.n, self.nx).transpose(0, 2, 1)  # (nb, nx, N)
+        c = -(self.q.T @ rmat @ self.u)
+        out = np.empty_like(c)
+        for i in range(nb):
+            y, scale, _ = sla.lapack.dtrsyl(self.s, self.t, c[i], isgn=-1)
+            out[i] = y / scale
+        z = self.q @ out @ self.u.T  # (nb, nx, N)
+        return z.transpose(0, 2, 1).reshape(nb, -1).T
+
+
+@dataclass
+class CollocationResult:
+    """Outcome of :meth:`PeriodicCollocation.solve`.
+
+    Attributes
+    ----------
+    x : numpy.ndarray, shape (N + 1, nx)
+        State at the LGL nodes; ``x[0] == x[N]`` (periodicity).
+    nu : numpy.ndarray, shape (N + 1,)
+        Independent variable at the nodes, ``(T/2)(tau + 1)`` (rad for the tethers).
+    tau : numpy.ndarray, shape (N + 1,)
+        LGL nodes on ``[-1, 1]``.
+    p : numpy.ndarray, shape (n_param,)
+        Parameters the orbit was solved for.
+    status : str
+        Solver status (IPOPT's return status, or the Newton back end's analogue:
+        ``Solve_Succeeded``, ``Solved_To_Acceptable_Level``,
+        ``Maximum_Iterations_Exceeded``, ``Line_Search_Failed``, ``Singular_Jacobian``,
+        ``Invalid_Number_Detected``, ``Invalid_Guess``).
+    success : bool
+        Whether the solver reports convergence.
+    iterations : int
+        Solver iterations (Newton steps / IPOPT iterations).
+    solve_seconds : float
+        Wall time of the whole :meth:`~PeriodicCollocation.solve` call, s.
+    max_residual : float
+        Max-norm of the imposed collocation residual ``D X - (T/2) f`` (nodes ``1..N``).
+    node0_defect : float
+        Max-norm of the (not imposed) collocation residual at node 0: a
+        discretisation-error indicator, falls spectrally with ``N``.
+    solver : str
+        ``"ipopt"`` or ``"newton"``.
+    period : float
+        Forcing period ``T`` in ``nu``.
+    stats : dict
+        Linear-algebra counters of the Newton back end (``gmres_iterations``,
+        ``dense_factorizations``, ``gmres_fallbacks``); empty for IPOPT.
+    """
+
+    x: np.ndarray
+    nu: np.ndarray
+    tau: np.ndarray
+    p: np.ndarray
+    status: str
+    success: bool
+    iterations: int
+    solve_seconds: float
+    max_residual: float
+    node0_defect: float
+    solver: str
+    period: float = 2.0 * np.pi
+    stats: dict = field(default_factory=dict)
+
+    def interpolate(self, nu_eval: np.ndarray) -> np.ndarray:
+        """Evaluate the collocation polynomial at arbitrary ``nu``.
+
+        Parameters
+        ----------
+        nu_eval : numpy.ndarray, shape (K,)
+            Points in ``[0, period]``; other values are wrapped periodically.
+
+        Returns
+        -------
+        numpy.ndarray, shape (K, nx)
+        """
+        nu_eval = np.mod(np.atleast_1d(np.asarray(nu_eval, dtype=float)), self.period)
+        tau_eval = 2.0 * nu_eval / self.period - 1.0
+        return barycentric_interpolate(self.tau, self.x, tau_eval)
+
+
+def _as_param(p, n_param: int) -> np.ndarray:
+    p = np.atleast_1d(np.asarray(p if p is not None else [], dtype=float)).ravel()
+    if p.size != n_param:
+        raise ValueError(f"expected {n_param} parameters, got {p.size}")
+    return p
+
+
+class PeriodicCollocation:
+    """Periodic orbits of a forced system by LGL collocation, with their monodromy.
+
+    Built once per ``(rhs, nodes)``; the parameters ``p`` are an input of the built
+    Functions and of the NLP, so a continuation re-solves without rebuilding.
+
+    Parameters
+    ----------
+    rhs : casadi.Function
+        ``(x[nx], nu[1], p[n_param]) -> xdot[nx]``, the derivative with respect to
+        ``nu``. It is re-evaluated on SX symbols when possible (faster virtual machine);
+        MX-only Functions are used as MX.
+    nx : int
+        State dimension.
+    nodes : int, optional
+        Polynomial degree ``N``; there are ``N + 1`` LGL nodes and ``N nx`` unknowns.
+    period : float, optional
+        Forcing period ``T`` in ``nu`` (``2 pi`` for the tethers).
+    n_param : int, optional
+        Number of parameters ``p``.
+    solver : {"newton", "ipopt"}, optional
+        Back end for :meth:`solve` (see the module docstring for the choice of default).
+    options : dict, optional
+        Solver options. For ``"ipopt"``: IPOPT option names without prefix (e.g.
+        ``{"max_iter": 5, "print_level": 5}``) override :data:`IPOPT_DEFAULTS`; a key
+        containing a dot (e.g. ``"ipopt.linear_solver"``) is passed to ``casadi.nlpsol``
+        verbatim. For ``"newton"``: keys of :data:`NEWTON_DEFAULTS`.
+
+    Attributes
+    ----------
+    n : int
+        Polynomial degree ``N``.
+    grid : LGLGrid
+        Nodes, weights, barycentric weights and ``D``.
+    nu : numpy.ndarray, shape (N + 1,)
+        Node values of ``nu``.
+    n_builds : int
+        Number of times the CasADi Functions/solver were built (1 after construction).
+    nlpsol : casadi.Function or None
+        The IPOPT solver object (``solver="ipopt"`` only).
+    """
+
+    def __init__(
+        self,
+        rhs: ca.Function,
+        nx: int,
+        nodes: int = 150,
+        period: float = 2.0 * np.pi,
+        n_param: int = 0,
+        solver: str = "newton",
+        options: dict | None = None,
+    ):
+        if solver not in ("ipopt", "newton"):
+            raise ValueError(f"solver must be 'ipopt' or 'newton', got {solver!r}")
+        self.nx = int(nx)
+        self.n = int(nodes)
+        if self.n < 2:
+            raise ValueError(f"nodes (polynomial degree N) must be >= 2, got {nodes}")
+        self.period = float(period)
+        self.n_param = int(n_param)
+        self.solver = solver
+        self.rhs = self._check_rhs(rhs)
+        options = dict(options or {})
+        if solver == "newton":
+            unknown = set(options) - set(NEWTON_DEFAULTS)
+            if unknown:
+                raise ValueError(f"unknown Newton options {sorted(unknown)}")
+            self.options = {**NEWTON_DEFAULTS, **options}
+        else:
+            self.options = {**IPOPT_DEFAULTS, **options}
+        self.grid = lgl(self.n)
+        self.nu = 0.5 * self.period * (self.grid.tau + 1.0)
+        self._h = 0.5 * self.period  # dnu/dtau
+        d = self.grid.D
+        # Rows of nodes 1..N; the column of X_0 is folded into that of X_N (X_0 == X_N).
+        self._d_ivp = np.ascontiguousarray(d[1:, 1:])
+        self._d_per = self._d_ivp.copy()
+        self._d_per[:, -1] += d[1:, 0]
+        self._d_col0 = np.ascontiguousarray(d[1:, 0])
+        self._precond = {
+            "per": _KronSumPreconditioner(self._d_per, self.nx),
+            "ivp": _KronSumPreconditioner(self._d_ivp, self.nx),
+        }
+        self._dense_max = DENSE_MAX
+        self._gmres_maxiter = 60  # Krylov dimension per cycle (observed need: 2-25)
+        self._last_stats: dict = {}
+        self.last_monodromy_stats: dict = {}
+        self.n_builds = 0
+        self.nlpsol = None
+        self._build()
+
+    # ------------------------------------------------------------------ construction
+    def _check_rhs(self, rhs: ca.Function) -> ca.Function:
+        if not isinstance(rhs, ca.Function):
+            raise TypeError("rhs must be a casadi.Function (x, nu, p) -> xdot")
+        if rhs.n_in() == 2 and self.n_param == 0:
+            # Convenience: (x, nu) -> xdot without parameters.
+            x = ca.MX.sym("x", self.nx)
+            nu = ca.MX.sym("nu")
+            p = ca.MX.sym("p", 0)
+            rhs = ca.Function("rhs_p", [x, nu, p], [rhs(x, nu)])
+        if rhs.n_in() != 3 or rhs.n_out() < 1:
+            raise ValueError("rhs must have inputs (x, nu, p) and output xdot")
+        if rhs.nnz_in(0) != self.nx or rhs.nnz_out(0) != self.nx:
+            raise ValueError(
+                f"rhs state size {rhs.nnz_in(0)} -> {rhs.nnz_out(0)} does not match nx={self.nx}"
+            )
+        if rhs.nnz_in(1) != 1:
+            raise ValueError("rhs input 1 (nu) must be a scalar")
+        if rhs.nnz_in(2) != self.n_param:
+            raise ValueError(f"rhs input 2 (p) has {rhs.nnz_in(2)} entries, n_param={self.n_param}")
+        return rhs
+
+    def _node_functions(self):
+        """Per-node f and its Jacobians, on SX symbols if the rhs allows it."""
+        for sym in (ca.SX, ca.MX):
+            x = sym.sym("x", self.nx)
+            nu = sym.sym("nu")
+            p = sym.sym("p", self.n_param)
+            try:
+                f = self.rhs.call([x, nu, p])[0]
+            except Exception:  # MX-only operations cannot be evaluated on SX
+                if sym is ca.MX:
+                    raise
+                continue
+            f = ca.vec(f)
+            f_node = ca.Function("f_node", [x, nu, p], [f])
+            jac_node = ca.Function(
+                "jac_node", [x, nu, p], [ca.jacobian(f, x), ca.jacobian(f, p)]
+            )
+            return f_node, jac_node
+        raise RuntimeError("unreachable")
+
+    def _build(self):
+        """Build the residual/Jacobian Functions (and IPOPT) once."""
+        nx, n, h = self.nx, self.n, self._h
+        f_node, jac_node = self._node_functions()
+        # One copy of the node graph, evaluated at all N nodes; p is shared (reduce_in).
+        f_map = f_node.map("f_map", "serial", n, [2], [])
+        jac_map = jac_node.map("jac_map", "serial", n, [2], [])
+        nu_row = ca.DM(self.nu[1:]).T
+
+        z = ca.MX.sym("X", nx, n)  # columns: nodes 1..N
+        p = ca.MX.sym("p", self.n_param)
+        fz = f_map(z, nu_row, p)
+        r = ca.mtimes(z, ca.DM(self._d_per.T)) - h * fz
+        # Node-0 row (not imposed): X_0 = X_N, nu_0 = 0.
+        d0 = self.grid.D[0]
+        d0_eff = d0[1:].copy()
+        d0_eff[-1] += d0[0]
+        r0 = ca.mtimes(z, ca.DM(d0_eff)) - h * f_node(z[:, -1], self.nu[0], p)
+        self._f_res = ca.Function("colloc_res", [z, p], [r, r0], ["X", "p"], ["r", "r0"])
+
+        a_map, ap_map = jac_map(z, nu_row, p)
+        self._f_jac = ca.Function(
+            "colloc_jac_blocks", [z, p], [r, ca.densify(a_map)], ["X", "p"], ["r", "A"]
+        )
+        self._f_node = f_node
+        self._jac_node = jac_node
+        if self.solver == "ipopt":
+            self._build_ipopt(z, p, r, a_map, ap_map, jac_node)
+        self.n_builds += 1
+
+    def _build_ipopt(self, z, p, r, a_map, ap_map, jac_node):
+        nx, n, h = self.nx, self.n, self._h
+        # Assembled exact Jacobian: constant kron(D_eff, I) plus the mapped node blocks
+        # placed on the block diagonal (their nonzeros are already in the right order).
+        sp_a = jac_node.sparsity_out(0)
+        k_lin = ca.DM(sps.kron(sps.csc_matrix(self._d_per), sps.identity(nx), format="csc"))
+        blockdiag = ca.MX(ca.diagcat(*([sp_a] * n)), ca.vec(a_map.nz[:]))
+        jac_z = k_lin - h * blockdiag
+        if self.n_param > 0:
+            jac_p = -h * ca.vertcat(*ca.horzsplit(ca.densify(ap_map), self.n_param))
+        else:
+            jac_p = ca.MX(nx * n, 0)
+        r_out = ca.MX.sym("r_out", nx, n)
+        jac_fun = ca.Function("jac_colloc_g", [z, p, r_out], [jac_z, jac_p])
+        # 'jac_penalty': 0 makes CasADi use the full (custom) Jacobian also for directional
+        # derivatives, so the Hessian is built by differentiating jac_fun (as documented
+        # for 'custom_jacobian').
+        g_fun = ca.Function(
+            "colloc_g", [z, p], [r], {"custom_jacobian": jac_fun, "jac_penalty": 0}
+        )
+        zz = ca.MX.sym("z", nx * n)
+        pp = ca.MX.sym("p", self.n_param)
+        g = ca.vec(g_fun(ca.reshape(zz, nx, n), pp))
+        nlp = {"x": zz, "p": pp, "f": ca.MX(0), "g": g}
+        opts = {"print_time": False, "error_on_fail": False}
+        for key, val in self.options.items():
+            opts[key if "." in key else "ipopt." + key] = val
+        self.nlpsol = ca.nlpsol("periodic_colloc", "ipopt", nlp, opts)
+
+    # ------------------------------------------------------------------ helpers
+    def _check_x(self, x_nodes, name="guess_x") -> np.ndarray:
+        x = np.asarray(x_nodes, dtype=float)
+        if x.shape == (self.nx,):
+            x = np.tile(x, (self.n + 1, 1))
+        if x.shape != (self.n + 1, self.nx):
+            raise ValueError(
+                f"{name} must have shape (N + 1, nx) = ({self.n + 1}, {self.nx}), got {x.shape}"
+            )
+        return x
+
+    def _unknowns(self, x: np.ndarray) -> np.ndarray:
+        """Node-major unknowns from nodal states; X_N := mean(X_0, X_N) for the wrap."""
+        zmat = x[1:].copy()
+        zmat[-1] = 0.5 * (x[0] + x[-1])
+        return zmat  # (N, nx); z = zmat.ravel()
+
+    def _nodes_from(self, zmat: np.ndarray) -> np.ndarray:
+        return np.vstack([zmat[-1:], zmat])
+
+    def _assemble(self, dmat: np.ndarray, a_dense: np.ndarray) -> np.ndarray:
+        """Dense ``kron(dmat, I_nx) - (T/2) blockdiag(A_k)``, shape (N nx, N nx)."""
+        nx, n = self.nx, self.n
+        jac = np.zeros((n * nx, n * nx))
+        j4 = jac.reshape(n, nx, n, nx)
+        ix = np.arange(nx)
+        j4[:, ix, :, ix] = dmat  # advanced indices first: (nx, N, N) <- D broadcast
+        ik = np.arange(n)
+        blocks = a_dense.reshape(nx, n, nx).transpose(1, 0, 2)  # (N, nx, nx), A_k
+        j4[ik, :, ik, :] -= self._h * blocks
+        return jac
+
+    def residual(self, x_nodes: np.ndarray, p=None) -> np.ndarray:
+        """Collocation residual ``D X - (T/2) f(X, nu)`` at all nodes.
+
+        Parameters
+        ----------
+        x_nodes : numpy.ndarray, shape (N + 1, nx)
+            Nodal states; ``x_nodes[N]`` is used for the identified end point.
+        p : array_like, shape (n_param,)
+            Parameters.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N + 1, nx)
+            Row 0 is the (not imposed) node-0 defect, rows ``1..N`` the imposed rows.
+        """
+        x = self._check_x(x_nodes, "x_nodes")
+        p = _as_param(p, self.n_param)
+        r, r0 = self._f_res(x[1:].T, p)
+        return np.vstack([np.asarray(r0).ravel(), np.asarray(r).T])
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, guess_x: np.ndarray, p=None) -> CollocationResult:
+        """Solve the collocation equations for the periodic orbit.
+
+        Parameters
+        ----------
+        guess_x : numpy.ndarray, shape (N + 1, nx) or (nx,)
+            Initial guess at the nodes (a constant state is broadcast). A guess that is
+            not periodic is made so by averaging its end points.
+        p : array_like, shape (n_param,)
+            Parameters.
+
+        Returns
+        -------
+        CollocationResult
+            Never raises on solver failure: ``success`` is False and ``status`` says why.
+        """
+        t0 = time.perf_counter()
+        self._last_stats = {}
+        x = self._check_x(guess_x)
+        p = _as_param(p, self.n_param)
+        zmat = self._unknowns(x)
+        if not (np.all(np.isfinite(zmat)) and np.all(np.isfinite(p))):
+            return self._result(zmat, p, "Invalid_Guess", False, 0, t0, evaluate=False)
+        if self.solver == "newton":
+            zmat, status, success, iters = self._solve_newton(zmat, p)
+        else:
+            zmat, status, success, iters = self._solve_ipopt(zmat, p)
+        return self._result(zmat, p, status, success, iters, t0)
+
+    def _result(self, zmat, p, status, success, iters, t0, evaluate=True):
+        max_res = node0 = np.nan
+        if evaluate and np.all(np.isfinite(zmat)):
+            r, r0 = self._f_res(zmat.T, p)
+            max_res = float(np.max(np.abs(np.asarray(r))))
+            node0 = float(np.max(np.abs(np.asarray(r0))))
+            if not np.isfinite(max_res):
+                success = False
+        return CollocationResult(
+            x=self._nodes_from(zmat), nu=self.nu.copy(), tau=self.grid.tau.copy(),
+            p=p.copy(), status=status, success=bool(success), iterations=int(iters),
+            solve_seconds=time.perf_counter() - t0, max_residual=max_res,
+            node0_defect=node0, solver=self.solver, period=self.period,
+            stats=dict(self._last_stats),
+        )
+
+    def _solve_ipopt(self, zmat, p):
+        try:
+            sol = self.nlpsol(x0=zmat.ravel(), p=p, lbg=0.0, ubg=0.0)
+        except RuntimeError as err:  # evaluation errors that CasADi still raises
+            msg = str(err).strip().splitlines()
+            return zmat, "CasADi_Error: " + (msg[-1] if msg else "unknown"), False, 0
+        stats = self.nlpsol.stats()
+        z = np.asarray(sol["x"]).reshape(self.n, self.nx)
+        return (z, str(stats.get("return_status", "unknown")), bool(stats.get("success", False)),
+                int(stats.get("iter_count", 0)))
+
+    def _newton_residual(self, zmat, p):
+        r, _ = self._f_res(zmat.T, p)
+        return np.asarray(r).T.ravel()
+
+    def _linear_solve(self, which: str, a_dense: np.ndarray, b: np.ndarray, tol: np.ndarray,
+                      method: str, stats: dict) -> np.ndarray:
+        """Solve ``(kron(dmat, I) - (T/2) blockdiag(A_k)) x = b`` for ``b`` (N nx, nb).
+
+        ``which`` is ``"per"`` (periodic, the Newton matrix) or ``"ivp"`` (the monodromy
+        matrix). ``method`` is ``"dense"`` (LAPACK LU) or ``"gmres"`` (Kronecker-sum
+        preconditioned GMRES, falling back to LU if it does not converge).
+        """
+        nx, n, h = self.nx, self.n, self._h
+        dmat = self._d_per if which == "per" else self._d_ivp
+        if method == "gmres":
+            blocks = a_dense.reshape(nx, n, nx).transpose(1, 0, 2)  # (N, nx, nx)
+            prec = self._precond[which]
+            prec.update(h * blocks.mean(axis=0))
+
+            def matvec(v):
+                nb = v.shape[1]
+                vv = v.T.reshape(nb, n, nx)
+                out = dmat @ vv - h * (blocks @ vv[..., None])[..., 0]
+                return out.reshape(nb, -1).T
+
+            x, ok, its = _gmres(matvec, prec, b, tol, maxiter=self._gmres_maxiter)
+            stats["gmres_iterations"] = stats.get("gmres_iterations", 0) + its
+            if ok:
+                return x
+            stats["gmres_fallbacks"] = stats.get("gmres_fallbacks", 0) + 1
+        jac = self._assemble(dmat, a_dense)
+        stats["dense_factorizations"] = stats.get("dense_factorizations", 0) + 1
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", sla.LinAlgWarning)
+            try:
+                lu = sla.lu_factor(jac, overwrite_a=True, check_finite=False)
+                return sla.lu_solve(lu, b, check_finite=False)
+            except (sla.LinAlgError, ValueError):
+                return np.full_like(b, np.nan)
+
+    def _method(self, method: str) -> str:
+        if method == "auto":
+            # Dense LU is exact and cheap for small systems; for large ones (e.g. 32 states
+            # at N = 150: LU of 4800^2 ~ 1 s) preconditioned GMRES is far cheaper.
+            return "dense" if self.n * self.nx <= self._dense_max else "gmres"
+        if method not in ("dense", "gmres"):
+            raise ValueError(f"linear solver must be 'auto', 'dense' or 'gmres', got {method!r}")
+        return method
+
+    def _solve_newton(self, zmat, p):
+        opt = self.options
+        method = self._method(opt["linear_solver"])
+        z = zmat.ravel().copy()
+        shape = (self.n, self.nx)
+        iters = 0
+        stats = self._last_stats
+        while True:
+            r_dm, a_dm = self._f_jac(z.reshape(shape).T, p)
+            r = np.asarray(r_dm).T.ravel()
+            rmax = np.max(np.abs(r))
+            if not np.isfinite(rmax):
+                return z.reshape(shape), "Invalid_Number_Detected", False, iters
+            if opt["verbose"]:
+                print(f"newton {iters:3d}  max|r| = {rmax:.3e}")
+            if rmax <= opt["tol"]:
+                return z.reshape(shape), "Solve_Succeeded", True, iters
+            if iters >= opt["max_iter"]:
+                return z.reshape(shape), "Maximum_Iterations_Exceeded", False, iters
+            a = np.asarray(a_dm)
+            if not np.all(np.isfinite(a)):
+                return z.reshape(shape), "Invalid_Number_Detected", False, iters
+            norm0 = np.linalg.norm(r)
+            # Inexact Newton forcing term min(1e-4, ||r||) keeps quadratic convergence;
+            # the floor is far below tol so the last step is as good as an exact one.
+            ltol = np.array([max(min(1e-4, norm0) * norm0, 1e-3 * opt["tol"])])
+            dz = self._linear_solve("per", a, -r[:, None], ltol, method, stats)[:, 0]
+            if not np.all(np.isfinite(dz)):
+                return z.reshape(shape), "Singular_Jacobian", False, iters
+            iters += 1
+            # Backtracking on ||r||_2 (Armijo): the Newton direction is a descent direction.
+            alpha = 1.0
+            while True:
+                z_try = z + alpha * dz
+                r_try = self._newton_residual(z_try.reshape(shape), p)
+                norm_try = np.linalg.norm(r_try)
+                if np.isfinite(norm_try) and norm_try <= (1.0 - opt["armijo"] * alpha) * norm0:
+                    break
+                alpha *= 0.5
+                if alpha < opt["min_step"]:
+                    break
+            if alpha < opt["min_step"]:
+                # No decrease along the Newton direction: converged to round-off if the
+                # residual is already small, else a genuine failure.
+                if rmax <= opt["acceptable_tol"]:
+                    return z.reshape(shape), "Solved_To_Acceptable_Level", True, iters
+                return z.reshape(shape), "Line_Search_Failed", False, iters
+            z = z_try
+            if alpha == 1.0 and np.max(np.abs(dz)) <= opt["step_tol"] * (1 + np.max(np.abs(z))):
+                rmax = np.max(np.abs(r_try))
+                if rmax <= opt["tol"]:
+                    return z.reshape(shape), "Solve_Succeeded", True, iters
+                if rmax <= opt["acceptable_tol"]:
+                    return z.reshape(shape), "Solved_To_Acceptable_Level", True, iters
+
+    # ------------------------------------------------------------------ monodromy
+    def monodromy(self, x_nodes: np.ndarray, p=None, method: str = "auto") -> np.ndarray:
+        """Monodromy matrix from the collocated variational equation.
+
+        Solves ``D Phi = (T/2) A(X_k, nu_k) Phi`` at nodes ``1..N`` with ``Phi_0 = I``
+        (the same rows as the orbit equations, see the module docstring): one linear
+        system of size ``N nx`` with ``nx`` right-hand sides, and returns ``Phi_N``.
+
+        Parameters
+        ----------
+        x_nodes : numpy.ndarray, shape (N + 1, nx)
+            Orbit at the nodes (e.g. :attr:`CollocationResult.x`).
+        p : array_like, shape (n_param,)
+            Parameters.
+        method : {"auto", "dense", "gmres"}, optional
+            Linear solver: dense LAPACK LU, or Kronecker-sum preconditioned GMRES (falls
+            back to LU if it does not converge); ``"auto"`` picks LU for ``N nx <= 500``.
+
+        Returns
+        -------
+        numpy.ndarray, shape (nx, nx)
+            ``Phi(T)``, the state transition matrix over one period.
+        """
+        x = self._check_x(x_nodes, "x_nodes")
+        p = _as_param(p, self.n_param)
+        _, a_dm = self._f_jac(x[1:].T, p)
+        a = np.asarray(a_dm)
+        nx, n = self.nx, self.n
+        # Right-hand side: -kron(D[1:, 0], I) Phi_0 with Phi_0 = I.
+        rhs = np.zeros((n, nx, nx))
+        rhs[:, np.arange(nx), np.arange(nx)] = -self._d_col0[:, None]
+        rhs = rhs.reshape(n * nx, nx)
+        # Per column: residual 1e-14 relative to the right-hand side (|D[k, 0]| ~ N^2),
+        # i.e. Phi to about 1e-14 relative: far below the discretisation error.
+        tol = 1e-14 * np.linalg.norm(rhs, axis=0)
+        stats: dict = {}
+        phi = self._linear_solve("ivp", a, rhs, tol, self._method(method), stats)
+        self.last_monodromy_stats = stats
+        return phi[-nx:, :].copy()

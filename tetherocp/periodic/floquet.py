@@ -1,0 +1,171 @@
+"""Floquet multipliers, and the monodromy by integrating the variational equations.
+
+:func:`monodromy_by_integration` is the independent check of the collocated monodromy
+(:meth:`tetherocp.periodic.PeriodicCollocation.monodromy`): it shares only the model
+Function with it and integrates ``x' = f(x, nu, p)``, ``Phi' = A(x, nu, p) Phi``,
+``Phi(0) = I`` over one period with an adaptive integrator.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+from scipy.integrate import solve_ivp
+
+__all__ = ["floquet_exponents", "floquet_multipliers", "monodromy_by_integration"]
+
+
+def floquet_multipliers(monodromy: np.ndarray) -> np.ndarray:
+    """Floquet multipliers (eigenvalues of the monodromy matrix), largest modulus first.
+
+    Parameters
+    ----------
+    monodromy : numpy.ndarray, shape (nx, nx)
+        State transition matrix over one period.
+
+    Returns
+    -------
+    numpy.ndarray of complex, shape (nx,)
+        Eigenvalues sorted by decreasing modulus; within (numerically) equal moduli, by
+        decreasing imaginary part so that conjugate pairs come out in a fixed order. The
+        orbit is linearly stable when all moduli are below 1.
+    """
+    m = np.asarray(monodromy, dtype=float)
+    if m.ndim != 2 or m.shape[0] != m.shape[1]:
+        raise ValueError(f"monodromy must be square, got shape {m.shape}")
+    mu = np.linalg.eigvals(m).astype(complex)
+    mod = np.abs(mu)
+    scale = max(float(np.max(mod)), np.finfo(float).tiny) if mu.size else 1.0
+    # Conjugate pairs have moduli equal only to round-off: compare moduli rounded to
+    # 1e-10 relative so that the imaginary part decides the order within a pair.
+    key_mod = np.round(mod / scale, 10)
+    order = np.lexsort((-mu.imag, -key_mod))
+    return mu[order]
+
+
+def floquet_exponents(multipliers: np.ndarray, period: float = 2.0 * np.pi) -> np.ndarray:
+    """Floquet exponents ``log(mu) / T`` (principal branch of the logarithm).
+
+    Parameters
+    ----------
+    multipliers : numpy.ndarray, shape (nx,)
+        Floquet multipliers.
+    period : float, optional
+        Period ``T`` in the independent variable (rad of true anomaly for the tethers).
+
+    Returns
+    -------
+    numpy.ndarray of complex, shape (nx,)
+        Exponents per unit ``nu``; the real part is the growth rate. The imaginary part
+        is defined only modulo ``2 pi / T``.
+    """
+    return np.log(np.asarray(multipliers, dtype=complex)) / float(period)
+
+
+def _augmented_functions(rhs: ca.Function, nx: int, n_param: int):
+    """f and A = df/dx as one Function, on SX symbols if the rhs allows it."""
+    for sym in (ca.SX, ca.MX):
+        x = sym.sym("x", nx)
+        nu = sym.sym("nu")
+        p = sym.sym("p", n_param)
+        try:
+            f = ca.vec(rhs.call([x, nu, p])[0])
+        except Exception:  # MX-only operations cannot be evaluated on SX
+            if sym is ca.MX:
+                raise
+            continue
+        return x, nu, p, f, ca.jacobian(f, x)
+    raise RuntimeError("unreachable")
+
+
+def monodromy_by_integration(
+    rhs: ca.Function,
+    x0: np.ndarray,
+    p=None,
+    period: float = 2.0 * np.pi,
+    rtol: float = 1e-12,
+    atol: float = 1e-12,
+    method: str = "dop853",
+    return_final_state: bool = False,
+):
+    """Monodromy matrix by integrating the variational equations along the orbit.
+
+    Integrates ``x' = f(x, nu, p)`` and ``Phi' = A(x, nu, p) Phi`` with ``x(0) = x0``,
+    ``Phi(0) = I`` from ``nu = 0`` to ``nu = period`` (``nx + nx^2`` states; 1056 for
+    ``nx = 32``).
+
+    Parameters
+    ----------
+    rhs : casadi.Function
+        ``(x[nx], nu[1], p[n_param]) -> xdot[nx]``.
+    x0 : numpy.ndarray, shape (nx,)
+        State at ``nu = 0`` (e.g. ``CollocationResult.x[0]``).
+    p : array_like, shape (n_param,), optional
+        Parameters (empty by default).
+    period : float, optional
+        Integration length ``T`` in ``nu``.
+    rtol, atol : float, optional
+        Integrator tolerances (applied to all ``nx + nx^2`` states).
+    method : {"dop853", "cvodes"}, optional
+        ``"dop853"``: SciPy's explicit 8th-order Dormand–Prince with ``f`` and ``A``
+        evaluated by one CasADi Function per stage and ``A Phi`` in NumPy (cheap per
+        step even for 1056 states). ``"cvodes"``: CasADi's CVODES (Adams, functional
+        iteration: the variational system is not stiff for these models, and a Newton
+        iteration on 1056 states would dominate the cost).
+    return_final_state : bool, optional
+        Also return ``x(T)`` (equal to ``x0`` on a periodic orbit).
+
+    Returns
+    -------
+    monodromy : numpy.ndarray, shape (nx, nx)
+        ``Phi(T)``.
+    x_final : numpy.ndarray, shape (nx,)
+        ``x(T)``; only if ``return_final_state``.
+    """
+    x0 = np.asarray(x0, dtype=float).ravel()
+    nx = x0.size
+    n_param = rhs.nnz_in(2) if rhs.n_in() >= 3 else 0
+    p = np.atleast_1d(np.asarray(p if p is not None else [], dtype=float)).ravel()
+    if p.size != n_param:
+        raise ValueError(f"expected {n_param} parameters, got {p.size}")
+    if rhs.n_in() == 2:
+        xs = ca.MX.sym("x", nx)
+        nus = ca.MX.sym("nu")
+        ps = ca.MX.sym("p", 0)
+        rhs = ca.Function("rhs_p", [xs, nus, ps], [rhs(xs, nus)])
+    x, nu, ps, f, a = _augmented_functions(rhs, nx, n_param)
+
+    if method == "dop853":
+        fa = ca.Function("f_and_A", [x, nu, ps], [f, ca.densify(a)])
+
+        def ode(t, y):
+            fv, av = fa(y[:nx], t, p)
+            phi = y[nx:].reshape(nx, nx)
+            return np.concatenate([np.asarray(fv).ravel(), (np.asarray(av) @ phi).ravel()])
+
+        y0 = np.concatenate([x0, np.eye(nx).ravel()])
+        sol = solve_ivp(ode, (0.0, float(period)), y0, method="DOP853", rtol=rtol, atol=atol)
+        if not sol.success:
+            raise RuntimeError(f"variational integration failed: {sol.message}")
+        y_end = sol.y[:, -1]
+        x_end = y_end[:nx]
+        phi_end = y_end[nx:].reshape(nx, nx)
+    elif method == "cvodes":
+        sym = type(x)
+        phi = sym.sym("Phi", nx, nx)
+        ode = ca.vertcat(f, ca.vec(ca.mtimes(a, phi)))
+        dae = {"x": ca.vertcat(x, ca.vec(phi)), "p": ps, "t": nu, "ode": ode}
+        opts = {
+            "abstol": atol, "reltol": rtol, "max_num_steps": 1_000_000,
+            "linear_multistep_method": "adams", "nonlinear_solver_iteration": "functional",
+        }
+        integ = ca.integrator("variational", "cvodes", dae, 0.0, float(period), opts)
+        out = integ(x0=np.concatenate([x0, np.eye(nx).ravel(order="F")]), p=p)
+        y_end = np.asarray(out["xf"]).ravel()
+        x_end = y_end[:nx]
+        phi_end = y_end[nx:].reshape(nx, nx, order="F")  # CasADi vec is column-major
+    else:
+        raise ValueError(f"method must be 'dop853' or 'cvodes', got {method!r}")
+    if return_final_state:
+        return phi_end, x_end
+    return phi_end
