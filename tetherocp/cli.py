@@ -144,7 +144,7 @@ def _cmd_run(args) -> int:
         raise ProblemError(f"{args.scenario}: control.mode = {scenario['control']['mode']!r}; "
                            "'tetherocp estimate' runs open-loop scenarios (use 'simulate')")
     try:
-        result = run_scenario(scenario, progress=not args.quiet)
+        result = run_scenario(scenario, progress=not args.quiet, backend=args.backend)
     except (NonFiniteFilterError, FloatingPointError) as exc:
         raise CommandError(f"{scenario.name}: {exc}") from None
     save_run(result, args.output)
@@ -231,6 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--set", action="append", metavar="TABLE.KEY=VALUE",
                        help="override a scenario setting, e.g. --set sensors.tension_std_N=4")
         p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+        p.add_argument("--backend", choices=("vm", "c", "auto"), default="vm",
+                       help="run the per-step kernels in CasADi's VM (default) or as "
+                       "compiled C (cached; the first build of a large filter is slow)")
         p.set_defaults(func=_cmd_run)
     return parser
 

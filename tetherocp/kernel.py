@@ -78,3 +78,21 @@ class Kernel:
                 m[slot["rows"], slot["cols"]] = slot["data"][: slot["rows"].size]
             outs.append(m.reshape(-1) if n2 == 1 else m)
         return outs[0] if len(outs) == 1 else tuple(outs)
+
+
+def kernel_for(function: ca.Function, backend: str = "vm") -> Kernel:
+    """A :class:`Kernel` of ``function`` run in CasADi's VM or compiled to C.
+
+    Parameters
+    ----------
+    function : casadi.Function
+        The kernel.
+    backend : str
+        ``"vm"``, ``"c"`` or ``"auto"`` (C when a compiler is found; see
+        :class:`tetherocp.codegen.Backend`).
+    """
+    from tetherocp.codegen import Backend, compiled
+
+    if Backend.resolve(backend) == "c":
+        return Kernel(compiled(function))
+    return Kernel(function)

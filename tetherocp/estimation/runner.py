@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tetherocp.kernel import Kernel
+from tetherocp.kernel import Kernel, kernel_for
 
 __all__ = ["FilterResult", "FilterStepper", "NonFiniteFilterError", "run_filter"]
 
@@ -142,6 +142,9 @@ class FilterStepper:
         Initial estimate.
     S0 : array-like, shape (nx, nx)
         Lower-triangular factor of the initial covariance.
+    backend : str
+        ``"vm"`` (CasADi's virtual machine), ``"c"`` or ``"auto"`` (the same Functions
+        compiled to C, see :mod:`tetherocp.codegen`).
 
     Attributes
     ----------
@@ -153,8 +156,9 @@ class FilterStepper:
         ``(step, "predict" | "update")`` for every call that returned ``ok == 0``.
     """
 
-    def __init__(self, ukf, x0, S0) -> None:
+    def __init__(self, ukf, x0, S0, backend: str = "vm") -> None:
         self.ukf = ukf
+        self.backend = backend
         self.x = np.asarray(x0, dtype=float).reshape(-1)
         self.S = np.tril(np.asarray(S0, dtype=float))
         nx = ukf.nx
@@ -163,7 +167,7 @@ class FilterStepper:
                              f"got {self.x.shape} and {self.S.shape}")
         _check_finite(0, "initial", x0=self.x, S0=self.S)
         # Buffer-bound kernels: a Python call of a Function costs more than a small step.
-        self._predict = Kernel(ukf.predict)
+        self._predict = kernel_for(ukf.predict, backend)
         self._updates: dict[tuple[int, ...], Kernel] = {}
         self.update_steps: list[int] = []
         self.fallback_steps: list[tuple[int, str]] = []
@@ -205,7 +209,8 @@ class FilterStepper:
             return None
         key = tuple(rows.tolist())
         if key not in self._updates:
-            self._updates[key] = Kernel(ukf.update if rows.size == ny else ukf.update_for(key))
+            fn = ukf.update if rows.size == ny else ukf.update_for(key)
+            self._updates[key] = kernel_for(fn, self.backend)
         F = self._updates[key]
         if rows.size == ny:
             sr = sqrtR

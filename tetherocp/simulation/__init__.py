@@ -8,8 +8,12 @@ __all__ = ["Experiment", "RunResult", "build_experiment", "compute_metrics", "ru
            "run_scenario"]
 
 
-def run_scenario(scenario, progress: bool = False, reference=None) -> RunResult:
-    """Build and run a scenario; the result carries its metrics."""
-    result = run(build_experiment(scenario, reference), progress=progress)
+def run_scenario(scenario, progress: bool = False, reference=None,
+                 backend: str = "vm") -> RunResult:
+    """Build and run a scenario; the result carries its metrics.
+
+    ``backend`` is ``"vm"``, ``"c"`` or ``"auto"`` (see :func:`tetherocp.simulation.run`).
+    """
+    result = run(build_experiment(scenario, reference), progress=progress, backend=backend)
     result.metrics = compute_metrics(result)
     return result

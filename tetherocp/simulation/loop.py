@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tetherocp.estimation import FilterStepper
-from tetherocp.kernel import Kernel
+from tetherocp.kernel import kernel_for
 from tetherocp.simulation.experiment import Experiment
 
 
@@ -68,8 +68,18 @@ class RunResult:
         return self.nu / self.experiment.scenario.problem.params.omega_rad_s
 
 
-def run(exp: Experiment, progress: bool = False) -> RunResult:
+def run(exp: Experiment, progress: bool = False, backend: str = "vm") -> RunResult:
     """Run ``exp`` to the end.
+
+    Parameters
+    ----------
+    exp : Experiment
+        What to run.
+    progress : bool
+        Show a progress bar.
+    backend : str
+        ``"vm"``, ``"c"`` or ``"auto"``: where the per-step Functions (filter predict and
+        update, sensors, controller) run; the truth integrator runs in CasADi either way.
 
     Raises
     ------
@@ -79,12 +89,12 @@ def run(exp: Experiment, progress: bool = False) -> RunResult:
         If the truth state becomes non-finite (the message names the step and time).
     """
     truth_model, filter_model = exp.truth_model, exp.filter_model
-    measure = Kernel(truth_model.measure)
+    measure = kernel_for(truth_model.measure, backend)
     h, steps = exp.h, exp.steps
     law = exp.scenario.problem.current
     noise_std = np.diag(exp.sqrt_r)
-    stepper = FilterStepper(exp.ukf, exp.x_est0, exp.s0)
-    controller = Kernel(exp.controller.function) if exp.controller is not None else None
+    stepper = FilterStepper(exp.ukf, exp.x_est0, exp.s0, backend=backend)
+    controller = kernel_for(exp.controller.function, backend) if exp.controller else None
 
     samples = list(range(0, steps + 1, exp.record_every))
     if samples[-1] != steps:
