@@ -70,7 +70,7 @@ def test_controller_law_matches_eq_14_by_hand(dumbbell):
         assert ctrl(xs, nu, k1=2.5) == pytest.approx(expected, rel=1e-12)
 
 
-def test_lateral_term_matches_eq_15():
+def test_lateral_term_matches_eq_15_with_the_libration_sign():
     model = build_model(TetherParameters(10_000.0, 200.0, 10.0, 6.87e6, 45.0, segments=4),
                         "flexible")
     m = 64
@@ -86,7 +86,8 @@ def test_lateral_term_matches_eq_15():
     nu = 0.7
     i_ref = 4.0 + 0.5 * np.sin(1.4)
     d_lib = -2.0 * i_ref * (float(model.energy_rate(xs, nu)) - ref.libration(nu))
-    d_lat = 1.0 * i_ref * (float(model.tangent_energy_rate(xs, nu)) - ref.tangent(nu))
+    # Eq. (15) with the sign of Eq. (14): see tetherocp.control's notes on LATERAL_SIGN.
+    d_lat = -1.0 * i_ref * (float(model.tangent_energy_rate(xs, nu)) - ref.tangent(nu))
     unclipped = i_ref + d_lib + d_lat
     assert ctrl(xs, nu, 2.0, 1.0) == pytest.approx(np.clip(unclipped, 0.0, 4.6), rel=1e-12)
     with pytest.raises(ValueError, match="min < max"):

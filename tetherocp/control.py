@@ -2,13 +2,21 @@
 
 The applied control is the reference scaled by the feedback ratio,
 
-    u = u_ref (1 − k1 s (E − E_ref) + k2 s (ℰ − ℰ_ref)),   s = sign(u_ref),
+    u = u_ref (1 − k1 s (E − E_ref) − k2 s (ℰ − ℰ_ref)),   s = sign(u_ref),
 
 which is Eq. (13) with Eqs. (14)–(15) written as I = I_ref (1 + Δε̄/ε̄_ref): the controller
 needs only ratios, so the same law drives ε̄ (dumbbell) or amperes (flexible). E is the
 energy-rate function (Eq. 12) on the libration state (the line from the main satellite to
 the tip) and ℰ the same function on the tether tangent at the main satellite, which is what
 a tension sensor there sees. For the dumbbell the two coincide; use k2 = 0.
+
+Sign of the lateral term (a departure from the text): Eq. (15) is printed with +k2. In this
+model — checked against an independent Cartesian formulation — the printed sign feeds the
+lateral modes: with the paper's k1 = 2, k2 = 0.45 around the Fig. 9 orbit the current
+saturates within an orbit and the tip leaves the reference by over 10 km, while with the
+sign of Eq. (14) the same gains damp both librations and lateral modes faster than k1
+alone. The law therefore uses −k2, so the paper's positive gains keep their meaning
+("more k2, more lateral damping"); ``LATERAL_SIGN`` records the choice.
 
 Interpretation (the paper leaves it implicit): the reference terms E_ref(ν), ℰ_ref(ν) are
 those of the stored periodic orbit; they enter the per-step Function as Fourier series of ν
@@ -25,6 +33,10 @@ import numpy as np
 from tetherocp.fourier import FourierSeries
 from tetherocp.models import TetherModel
 from tetherocp.problem import CurrentLaw
+
+
+#: Sign of the lateral term relative to Eq. (15) as printed (see the module notes).
+LATERAL_SIGN = -1.0
 
 
 @dataclass(frozen=True)
@@ -94,7 +106,7 @@ class EnergyRateController:
         e_err = self.model.energy_rate(x, nu) - self.reference.libration.expression(nu)
         etan_err = self.model.tangent_energy_rate(x, nu) - self.reference.tangent.expression(nu)
         s = ca.sign(u_ref)
-        u = u_ref * (1 - gains[0] * s * e_err + gains[1] * s * etan_err)
+        u = u_ref * (1 - gains[0] * s * e_err + LATERAL_SIGN * gains[1] * s * etan_err)
         if self.limits is not None:
             lo, hi = self.limits
             if not lo < hi:

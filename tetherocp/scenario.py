@@ -17,12 +17,14 @@ experiment tracks or repeats a periodic orbit, the stored reference orbit::
     perturbation_std_rad = 0.1  # N(0, σ) on every state component
     in_plane_offset_deg = 0.0   # added to every θ_j
     out_of_plane_offset_deg = 0.0
+    shape_disturbance_m = 0.0   # bow the tether (half sine, this many m at the midpoint)
 
     [sensors]
     tension_std_N = 0.25
     gps_std_m = 10.0            # flexible only
 
     [filter]
+    enabled = true              # false: no estimation (exact feedback or open loop only)
     segments = 8
     step_s = 1.0
     measurement_interval_s = 10.0
@@ -71,6 +73,7 @@ _SPEC = {
         "perturbation_std_rad": (lambda v: _num(v) and v >= 0, "a standard deviation >= 0", 0.0),
         "in_plane_offset_deg": (_num, "a finite angle in deg", 0.0),
         "out_of_plane_offset_deg": (_num, "a finite angle in deg", 0.0),
+        "shape_disturbance_m": (_num, "a finite bow of the midpoint in m", 0.0),
         "rtol": (lambda v: _num(v) and 0 < v < 1e-3, "a tolerance in (0, 1e-3)", 1e-12),
     },
     "sensors": {
@@ -78,6 +81,7 @@ _SPEC = {
         "gps_std_m": (lambda v: _num(v) and v > 0, "a standard deviation > 0 m", 10.0),
     },
     "filter": {
+        "enabled": (lambda v: isinstance(v, bool), "true or false", True),
         "segments": (lambda v: isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 200,
                      "an integer from 1 to 200", None),
         "step_s": (lambda v: _num(v) and 0 < v <= 600, "a step in (0, 600] s", 1.0),

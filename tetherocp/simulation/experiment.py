@@ -31,7 +31,7 @@ from tetherocp.estimation import SigmaPoints, SquareRootUKF
 from tetherocp.models import TetherModel, rk4_step
 from tetherocp.problem import ProblemError
 from tetherocp.scenario import Scenario
-from tetherocp.simulation.initial import offset_state, resample_state
+from tetherocp.simulation.initial import bow_state, offset_state, resample_state
 from tetherocp.simulation.truth import TruthStepper
 
 #: Uniform samples of the reference orbit used to fit the controller's Fourier series.
@@ -191,12 +191,14 @@ def build_experiment(scenario: Scenario, reference=None) -> Experiment:
             )
         x_true0 = reference.x[0].copy()
     if initial == "repeat_reference" and (truth_cfg["perturbation_std_rad"] or
+                                          truth_cfg["shape_disturbance_m"] or
                                           truth_cfg["in_plane_offset_deg"] or
                                           truth_cfg["out_of_plane_offset_deg"]):
         raise ProblemError(f"{scenario.source}: truth.initial = 'repeat_reference' repeats the "
                            "orbit exactly; perturbations and offsets are not allowed with it")
     x_true0 = offset_state(truth_model, x_true0, math.radians(truth_cfg["in_plane_offset_deg"]),
                            math.radians(truth_cfg["out_of_plane_offset_deg"]))
+    x_true0 = bow_state(truth_model, x_true0, truth_cfg["shape_disturbance_m"])
     x_true0 = x_true0 + rng.normal(0.0, 1.0, truth_model.nx) * truth_cfg["perturbation_std_rad"]
     x_est0 = resample_state(truth_model, x_true0, filter_model)
     x_est0 = x_est0 + rng.normal(0.0, 1.0, filter_model.nx) * filt["initial_error_std"]

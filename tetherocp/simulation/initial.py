@@ -18,6 +18,28 @@ def offset_state(model: TetherModel, x, in_plane_rad: float = 0.0,
     return x
 
 
+def bow_state(model: TetherModel, x, bow_m: float) -> np.ndarray:
+    """Bow the tether sideways without moving its ends' rates.
+
+    The masses are displaced along-track by ``bow_m`` · sin(π s) (s the arc length from the
+    main satellite over L, so zero at both ends and ``bow_m`` at the midpoint) and the
+    segment angles are recomputed from the displaced chain; the rates are kept. The links
+    stay at their fixed lengths, so the tip moves by O(bow²/L).
+    """
+    x = np.array(x, dtype=float)
+    n = model.n
+    if bow_m == 0.0 or n == 1:
+        return x
+    r, _ = _chain_kinematics(model, x)
+    s = np.linspace(1.0, 0.0, n + 1)
+    r[:, 1] += bow_m / model.params.length_m * np.sin(np.pi * s)
+    for j in range(n):
+        p = r[j] - r[j + 1]
+        x[j] = np.arctan2(p[1], p[0])
+        x[n + j] = np.arctan2(p[2], np.hypot(p[0], p[1]))
+    return x
+
+
 def resample_state(source: TetherModel, x, target: TetherModel) -> np.ndarray:
     """The target chain's state that passes through the source chain's shape.
 

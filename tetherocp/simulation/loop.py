@@ -93,7 +93,10 @@ def run(exp: Experiment, progress: bool = False, backend: str = "vm") -> RunResu
     h, steps = exp.h, exp.steps
     law = exp.scenario.problem.current
     noise_std = np.diag(exp.sqrt_r)
-    stepper = FilterStepper(exp.ukf, exp.x_est0, exp.s0, backend=backend)
+    filtering = exp.scenario["filter"]["enabled"]
+    if exp.mode == "filtered" and not filtering:
+        raise ValueError("control.mode = 'filtered' needs filter.enabled = true")
+    stepper = FilterStepper(exp.ukf, exp.x_est0, exp.s0, backend=backend) if filtering else None
     controller = kernel_for(exp.controller.function, backend) if exp.controller else None
 
     samples = list(range(0, steps + 1, exp.record_every))
@@ -129,17 +132,18 @@ def run(exp: Experiment, progress: bool = False, backend: str = "vm") -> RunResu
             if k % exp.measure_every == 0:
                 clean = measure(x_true, nu, u_prev)
                 y = clean + noise_std * exp.rng.standard_normal(clean.size)
-                stepper.update(k, y, [nu, u_prev], exp.sqrt_r)
+                if stepper is not None:
+                    stepper.update(k, y, [nu, u_prev], exp.sqrt_r)
             u_ref = float(law.expression(nu))
             if controller is None:
                 u = u_ref
             else:
                 x_fb = x_true if exp.mode == "exact" else stepper.x
-                u = float(controller(x_fb, nu, exp.gains))
+                u = float(controller(x_fb, nu, exp.gains)[0])
             if slot < n_rec and samples[slot] == k:
                 rec["x_true"][slot] = x_true
-                rec["x_est"][slot] = stepper.x
-                rec["p_diag"][slot] = stepper.variances()
+                rec["x_est"][slot] = stepper.x if stepper is not None else np.nan
+                rec["p_diag"][slot] = stepper.variances() if stepper is not None else np.nan
                 rec["u"][slot], rec["u_ref"][slot] = u, u_ref
                 if y is not None:
                     rec["y"][slot] = y
@@ -147,14 +151,22 @@ def run(exp: Experiment, progress: bool = False, backend: str = "vm") -> RunResu
             if k == steps:
                 break
             if exp.truth is not None:
-                x_true = exp.truth.step(x_true, nu, u)
+                try:
+                    x_true = exp.truth.step(x_true, nu, u)
+                except RuntimeError as exc:  # CVODES gives up on a runaway state
+                    raise FloatingPointError(
+                        f"truth integrator failed at step {k + 1} (t = "
+                        f"{(k + 1) * exp.scenario['filter']['step_s']:.0f} s, u = {u:.4g}); the "
+                        f"tether has diverged ({str(exc).splitlines()[-1][:120]})"
+                    ) from None
                 if not np.all(np.isfinite(x_true)):
                     raise FloatingPointError(
                         f"truth state non-finite at step {k + 1} (t = "
                         f"{(k + 1) * exp.scenario['filter']['step_s']:.0f} s); the tether has "
                         "diverged"
                     )
-            stepper.predict(k + 1, [nu, u], exp.sqrt_q)
+            if stepper is not None:
+                stepper.predict(k + 1, [nu, u], exp.sqrt_q)
             u_prev = u
             if bar is not None:
                 bar.update(1)
@@ -164,6 +176,7 @@ def run(exp: Experiment, progress: bool = False, backend: str = "vm") -> RunResu
     wall = time.perf_counter() - start
     return RunResult(
         experiment=exp, step=np.asarray(samples), nu=np.asarray(samples) * h, **rec,
-        fallback_count=len(stepper.fallback_steps), update_count=len(stepper.update_steps),
+        fallback_count=len(stepper.fallback_steps) if stepper is not None else 0,
+        update_count=len(stepper.update_steps) if stepper is not None else 0,
         wall_seconds=wall,
     )
