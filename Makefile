@@ -2,9 +2,17 @@
 PYTHON ?= python3
 VENV   ?= .venv
 PY      = $(VENV)/bin/python
-STAMP   = $(VENV)/.installed-$(shell $(PYTHON) -c "import hashlib,sys;print(hashlib.sha1(open('pyproject.toml','rb').read()).hexdigest()[:12])")
+CLI     = $(VENV)/bin/tetherocp
+STAMP   = $(VENV)/.installed-$(shell $(PYTHON) -c "import hashlib;print(hashlib.sha1(open('pyproject.toml','rb').read()).hexdigest()[:12])")
+# One BLAS thread: the solvers' dense algebra is small, and two threads on two cores
+# fight with the rest of the run.
+export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: install test lint demo solutions reproduce bench clean
+# Reference orbits shipped in solutions/, one per problem file of the same stem.
+SOLUTIONS = dumbbell_i45_eps1.5 dumbbell_i25_eps1.2_var flexible_n8_fig9 flexible_n8_case4 \
+            flexible_n8_case1
+
+.PHONY: install test lint demo solutions reproduce reproduce-quick bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,7 +32,26 @@ test: lint
 
 ## demo: the main job on the built-in default problem; results under out/
 demo: $(STAMP)
-	$(VENV)/bin/tetherocp demo --out out
+	$(CLI) demo --out out
+
+## solutions: regenerate the reference orbits in solutions/ from problems/
+solutions: $(STAMP)
+	@for s in $(SOLUTIONS); do \
+	  $(CLI) periodic problems/$$s.toml -o solutions/$$s.h5 || exit 1; \
+	done
+
+## reproduce: every experiment of the paper; writes report/ (about half an hour)
+reproduce: $(STAMP)
+	$(PY) -m tetherocp.report --out report
+
+## reproduce-quick: the same with one orbit per run (minutes)
+reproduce-quick: $(STAMP)
+	$(PY) -m tetherocp.report --quick --out out/report-quick
+
+## bench: benchmark scripts, each printing figures beside a peer's
+bench: $(STAMP)
+	$(PY) -m pip install --quiet -e ".[test,bench]"
+	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
 clean:
 	rm -rf out build .pytest_cache .ruff_cache

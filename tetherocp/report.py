@@ -1,0 +1,275 @@
+"""``make reproduce``: every numerical experiment of the paper, with a report.
+
+Runs the periodic orbits, the estimation experiments (dumbbell σ sweep, flexible cases
+1–3) and the closed loops (dumbbell σ sweep, Fig. 9 feedback variants, case 4), writes each
+figure as PNG under ``report/`` and ``report/README.md`` with a table: quantity, paper
+value, ours, ratio, and the command that reproduces it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tetherocp.periodic.orbit import load as load_orbit
+from tetherocp.plots import plot_orbit, plot_run, plt, save
+from tetherocp.scenario import load_scenario
+from tetherocp.simulation import run_scenario
+from tetherocp.simulation.runfile import load_run, save_run
+
+ROOT = Path(__file__).resolve().parent.parent
+PROBLEMS = ROOT / "problems"
+SIGMAS = np.round(np.arange(0.25, 5.0001, 0.25), 2)
+
+
+class Report:
+    """Collects table rows and figures while the experiments run."""
+
+    def __init__(self, out: Path, backend: str, quick: bool) -> None:
+        self.out = out
+        self.runs = out / "runs"
+        self.runs.mkdir(parents=True, exist_ok=True)
+        self.backend = backend
+        self.quick = quick
+        self.rows: list[tuple] = []
+        self.figures: list[tuple[str, str]] = []
+        self.notes: list[str] = []
+
+    def row(self, quantity: str, paper, ours: float, command: str, unit: str = "") -> None:
+        ratio = (ours / paper) if isinstance(paper, int | float) and paper else float("nan")
+        self.rows.append((quantity, paper, ours, ratio, command, unit))
+
+    def figure(self, path: Path, caption: str) -> None:
+        self.figures.append((path.name, caption))
+
+    def scenario(self, name: str, **overrides):
+        sc = load_scenario(PROBLEMS / f"{name}.toml")
+        if self.quick:
+            sc = sc.with_value("run.orbits", min(sc["run"]["orbits"], 1.0))
+            sc = sc.with_value("run.metric_orbits", min(sc["run"]["metric_orbits"], 1.0))
+        for key, value in overrides.items():
+            sc = sc.with_value(key, value)
+        return sc
+
+    def run(self, name: str, tag: str | None = None, **overrides):
+        sc = self.scenario(name, **{k.replace("__", "."): v for k, v in overrides.items()})
+        start = time.perf_counter()
+        result = run_scenario(sc, backend=self.backend)
+        path = self.runs / f"{tag or name}.h5"
+        save_run(result, path)
+        print(f"  {tag or name}: {time.perf_counter() - start:.1f} s", flush=True)
+        return result, path
+
+    def write(self, seconds: float) -> Path:
+        lines = [
+            "# Reproduction of Williams, *Electrodynamic Tethers Under Forced-Current Variations "
+            "Part 2*",
+            "",
+            f"Produced by `make reproduce` ({'quick' if self.quick else 'full'} run, back end "
+            f"`{self.backend}`, {seconds / 60:.1f} min). Every number below is recomputed; "
+            "none is copied from the paper.",
+            "",
+            "| quantity | paper | ours | ours / paper | command |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for quantity, paper, ours, ratio, command, unit in self.rows:
+            p = f"{paper:g} {unit}".strip() if isinstance(paper, int | float) else str(paper)
+            lines.append(f"| {quantity} | {p} | {ours:.6g} {unit} | "
+                         f"{'' if np.isnan(ratio) else f'{ratio:.2f}'} | `{command}` |")
+        if self.notes:
+            lines += ["", "## Notes", ""] + [f"- {n}" for n in self.notes]
+        lines += ["", "## Figures", ""]
+        for name, caption in self.figures:
+            lines += [f"**{caption}**", "", f"![{caption}]({name})", ""]
+        path = self.out / "README.md"
+        path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+        return path
+
+
+def orbits_section(rep: Report) -> None:
+    print("periodic orbits", flush=True)
+    for stem, paper in (("dumbbell_i45_eps1.5", "Fig. 4"), ("dumbbell_i25_eps1.2_var", "Figs. 7-8"),
+                        ("flexible_n8_fig9", "Fig. 9 (unstable)"),
+                        ("flexible_n8_case4", "Fig. 22a")):
+        orbit = load_orbit(ROOT / "solutions" / f"{stem}.h5")
+        for method, stab in orbit.stability.items():
+            rep.row(f"{stem}: max \\|μ\\| ({method})", paper, stab.max_modulus,
+                    f"tetherocp periodic problems/{stem}.toml -o {stem}.h5")
+        png = rep.out / f"orbit_{stem}.png"
+        plot_orbit(orbit, png)
+        rep.figure(png, f"Periodic orbit {stem} ({paper})")
+
+
+def dumbbell_estimation(rep: Report) -> None:
+    print("dumbbell estimation (Figs. 5-6)", flush=True)
+    stds, paths = [], {}
+    sigmas = SIGMAS[::4] if rep.quick else SIGMAS
+    for sigma in sigmas:
+        result, path = rep.run("estimate_dumbbell_fig6", tag=f"fig6_sigma{sigma:g}",
+                               sensors__tension_std_N=float(sigma))
+        m = result.metrics
+        stds.append([m[f"tip_{c}_error_std"] for c in ("x", "y", "z", "dx", "dy", "dz")])
+        paths[sigma] = path
+    stds = np.array(stds)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for sigma in (sigmas[0], sigmas[len(sigmas) // 2], sigmas[-1]):
+        run = load_run(paths[sigma])
+        err = (run["estimate/tip_m"] - run["truth/tip_m"]) / 1e4
+        axes[0].plot(run["time/nu"] / (2 * np.pi), err[:, 1], lw=0.7,
+                     ls="--" if sigma == sigmas[0] else "-", label=f"y, σ = {sigma:g} N")
+    axes[0].set_ylim(-0.1, 0.1)
+    axes[0].set_xlabel("orbits")
+    axes[0].set_ylabel("error of nondimensional tip y")
+    axes[0].legend(fontsize=7)
+    for i, name in enumerate(("x", "y", "z", "x'", "y'", "z'")):
+        axes[1].plot(sigmas, stds[:, i], marker=".", label=name)
+    axes[1].set_xlabel("measurement noise σ, N")
+    axes[1].set_ylabel("std of tip-coordinate error over five orbits")
+    axes[1].legend(fontsize=7)
+    for a in axes:
+        a.grid(alpha=0.3)
+    png = save(fig, rep.out / "fig6_dumbbell_estimation.png")
+    rep.figure(png, "Fig. 6: tip-coordinate errors (a) and their standard deviation vs σ (b)")
+    rep.row("Fig. 6: std of tip x error at σ = 0.25 N", "figure only", stds[0, 0],
+            "tetherocp estimate problems/estimate_dumbbell_fig6.toml -o fig6.h5")
+    rep.row("Fig. 6: std of tip x error at σ = 5 N", "figure only", stds[-1, 0],
+            "tetherocp estimate problems/estimate_dumbbell_fig6.toml --set sensors.tension_std_N=5 "
+            "-o fig6.h5")
+
+
+def flexible_estimation(rep: Report) -> None:
+    print("flexible estimation (cases 1-3, Figs. 18-21)", flush=True)
+    paper = {1: (1.34, 5.00), 2: (2.66, 34.54), 3: (1.50, 8.53)}
+    for case, (tip, mid) in paper.items():
+        name = f"estimate_case{case}"
+        result, path = rep.run(name)
+        m = result.metrics
+        cmd = f"tetherocp estimate problems/{name}.toml -o {name}.h5"
+        rep.row(f"case {case}: subsatellite mean position error, final 4 orbits", tip,
+                m["tip_error_mean_m"], cmd, "m")
+        rep.row(f"case {case}: midpoint mean position error, final 4 orbits", mid,
+                m["midpoint_error_mean_m"], cmd, "m")
+        png = rep.out / f"{name}.png"
+        plot_run(load_run(path), png)
+        rep.figure(png, f"Case {case} (Figs. 18-21): estimates and errors")
+
+
+def dumbbell_closed_loop(rep: Report) -> None:
+    print("dumbbell closed loop (Figs. 7-8)", flush=True)
+    result, path = rep.run("simulate_dumbbell_fig8", tag="fig7_sigma4")
+    m = result.metrics
+    cmd = "tetherocp simulate problems/simulate_dumbbell_fig8.toml -o fig7.h5"
+    rep.row("Fig. 7: mean abs in-plane angle error, σ = 4 N", 0.32, m["theta_error_mean_deg"], cmd,
+            "deg")
+    rep.row("Fig. 7: mean abs out-of-plane angle error, σ = 4 N", 0.34, m["phi_error_mean_deg"],
+            cmd, "deg")
+    rep.row("Fig. 7: fraction of state errors within the 99 % bounds", 0.99,
+            m["within_99_bounds"], cmd)
+    png = rep.out / "fig7_dumbbell_closed_loop.png"
+    plot_run(load_run(path), png)
+    rep.figure(png, "Fig. 7: closed loop with σ = 4 N")
+    fig, ax = plt.subplots(figsize=(7, 5))
+    stable = 0
+    sigmas = SIGMAS[::4] if rep.quick else SIGMAS[::2]
+    for sigma in sigmas:
+        try:
+            res, p = rep.run("simulate_dumbbell_fig8", tag=f"fig8_sigma{sigma:g}",
+                             sensors__tension_std_N=float(sigma))
+        except FloatingPointError as exc:
+            rep.notes.append(f"Fig. 8, σ = {sigma:g} N diverged: {exc}")
+            continue
+        run = load_run(p)
+        tip = run["truth/tip_m"] / 1e3
+        ax.plot(tip[:, 1], tip[:, 2], lw=0.5, label=f"{sigma:g} N")
+        stable += int(res.metrics["tip_deviation_final_m"] < 1000.0)
+    ax.set_xlabel("y, km")
+    ax.set_ylabel("z, km")
+    ax.legend(fontsize=6, ncol=2)
+    ax.grid(alpha=0.3)
+    png = save(fig, rep.out / "fig8_closed_loop_trajectories.png")
+    rep.figure(png, "Fig. 8: closed-loop subsatellite trajectories for several σ")
+    rep.row(f"Fig. 8: closed loops within 1 km of the reference in the last orbit "
+            f"(of {len(sigmas)})", len(sigmas), stable,
+            "tetherocp simulate problems/simulate_dumbbell_fig8.toml --set sensors.tension_std_N=S "
+            "-o fig8.h5")
+
+
+def flexible_feedback(rep: Report) -> None:
+    print("flexible exact feedback (Figs. 9-17)", flush=True)
+    for name, caption in (("simulate_fig9_libration_only", "Fig. 10: libration-only feedback"),
+                          ("simulate_fig9_exact", "Figs. 11-14: libration + lateral feedback"),
+                          ("simulate_fig9_shape", "Figs. 15-17: shape disturbance")):
+        try:
+            result, path = rep.run(name)
+        except FloatingPointError as exc:
+            rep.notes.append(f"{name} diverged: {exc}")
+            continue
+        m = result.metrics
+        cmd = f"tetherocp simulate problems/{name}.toml -o {name}.h5"
+        rep.row(f"{caption}: midpoint deviation from the reference, last orbit",
+                "large" if "libration_only" in name else "small", m["midpoint_deviation_final_m"],
+                cmd, "m")
+        rep.row(f"{caption}: tip deviation from the reference, last orbit",
+                "large" if "libration_only" in name else "small", m["tip_deviation_final_m"], cmd,
+                "m")
+        png = rep.out / f"{name}.png"
+        plot_run(load_run(path), png)
+        rep.figure(png, caption)
+
+
+def case4(rep: Report) -> None:
+    print("case 4 (Figs. 22-25)", flush=True)
+    conv = {}
+    for mode in ("exact", "filtered"):
+        name = f"simulate_case4_{mode}"
+        result, path = rep.run(name)
+        m = result.metrics
+        cmd = f"tetherocp simulate problems/{name}.toml -o {name}.h5"
+        conv[mode] = m["current_convergence_orbits"]
+        rep.row(f"case 4 ({mode}): orbits until the current stays within 5 % of the reference",
+                3.0 if mode == "exact" else 6.0, conv[mode], cmd, "orbits")
+        if mode == "filtered":
+            rep.row("case 4: subsatellite mean position error", 1.32, m["tip_error_mean_m"], cmd, "m")
+            rep.row("case 4: midpoint mean position error", 6.53, m["midpoint_error_mean_m"], cmd,
+                    "m")
+        png = rep.out / f"{name}.png"
+        plot_run(load_run(path), png)
+        rep.figure(png, f"Case 4 with {mode} feedback (Figs. 22-25)")
+
+
+SECTIONS = {
+    "orbits": orbits_section,
+    "dumbbell-estimation": dumbbell_estimation,
+    "flexible-estimation": flexible_estimation,
+    "dumbbell-closed-loop": dumbbell_closed_loop,
+    "flexible-feedback": flexible_feedback,
+    "case4": case4,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: ``python -m tetherocp.report [--quick] [--out report]``."""
+    parser = argparse.ArgumentParser(prog="python -m tetherocp.report",
+                                     description="Run every experiment of the paper and write "
+                                     "report/README.md with the figures.")
+    parser.add_argument("--out", default=str(ROOT / "report"), help="output folder")
+    parser.add_argument("--quick", action="store_true", help="one orbit per run, fewer σ")
+    parser.add_argument("--backend", default="vm", choices=("vm", "c", "auto"))
+    parser.add_argument("--only", nargs="*", choices=list(SECTIONS), help="run these sections")
+    args = parser.parse_args(argv)
+    rep = Report(Path(args.out), args.backend, args.quick)
+    start = time.perf_counter()
+    for name, section in SECTIONS.items():
+        if args.only and name not in args.only:
+            continue
+        section(rep)
+    path = rep.write(time.perf_counter() - start)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
