@@ -147,3 +147,27 @@ def compute_metrics(result: RunResult) -> dict[str, float]:
         out["current_convergence_orbits"] = current_convergence_orbits(
             result.nu, result.u, result.u_ref)
     return out
+
+
+def deviation_per_orbit(result: RunResult) -> dict[str, np.ndarray]:
+    """Largest distance of the truth's tip and midpoint from the reference, per orbit, m.
+
+    Returns
+    -------
+    dict
+        ``tip`` and ``midpoint``: arrays with one entry per completed orbit.
+    """
+    exp = result.experiment
+    ref = exp.reference
+    if ref is None:
+        raise ValueError("the run has no reference orbit")
+    xr = ref.interpolate(result.nu)
+    pos = positions(result)
+    dev_tip = np.linalg.norm(pos["tip_true"] - mapped(ref.problem.model.tip, xr), axis=1)
+    dev_mid = np.linalg.norm(pos["mid_true"] - mapped(ref.problem.model.midpoint, xr), axis=1)
+    orbit_index = np.floor(result.nu / (2 * np.pi) + 1e-9).astype(int)
+    done = int(orbit_index[-1])
+    return {
+        "tip": np.array([dev_tip[orbit_index == k].max() for k in range(done)]),
+        "midpoint": np.array([dev_mid[orbit_index == k].max() for k in range(done)]),
+    }
