@@ -190,10 +190,10 @@ def test_unreadable_file(tmp_path):
 def test_cli_prints_the_reason_and_exits_2(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text(_edit(GOOD, "length_m = 10000.0", "length_m = -5.0"))
-    assert main(["demo", str(bad), "--out", str(tmp_path)]) == 2
+    assert main(["periodic", str(bad), "-o", str(tmp_path / "o.h5")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "length_m = -5.0 is not allowed" in err[0]
-    assert not list(tmp_path.glob("*.png"))
+    assert not list(tmp_path.glob("*.h5"))
 
 
 def test_version():

@@ -23,17 +23,11 @@ class CommandError(RuntimeError):
 
 
 def _cmd_demo(args) -> int:
-    from tetherocp.demo import DEFAULT_PROBLEM, run_demo
+    from tetherocp.demo import DEFAULT_SCENARIO, print_summary, run_demo
 
-    problem = load_problem(args.problem or DEFAULT_PROBLEM)
-    summary = run_demo(problem, out_dir=args.out, orbits=args.orbits)
-    print(f"tetherocp demo: {summary['model']}")
-    print(f"  propagated {summary['orbits']:g} orbits open loop in {summary['propagation_s']:.2f} s")
-    print(f"  tip excursion: in-plane {summary['tip_in_plane_max_m']:.1f} m, "
-          f"out-of-plane {summary['tip_out_of_plane_max_m']:.1f} m")
-    print(f"  largest bow of the midpoint off the chord: {summary['midpoint_bow_max_m']:.2f} m")
-    print(f"  Jacobi integral change (work of the current): {summary['jacobi_change']:.4g}")
-    print(f"  figure: {summary['figure']}")
+    summary = run_demo(args.scenario or DEFAULT_SCENARIO, out_dir=args.out, orbits=args.orbits,
+                       progress=not args.quiet)
+    print_summary(summary)
     return 0
 
 
@@ -185,12 +179,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "demo", help="run the built-in default job",
-        description="Propagate the paper's Fig. 9 flexible tether (or PROBLEM) open loop "
-        "from the local vertical, print a summary and write a figure under OUT.",
+        description="Solve the paper's Fig. 9 periodic orbit with its Floquet stability, store "
+        "it as HDF5, run a short closed loop around it (SR-UKF on the tension sensor and the "
+        "subsatellite GPS feeding energy-rate control of the current), and write the figures "
+        "and a summary under OUT.",
     )
-    p.add_argument("problem", nargs="?", help="problem TOML (default: flexible_n8_fig9)")
+    p.add_argument("scenario", nargs="?",
+                   help="closed-loop scenario TOML (default: problems/demo_fig9_filtered.toml)")
     p.add_argument("--out", default="out", help="output folder (default: out)")
-    p.add_argument("--orbits", type=float, default=3.0, help="duration in orbits (default 3)")
+    p.add_argument("--orbits", type=float, help="override the scenario's duration, orbits")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser(

@@ -34,7 +34,6 @@ from tetherocp.fourier import FourierSeries
 from tetherocp.models import TetherModel
 from tetherocp.problem import CurrentLaw
 
-
 #: Sign of the lateral term relative to Eq. (15) as printed (see the module notes).
 LATERAL_SIGN = -1.0
 

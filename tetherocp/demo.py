@@ -1,4 +1,9 @@
-"""The built-in default job: the Fig. 9 tether propagated open loop."""
+"""The built-in default job (``make demo``).
+
+Solves the paper's Fig. 9 periodic orbit with its Floquet stability, stores it as HDF5,
+runs a short closed loop around it — SR-UKF on the end-point sensors feeding energy-rate
+control of the current — and writes the figures and a one-screen summary under ``out/``.
+"""
 
 from __future__ import annotations
 
@@ -7,55 +12,92 @@ from pathlib import Path
 
 import numpy as np
 
-from tetherocp.models import propagate
-from tetherocp.plots import plot_tip_midpoint
-from tetherocp.problem import Problem, load_problem
+from tetherocp.periodic.orbit import PeriodicOrbit, solve
+from tetherocp.plots import plot_orbit, plot_run
+from tetherocp.scenario import load_scenario
+from tetherocp.simulation import run_scenario
+from tetherocp.simulation.metrics import deviation_per_orbit
+from tetherocp.simulation.runfile import load_run, save_run
 
-DEFAULT_PROBLEM = Path(__file__).resolve().parent.parent / "problems" / "flexible_n8_fig9.toml"
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_SCENARIO = ROOT / "problems" / "demo_fig9_filtered.toml"
 
 
-def run_demo(problem: Problem | None = None, out_dir: str | Path = "out", orbits: float = 3.0,
-             samples_per_orbit: int = 400) -> dict:
-    """Propagate ``problem`` open loop from the local vertical and plot the motion.
+def run_demo(scenario_path: str | Path = DEFAULT_SCENARIO, out_dir: str | Path = "out",
+             orbits: float | None = None, nodes: int = 150, progress: bool = True) -> dict:
+    """Solve the reference orbit, run the closed loop, write files under ``out_dir``.
 
     Parameters
     ----------
-    problem : Problem, optional
-        Defaults to ``problems/flexible_n8_fig9.toml``.
+    scenario_path : str or pathlib.Path
+        Closed-loop scenario (default ``problems/demo_fig9_filtered.toml``); its problem's
+        periodic orbit is solved afresh and used as the reference.
     out_dir : str or pathlib.Path
-        Folder for the figure.
-    orbits : float
-        Duration in orbits.
-    samples_per_orbit : int
-        Output samples per orbit.
+        Output folder.
+    orbits : float, optional
+        Override the scenario's duration, orbits.
+    nodes : int
+        Polynomial degree of the orbit.
+    progress : bool
+        Show a progress bar during the closed loop.
 
     Returns
     -------
     dict
-        Summary figures (amplitudes in m, timings in s) and the figure path.
+        The summary figures and the paths written.
     """
-    problem = problem or load_problem(DEFAULT_PROBLEM)
-    model = problem.model
-    nu = np.linspace(0.0, 2 * np.pi * orbits, int(samples_per_orbit * orbits) + 1)
+    out = Path(out_dir)
+    scenario = load_scenario(scenario_path)
+    if orbits is not None:
+        scenario = scenario.with_value("run.orbits", orbits)
+        scenario = scenario.with_value("run.metric_orbits", min(orbits, scenario["run"]["metric_orbits"]))
+    problem = scenario.problem
     start = time.perf_counter()
-    states = propagate(model.rhs, model.equilibrium(), nu, problem.current.function)
-    seconds = time.perf_counter() - start
-    tip = np.array(model.tip.map(len(nu))(states.T)[0]).T
-    mid = np.array(model.midpoint.map(len(nu))(states.T)).T
-    chord = tip / 2
-    figure = plot_tip_midpoint(
-        nu, tip, mid, Path(out_dir) / "demo_tip_midpoint.png",
-        title=f"{problem.name}: open loop from the local vertical",
-    )
-    jacobi = np.array(model.jacobi.map(len(nu))(states.T)).ravel()
+    orbit: PeriodicOrbit = solve(problem, nodes=nodes)
+    orbit_seconds = time.perf_counter() - start
+    orbit_path = orbit.save(out / f"{problem.name}_orbit.h5")
+    orbit_png = plot_orbit(orbit, out / f"{problem.name}_orbit.png")
+
+    result = run_scenario(scenario, progress=progress, reference=orbit)
+    run_path = save_run(result, out / f"{scenario.name}.h5")
+    run_png = plot_run(load_run(run_path), out / f"{scenario.name}.png")
+    dev = deviation_per_orbit(result) if result.nu[-1] >= 2 * np.pi else None
     return {
         "problem": problem.name,
-        "model": repr(model),
-        "orbits": orbits,
-        "propagation_s": seconds,
-        "tip_in_plane_max_m": float(np.max(np.abs(tip[:, 1]))),
-        "tip_out_of_plane_max_m": float(np.max(np.abs(tip[:, 2]))),
-        "midpoint_bow_max_m": float(np.max(np.linalg.norm(mid - chord, axis=1))),
-        "jacobi_change": float(jacobi[-1] - jacobi[0]),
-        "figure": str(figure),
+        "model": repr(problem.model),
+        "orbit_status": orbit.status,
+        "orbit_seconds": orbit_seconds,
+        "multipliers": {k: s.max_modulus for k, s in orbit.stability.items()},
+        "amplitudes": orbit.amplitudes_deg(),
+        "scenario": scenario.name,
+        "metrics": result.metrics,
+        "deviation_per_orbit": dev,
+        "files": [str(orbit_path), str(orbit_png), str(run_path), str(run_png)],
     }
+
+
+def print_summary(s: dict) -> None:
+    """One screen of text about a :func:`run_demo` result."""
+    m = s["metrics"]
+    print(f"tetherocp demo — {s['model']}")
+    print(f"1. periodic orbit of {s['problem']}: {s['orbit_status']} in {s['orbit_seconds']:.1f} s "
+          "(LGL, N = 150, with stability)")
+    for method, mu in s["multipliers"].items():
+        print(f"     largest Floquet multiplier |μ| by {method}: {mu:.7f}"
+              f"{'  (unstable)' if mu > 1 else ''}")
+    a = s["amplitudes"]
+    print(f"     tip libration amplitude: in-plane {a['in_plane_deg']:.2f} deg, out-of-plane "
+          f"{a['out_of_plane_deg']:.2f} deg")
+    print(f"2. closed loop '{s['scenario']}': {m['orbits']:.2f} orbits in {m['wall_seconds']:.1f} s, "
+          f"{int(m['updates'])} measurement updates, {int(m['fallbacks'])} fallbacks")
+    print(f"     estimation error (mean, final part): subsatellite {m['tip_error_mean_m']:.2f} m, "
+          f"tether midpoint {m['midpoint_error_mean_m']:.2f} m (midpoint never measured)")
+    if "within_99_bounds" in m:
+        print(f"     {100 * m['within_99_bounds']:.1f} % of the state errors within the filter's "
+              "99 % bounds")
+    if s["deviation_per_orbit"] is not None:
+        print(f"     tip distance from the reference, largest per orbit: "
+              f"{', '.join(f'{v:.0f}' for v in s['deviation_per_orbit']['tip'])} m")
+    print("3. files:")
+    for f in s["files"]:
+        print(f"     {f}")
