@@ -3,8 +3,13 @@
 Oracles: the analytic periodic solution and monodromy of a forced linear oscillator;
 for the forced damped Duffing oscillator, an independent 1e-12 integration of the orbit
 and of its variational equations, and Liouville's formula det(Phi(T)) = exp(-c T) (the
-trace of the Jacobian is the constant -c). Tolerances are stated with their reason.
+trace of the Jacobian is the constant -c); for the monodromy, y' = i w y (exact
+amplification 1 for every w) and, for the flexible n = 8 Fig. 9 orbit whose lateral modes
+the orbit's grid does not resolve, the integrated monodromy at node counts where the
+global scheme failed. Tolerances are stated with their reason.
 """
+
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -18,6 +23,7 @@ from tetherocp.periodic import (
     floquet_multipliers,
     monodromy_by_integration,
 )
+from tetherocp.periodic.family import family_parameters
 
 TWO_PI = 2 * np.pi
 SOLVERS = ["ipopt", "newton"]
@@ -176,12 +182,147 @@ def test_multipliers_converge_with_node_count(duffing_reference):
         res = pc.solve(np.zeros(2), [F_D])
         assert res.success, (n, res.status)
         errs[n] = np.max(np.abs(floquet_multipliers(pc.monodromy(res.x, [F_D])) - mu_ref))
-    # Spectral convergence (analytic orbit): observed 2e-2, 3e-5, 1e-11, 1e-11. Each
-    # doubling must gain >= 100x until the ~1e-11 floor of the integrated reference.
+    # Spectral convergence (analytic orbit): observed 7e-3, 2e-6, 1e-11, 9e-12 (the
+    # monodromy is resolved on its own grid, so this is the orbit polynomial's error).
+    # Each doubling must gain >= 100x until the ~1e-11 floor of the integrated reference.
     assert errs[40] < 1e-2 * errs[20]
     assert errs[80] < 1e-9
     assert errs[150] < 1e-9
     assert errs[20] > 1e-4  # coarse grid visibly under-resolved: the study is not vacuous
+
+
+# --------------------------------------------------------------------------- monodromy
+def rotation(second_order: bool):
+    """y' = i w y as a real system: (u, v) rotating at w, or u'' = -w^2 u; p = [w]."""
+    x = ca.SX.sym("x", 2)
+    nu = ca.SX.sym("nu")
+    p = ca.SX.sym("p", 1)
+    if second_order:  # A = [[0, 1], [-w^2, 0]]: the q-eliminated path
+        xdot = ca.vertcat(x[1], -p[0] ** 2 * x[0])
+    else:  # A = [[0, -w], [w, 0]]: the general path
+        xdot = ca.vertcat(-p[0] * x[1], p[0] * x[0])
+    return ca.Function("rotation", [x, nu, p], [xdot])
+
+
+def rotation_exact(w, second_order: bool):
+    c, s = np.cos(TWO_PI * w), np.sin(TWO_PI * w)
+    if second_order:
+        return np.array([[c, s / w], [-w * s, c]])
+    return np.array([[c, -s], [s, c]])
+
+
+# Under-resolved (w pi / N > ~0.76 at N = 150, i.e. w > 36) and resolved frequencies,
+# none an integer or half-integer (the exact multipliers exp(+-2 pi i w) stay apart).
+W_UNDER = [40.3, 46.4, 54.45, 61.08, 64.6, 90.7, 124.4]
+W_RESOLVED = [0.37, 1.73, 7.3, 19.9, 27.6]
+
+
+def test_lobatto_integration_matrix_is_exact():
+    from tetherocp.periodic.collocation import lobatto_integration_matrix
+    from tetherocp.periodic.lgl import lgl
+
+    tau, q = lobatto_integration_matrix(10)
+    np.testing.assert_array_equal(tau, lgl(10).tau)
+    # Row k integrates the interpolant from -1 to tau_k: exact for degree <= 10 (and the
+    # last row is the LGL quadrature); round-off of sums of O(1) terms: 1e-14.
+    for d in range(11):
+        np.testing.assert_allclose(q @ tau**d, (tau ** (d + 1) - (-1.0) ** (d + 1)) / (d + 1),
+                                   rtol=0, atol=1e-14)
+    np.testing.assert_allclose(q[-1], lgl(10).weights, rtol=0, atol=1e-15)
+    assert np.all(q[0] == 0)
+
+
+@pytest.mark.parametrize("second_order", [False, True])
+def test_monodromy_amplification_oracle(second_order):
+    # y' = i w y: the exact amplification over one period is |y(2 pi)| / |y(0)| = 1 for
+    # every w, so the monodromy's largest |mu| must be 1 whatever the resolution.
+    pc = PeriodicCollocation(rotation(second_order), 2, nodes=150, n_param=1)
+    assert pc._second_order == second_order
+    x0 = np.zeros((151, 2))  # linear system: the "orbit" does not matter
+    for w in W_RESOLVED + W_UNDER:
+        m = pc.monodromy(x0, [w])
+        stats = pc.last_monodromy_stats
+        assert stats["method"] == "segmented" and stats["error_estimate"] <= 1e-12
+        # Lobatto IIIA's stability function is a diagonal Pade approximant, |R(iy)| = 1:
+        # the modulus is exact to round-off of K ~ 10..500 products of 2x2 matrices.
+        assert np.max(np.abs(floquet_multipliers(m))) == pytest.approx(1.0, abs=1e-12), w
+        # ... and the phase too: relative 1e-12 target; 1e-10 leaves a factor 100.
+        exact = rotation_exact(w, second_order)
+        np.testing.assert_allclose(m, exact, rtol=0, atol=1e-10 * np.max(np.abs(exact)),
+                                   err_msg=f"w = {w}")
+    # The diagnosis: the global scheme (orbit's nodes, node 0's rows dropped) is exact for
+    # resolved modes but multiplies under-resolved ones by a factor that swings with w
+    # (observed at N = 150: 0.73 at w = 46.4, 8.1 at w = 61.08, 0.02 at w = 124.4): the
+    # cause of the spurious multipliers of the flexible tether.
+    for w in W_RESOLVED:
+        amp = np.max(np.abs(floquet_multipliers(pc.monodromy(x0, [w], method="global"))))
+        assert amp == pytest.approx(1.0, abs=1e-10), w
+    amps = [np.max(np.abs(floquet_multipliers(pc.monodromy(x0, [w], method="global"))))
+            for w in W_UNDER]
+    assert max(amps) > 2.0 and min(amps) < 0.5
+
+
+def test_segmented_monodromy_elimination_and_check():
+    rhs = duffing()
+    pc = PeriodicCollocation(rhs, 2, nodes=80, n_param=1)
+    assert pc._second_order  # x = [x, x'] with A = [[0, 1], [., .]]
+    res = pc.solve(np.zeros(2), [F_D])
+    m_fast = pc.monodromy(res.x, [F_D])
+    stats = dict(pc.last_monodromy_stats)
+    pc._second_order = False  # same equations without eliminating the q stages
+    m_full = pc.monodromy(res.x, [F_D])
+    # The elimination is exact algebra: the two agree to round-off.
+    np.testing.assert_allclose(m_fast, m_full, rtol=0, atol=1e-13)
+    assert stats["segments"] % 2 == 0 and stats["degree"] == 10
+    # The K and K/2 results differ by the K/2 result's error (~4^m times the K one's).
+    assert stats["error_estimate"] == pytest.approx(stats["check_difference"] / (4.0**10 - 1))
+    assert stats["error_estimate"] <= 1e-12
+    # A looser tol takes fewer sub-intervals.
+    pc.monodromy(res.x, [F_D], tol=1e-6)
+    assert pc.last_monodromy_stats["segments"] < stats["segments"]
+    with pytest.raises(ValueError, match="method"):
+        pc.monodromy(res.x, [F_D], method="shooting")
+
+
+@pytest.fixture(scope="module")
+def fig9_orbit():
+    """The flexible n = 8 Fig. 9 orbit at N = 150 and its integrated monodromy."""
+    import tetherocp
+    from tetherocp.periodic import orbit
+
+    problem = tetherocp.load_problem(Path(__file__).resolve().parent.parent / "problems"
+                                     / "flexible_n8_fig9.toml")
+    orb = orbit.solve(problem, 150, stability=())
+    p = family_parameters(problem)
+    m_int = monodromy_by_integration(orbit.collocation_for(problem, 150).rhs, orb.x[0], p)
+    return problem, orb, p, m_int
+
+
+def _set_distance(a, b):
+    """Hausdorff distance of two multiplier sets (no pairing by sort order needed)."""
+    d = np.abs(a[:, None] - b[None, :])
+    return max(np.max(np.min(d, axis=1)), np.max(np.min(d, axis=0)))
+
+
+def test_flexible_fig9_multipliers_at_every_node_count(fig9_orbit):
+    # The case that failed: with the global scheme max |mu| was 1.0011651 at N = 140 but
+    # 1.10, 1.47, 1.026, 3.8 at N = 145, 150, 155, 160 (lateral modes up to |eig A| = 65,
+    # under-resolved). Each N re-solves the orbit from the N = 150 one.
+    from tetherocp.periodic import orbit
+
+    problem, orb, p, m_int = fig9_orbit
+    mu_int = floquet_multipliers(m_int)
+    for n in (140, 145, 150, 155, 160):
+        colloc = orbit.collocation_for(problem, n)
+        res = colloc.solve(orb.interpolate(colloc.nu), p)
+        assert res.success, (n, res.status)
+        mu = floquet_multipliers(colloc.monodromy(res.x, p))
+        # DOP853 at 1e-12 is accurate to ~1e-10 in these multipliers (measured against a
+        # converged segmented reference), the orbits at these N agree to ~1e-11 and the
+        # segmented monodromy's target is 1e-12: 1e-8 is a wide margin that a spurious
+        # multiplier (the global scheme's were >= 2e-2 off) misses by far.
+        assert _set_distance(mu, mu_int) < 1e-8, n
+        assert abs(mu[0]) == pytest.approx(1.0011651, abs=1e-7)
 
 
 # --------------------------------------------------------------------------- Jacobians
@@ -226,8 +367,8 @@ def test_assembled_jacobian_matches_ad(solver):
 
 
 def test_dropping_node0_rows_makes_newton_and_monodromy_consistent():
-    # Why node 0's rows are dropped: the periodic Jacobian J differs from the monodromy
-    # (initial-value) matrix K only in the wrap column block, so by the matrix determinant
+    # Why node 0's rows are dropped: the periodic Jacobian J differs from the "global"
+    # monodromy's (initial-value) matrix K only in the wrap column block, so by the matrix determinant
     # lemma det J = det K det(I - Phi_N) exactly, at any point (not only on an orbit):
     # J is singular exactly when the collocated monodromy has a multiplier 1.
     rhs = duffing()
@@ -238,7 +379,8 @@ def test_dropping_node0_rows_makes_newton_and_monodromy_consistent():
     a = np.array(pc._f_jac(z.T, [0.8])[1])
     sign_j, logdet_j = np.linalg.slogdet(pc._assemble(pc._d_per, a))
     sign_k, logdet_k = np.linalg.slogdet(pc._assemble(pc._d_ivp, a))
-    sign_m, logdet_m = np.linalg.slogdet(np.eye(2) - pc.monodromy(x_nodes, [0.8]))
+    phi_n = pc.monodromy(x_nodes, [0.8], method="global")
+    sign_m, logdet_m = np.linalg.slogdet(np.eye(2) - phi_n)
     assert sign_j == sign_k * sign_m
     # log-determinants of ~24x24 matrices with entries up to ~N^2: round-off ~1e-12.
     assert logdet_j == pytest.approx(logdet_k + logdet_m, abs=1e-9)

@@ -12,6 +12,8 @@ import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from tetherocp.kernel import Kernel
+
 __all__ = ["floquet_exponents", "floquet_multipliers", "monodromy_by_integration"]
 
 
@@ -108,10 +110,12 @@ def monodromy_by_integration(
         Integrator tolerances (applied to all ``nx + nx^2`` states).
     method : {"dop853", "cvodes"}, optional
         ``"dop853"``: SciPy's explicit 8th-order Dormand–Prince with ``f`` and ``A``
-        evaluated by one CasADi Function per stage and ``A Phi`` in NumPy (cheap per
-        step even for 1056 states). ``"cvodes"``: CasADi's CVODES (Adams, functional
-        iteration: the variational system is not stiff for these models, and a Newton
-        iteration on 1056 states would dominate the cost).
+        evaluated by one buffer-bound CasADi Function per stage and ``A Phi`` in NumPy
+        (cheap per step even for 1056 states: about 2 s for the 32-state Fig. 9 orbit,
+        22,700 stages, multipliers accurate to 1e-10). ``"cvodes"``: CasADi's CVODES
+        (Adams, functional iteration: the variational system is not stiff for these
+        models, and a Newton iteration on 1056 states would dominate the cost); about as
+        fast on the Fig. 9 orbit but 5x less accurate at the same tolerances.
     return_final_state : bool, optional
         Also return ``x(T)`` (equal to ``x0`` on a periodic orbit).
 
@@ -136,12 +140,16 @@ def monodromy_by_integration(
     x, nu, ps, f, a = _augmented_functions(rhs, nx, n_param)
 
     if method == "dop853":
-        fa = ca.Function("f_and_A", [x, nu, ps], [f, ca.densify(a)])
+        # Buffer-bound evaluation: the DM <-> NumPy conversions of a plain call cost
+        # about as much as evaluating f and A.
+        fa = Kernel(ca.Function("f_and_A", [x, nu, ps], [f, ca.densify(a)]))
 
         def ode(t, y):
             fv, av = fa(y[:nx], t, p)
-            phi = y[nx:].reshape(nx, nx)
-            return np.concatenate([np.asarray(fv).ravel(), (np.asarray(av) @ phi).ravel()])
+            out = np.empty_like(y)
+            out[:nx] = fv
+            np.matmul(av, y[nx:].reshape(nx, nx), out=out[nx:].reshape(nx, nx))
+            return out
 
         y0 = np.concatenate([x0, np.eye(nx).ravel()])
         sol = solve_ivp(ode, (0.0, float(period)), y0, method="DOP853", rtol=rtol, atol=atol)
@@ -151,10 +159,17 @@ def monodromy_by_integration(
         x_end = y_end[:nx]
         phi_end = y_end[nx:].reshape(nx, nx)
     elif method == "cvodes":
-        sym = type(x)
-        phi = sym.sym("Phi", nx, nx)
-        ode = ca.vertcat(f, ca.vec(ca.mtimes(a, phi)))
-        dae = {"x": ca.vertcat(x, ca.vec(phi)), "p": ps, "t": nu, "ode": ode}
+        # f and A in one (SX) Function, A Phi as an MX product of dense matrices: CasADi
+        # then multiplies with a compiled dense loop, instead of running nx^3
+        # multiply-adds of an SX expression through the virtual machine (2x faster).
+        fa = ca.Function("f_and_A", [x, nu, ps], [f, ca.densify(a)])
+        xm = ca.MX.sym("x", nx)
+        num = ca.MX.sym("nu")
+        pm = ca.MX.sym("p", n_param)
+        phi = ca.MX.sym("Phi", nx, nx)
+        fm, am = fa(xm, num, pm)
+        ode = ca.vertcat(fm, ca.vec(ca.mtimes(am, phi)))
+        dae = {"x": ca.vertcat(xm, ca.vec(phi)), "p": pm, "t": num, "ode": ode}
         opts = {
             "abstol": atol, "reltol": rtol, "max_num_steps": 1_000_000,
             "linear_multistep_method": "adams", "nonlinear_solver_iteration": "functional",
