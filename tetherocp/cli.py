@@ -48,6 +48,25 @@ def _cmd_periodic(args) -> int:
     return 0
 
 
+def _cmd_continue(args) -> int:
+    from tetherocp.periodic.continuation import continue_orbit
+    from tetherocp.periodic.orbit import SolveError
+
+    problem = load_problem(args.problem)
+    try:
+        branch = continue_orbit(problem, args.param, args.to, steps=args.steps, nodes=args.nodes,
+                                method=args.method, guess=args.guess, progress=not args.quiet)
+    except SolveError as exc:
+        raise CommandError(str(exc)) from None
+    branch.save(args.output)
+    branch.print_summary()
+    reached = branch.points[-1].value
+    if (reached - args.to) * (args.to - branch.points[0].value) < -1e-12 * max(1.0, abs(args.to)):
+        print(f"note: the branch ended at {args.param} = {reached:.6g} before reaching {args.to:g}")
+    print(f"wrote {args.output}")
+    return 0
+
+
 def _print_stability(orbit) -> None:
     import numpy as np
 
@@ -204,6 +223,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-integration", action="store_true",
                    help="skip the integrated monodromy (faster for large n)")
     p.set_defaults(func=_cmd_periodic)
+
+    p = sub.add_parser(
+        "continue", help="continue a periodic orbit in one parameter",
+        description="Follow the problem's periodic orbit as one parameter moves to VALUE, "
+        "computing the Floquet multipliers at every point and locating where the largest "
+        "|μ| crosses 1 and where the branch folds. Natural-parameter steps by default; "
+        "--method arclength follows folds (pseudo-arclength, dense bordered Newton).",
+    )
+    p.add_argument("problem", help="problem TOML (the start of the branch)")
+    p.add_argument("--param", required=True,
+                   help="current.mean_A, current.amplitude_A, current.mean_eps, "
+                   "current.amplitude_eps, orbit.inclination_deg or orbit.perigee_deg")
+    p.add_argument("--to", type=float, required=True, help="target value, in the key's unit")
+    p.add_argument("--steps", type=int, default=20, help="number of steps (default 20)")
+    p.add_argument("--nodes", type=int, default=150, help="polynomial degree N (default 150)")
+    p.add_argument("--method", choices=("natural", "arclength"), default="natural")
+    p.add_argument("--guess", help="orbit HDF5 to start from")
+    p.add_argument("-o", "--output", required=True, help="output branch HDF5 file")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_continue)
 
     p = sub.add_parser("show", help="summarise an HDF5 file (orbit, branch or run)",
                        description="Print the problem, solver status, multipliers and "

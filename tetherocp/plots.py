@@ -161,3 +161,26 @@ def plot_run(run, path) -> Path:
         a.grid(alpha=0.3)
     fig.suptitle(f"{run.attrs.get('scenario_name', '')} ({run.attrs.get('mode', '')})")
     return save(fig, path)
+
+
+def plot_branch(branch, path) -> Path:
+    """max |μ| and libration amplitudes against the continuation parameter, with events."""
+    values = branch.values
+    fig, axes = plt.subplots(2, 1, figsize=(7, 7), sharex=True)
+    axes[0].plot(values, branch.max_moduli, marker=".")
+    axes[0].axhline(1.0, color="0.5", lw=0.8, ls="--")
+    axes[0].set_ylabel("max |μ|")
+    axes[1].plot(values, [p.amplitude_in_deg for p in branch.points], marker=".", label="in-plane")
+    axes[1].plot(values, [p.amplitude_out_deg for p in branch.points], marker=".",
+                 label="out-of-plane")
+    axes[1].set_ylabel("tip-line amplitude, deg")
+    axes[1].set_xlabel(branch.key)
+    axes[1].legend()
+    for ev in branch.events:
+        for ax in axes:
+            ax.axvline(ev.value, color="r" if ev.kind == "stability" else "k", lw=0.8, ls=":")
+        axes[0].annotate(ev.kind, (ev.value, 1.0), fontsize=7, rotation=90, va="bottom")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{branch.problem.name}: branch in {branch.key} ({branch.method})")
+    return save(fig, path)

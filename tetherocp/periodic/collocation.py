@@ -685,6 +685,52 @@ class PeriodicCollocation:
         j4[ik, :, ik, :] -= self._h * blocks
         return jac
 
+    def unknowns_from(self, x_nodes: np.ndarray) -> np.ndarray:
+        """The solver's unknowns (nodes 1..N, shape (N, nx)) from nodal states (N+1, nx)."""
+        return self._unknowns(self._check_x(x_nodes, "x_nodes"))
+
+    def nodes_from(self, z: np.ndarray) -> np.ndarray:
+        """Nodal states (N+1, nx) from the unknowns (N, nx); node 0 repeats node N."""
+        return self._nodes_from(np.asarray(z, dtype=float).reshape(self.n, self.nx))
+
+    def linearization(self, x_nodes: np.ndarray, p=None):
+        """Imposed residual and its exact Jacobians at ``x_nodes``, for bordered solvers.
+
+        Parameters
+        ----------
+        x_nodes : numpy.ndarray, shape (N + 1, nx)
+            Nodal states (X_0 is taken equal to X_N).
+        p : array_like, shape (n_param,)
+            Parameters.
+
+        Returns
+        -------
+        r : numpy.ndarray, shape (N nx,)
+            Residual of nodes 1..N, node-major (the unknowns' order).
+        jac_z : numpy.ndarray, shape (N nx, N nx)
+            Dense ∂r/∂z.
+        jac_p : numpy.ndarray, shape (N nx, n_param)
+            ∂r/∂p.
+        """
+        p = _as_param(p, self.n_param)
+        zmat = self.unknowns_from(x_nodes)
+        if not hasattr(self, "_f_jac_p"):
+            args = self._jac_node.mx_in()
+            jac_p_map = ca.Function("jac_p_node", args,
+                                    [self._jac_node(*args)[1]]).map(self.n, "serial")
+            z = ca.MX.sym("X", self.nx, self.n)
+            pp = ca.MX.sym("p", self.n_param)
+            nu_row = ca.DM(self.nu[1:]).T
+            self._f_jac_p = ca.Function(
+                "colloc_jac_p", [z, pp],
+                [ca.densify(jac_p_map(z, nu_row, ca.repmat(pp, 1, self.n)))])
+        r_dm, a_dm = self._f_jac(zmat.T, p)
+        jac_z = self._assemble(self._d_per, np.asarray(a_dm))
+        ap = np.asarray(self._f_jac_p(zmat.T, p))  # (nx, N·n_param): node k's block
+        jac_p = -self._h * ap.reshape(self.nx, self.n, self.n_param).transpose(1, 0, 2)
+        return (np.asarray(r_dm).T.ravel(), jac_z,
+                jac_p.reshape(self.n * self.nx, self.n_param))
+
     def residual(self, x_nodes: np.ndarray, p=None) -> np.ndarray:
         """Collocation residual ``D X - (T/2) f(X, nu)`` at all nodes.
 
