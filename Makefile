@@ -17,7 +17,7 @@ SOLUTIONS = dumbbell_i45_eps1.5 dumbbell_i25_eps1.2_var flexible_n8_fig9 flexibl
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[test]"
+	$(PY) -m pip install --quiet -e ".[test,sweep]"
 	rm -f $(VENV)/.installed-* && touch $(STAMP)
 
 install: $(STAMP)
@@ -50,7 +50,7 @@ reproduce-quick: $(STAMP)
 
 ## bench: benchmark scripts, each printing figures beside a peer's
 bench: $(STAMP)
-	$(PY) -m pip install --quiet -e ".[test,bench]"
+	$(PY) -m pip install --quiet -e ".[test,sweep,bench]"
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
 clean:

@@ -114,6 +114,11 @@ def _cmd_show(args) -> int:
         for key, value in sorted(run.metrics.items()):
             print(f"  {key}: {value:.6g}")
         return 0
+    if schema.startswith("tetherocp.sweep"):
+        from tetherocp.sweep.report import show_sweep
+
+        show_sweep(args.file)
+        return 0
     raise CommandError(f"{args.file}: no viewer for schema {schema!r}")
 
 
@@ -137,6 +142,10 @@ def _cmd_plot(args) -> int:
         from tetherocp.simulation.runfile import load_run
 
         plot_run(load_run(args.file), out)
+    elif schema.startswith("tetherocp.sweep"):
+        from tetherocp.sweep.report import plot_sweep
+
+        plot_sweep(args.file, out)
     else:
         raise CommandError(f"{args.file}: no plot for schema {schema!r}")
     print(f"wrote {out}")
@@ -244,13 +253,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_continue)
 
-    p = sub.add_parser("show", help="summarise an HDF5 file (orbit, branch or run)",
+    p = sub.add_parser("show", help="summarise an HDF5 file (orbit, branch, run or sweep)",
                        description="Print the problem, solver status, multipliers and "
                        "amplitudes of an orbit file, or the settings and metrics of a run.")
     p.add_argument("file", help="HDF5 file written by tetherocp")
     p.set_defaults(func=_cmd_show)
 
-    p = sub.add_parser("plot", help="plot an HDF5 file (orbit, branch or run)",
+    p = sub.add_parser("plot", help="plot an HDF5 file (orbit, branch, run or sweep)",
                        description="Draw the standard figure of an orbit (orbital frame, "
                        "like Figs. 4 and 9), a branch (max |μ| and amplitude against the "
                        "parameter) or a run (truth, estimates, errors, current).")
@@ -272,6 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="run the per-step kernels in CasADi's VM (default) or as "
                        "compiled C (cached; the first build of a large filter is slow)")
         p.set_defaults(func=_cmd_run)
+
+    from tetherocp.sweep.cli import add_parser as add_sweep_parser
+
+    add_sweep_parser(sub)
     return parser
 
 

@@ -154,6 +154,8 @@ def run(exp: Experiment, progress: bool = False, backend: str = "vm") -> RunResu
                 try:
                     x_true = exp.truth.step(x_true, nu, u)
                 except RuntimeError as exc:  # CVODES gives up on a runaway state
+                    if "KeyboardInterrupt" in str(exc):  # Ctrl-C inside the integrator
+                        raise KeyboardInterrupt from None
                     raise FloatingPointError(
                         f"truth integrator failed at step {k + 1} (t = "
                         f"{(k + 1) * exp.scenario['filter']['step_s']:.0f} s, u = {u:.4g}); the "

@@ -1,0 +1,274 @@
+"""Running a sweep: serially in-process, on an embedded LocalCluster, or on a scheduler."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tetherocp.problem import ProblemError
+from tetherocp.sweep.spec import Sweep
+from tetherocp.sweep.store import SweepStore
+from tetherocp.sweep.tasks import run_one, solve_row
+
+
+@dataclass
+class SweepSummary:
+    """What one call of :func:`run_sweep` did.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+        The results file.
+    total : int
+        Runs (or chart points) the sweep defines.
+    skipped : int
+        Already in the file when the call started (``resume``).
+    executed : int
+        Tasks' records written by this call (runs, or chart points).
+    failed : int
+        Of those, recorded as failed.
+    lost : int
+        Tasks that did not come back (worker lost too often, or an unexpected error); they
+        are not in the file, and ``--resume`` runs them again.
+    errors : list of str
+        The lost tasks' errors.
+    seconds : float
+        Wall time, s.
+    workers : int
+        Workers used (0: serial).
+    """
+
+    path: Path
+    total: int
+    skipped: int = 0
+    executed: int = 0
+    failed: int = 0
+    lost: int = 0
+    errors: list = field(default_factory=list)
+    seconds: float = 0.0
+    workers: int = 0
+
+    @property
+    def complete(self) -> bool:
+        """Whether every run is in the file."""
+        return self.skipped + self.executed == self.total
+
+
+def default_workers() -> int:
+    """Number of usable cores (the default of ``--workers``)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _tasks(sweep: Sweep, done: set[int]) -> list[tuple[Callable, dict, int]]:
+    """(function, plain-data spec, records it yields) of every task still to run."""
+    if sweep.kind == "runs":
+        return [(run_one, sweep.run_spec(i), 1) for i in range(sweep.size) if i not in done]
+    out = []
+    for r, indices in enumerate(sweep.rows()):
+        if not all(i in done for i in indices):
+            out.append((solve_row, sweep.row_spec(r), len(indices)))
+    return out
+
+
+def _records(value) -> list[dict]:
+    return value if isinstance(value, list) else [value]
+
+
+def run_sweep(sweep: Sweep, output: str | Path, workers: int | None = None,
+              scheduler: str | None = None, resume: bool = False, overwrite: bool = False,
+              progress: bool = True,
+              on_result: Callable[[list[dict], object], None] | None = None) -> SweepSummary:
+    """Run every (missing) run of ``sweep`` and append it to ``output``.
+
+    Parameters
+    ----------
+    sweep : Sweep
+        From :func:`tetherocp.sweep.load_sweep`.
+    output : str or pathlib.Path
+        The HDF5 results file.
+    workers : int, optional
+        Worker processes of the embedded ``distributed.LocalCluster`` (one thread each);
+        0 runs serially in this process; default: the number of cores. Ignored with
+        ``scheduler``.
+    scheduler : str, optional
+        Address of a running Dask scheduler (e.g. ``"tcp://127.0.0.1:8786"``); its workers
+        must see the same files (sweep, scenario, problem, reference orbit) at the same paths.
+    resume : bool
+        Reopen ``output`` and run only the runs it lacks (the stored sweep definition must
+        match ``sweep``).
+    overwrite : bool
+        Replace an existing ``output`` (otherwise an existing file is refused).
+    progress : bool
+        Show a tqdm progress bar (with ETA) on stderr.
+    on_result : callable, optional
+        Called as ``on_result(records, client)`` after each task's records are written
+        (``client`` is None when serial). A test hook: raising ``KeyboardInterrupt`` there
+        interrupts the sweep as Ctrl-C would.
+
+    Returns
+    -------
+    SweepSummary
+
+    Raises
+    ------
+    ProblemError
+        If ``output`` exists (without ``resume`` or ``overwrite``), cannot be resumed, or a
+        worker cannot read the base files.
+    KeyboardInterrupt
+        When interrupted; every finished run is already in the file.
+    """
+    output = Path(output)
+    start = time.perf_counter()
+    if resume:
+        if not output.exists():
+            raise ProblemError(f"{output}: cannot resume: no such file (run without --resume "
+                               "to start the sweep)")
+        store = SweepStore.resume(output, sweep)
+    else:
+        if output.exists() and not overwrite:
+            raise ProblemError(f"{output} exists; use --resume to complete it, or --overwrite "
+                               "to start again")
+        store = SweepStore.create(output, sweep)
+    summary = SweepSummary(path=output, total=sweep.size)
+    try:
+        done = store.done()
+        summary.skipped = len(done)
+        tasks = _tasks(sweep, done)
+        bar = _progress_bar(sweep, summary, progress)
+        try:
+            def record(value, client):
+                recs = [r for r in _records(value) if r["index"] not in done]
+                store.append(recs)
+                done.update(r["index"] for r in recs)
+                summary.executed += len(recs)
+                summary.failed += sum(r["status"] != "ok" for r in recs)
+                if bar is not None:
+                    bar.update(len(recs))
+                    bar.set_postfix(failed=summary.failed, refresh=False)
+                if on_result is not None:
+                    on_result(recs, client)
+
+            if not tasks:
+                pass
+            elif scheduler is None and workers == 0:
+                summary.workers = 0
+                with _interrupt_flag() as interrupted:
+                    for fn, spec, _ in tasks:
+                        value = fn(spec)
+                        if interrupted:
+                            # Ctrl-C during a CasADi call (e.g. CVODES) can come back as that
+                            # run's failure rather than as KeyboardInterrupt: drop the run
+                            # (--resume reruns it) instead of recording a false failure.
+                            raise KeyboardInterrupt
+                        record(value, None)
+            else:
+                _run_dask(tasks, sweep, summary, record, workers, scheduler)
+        finally:
+            if bar is not None:
+                bar.close()
+    finally:
+        store.close()
+        summary.seconds = time.perf_counter() - start
+    return summary
+
+
+@contextlib.contextmanager
+def _interrupt_flag():
+    """A list that becomes non-empty when SIGINT arrives (which still raises as usual)."""
+    flag: list[bool] = []
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield flag
+        return
+
+    def handler(signum, frame):
+        flag.append(True)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def _progress_bar(sweep: Sweep, summary: SweepSummary, progress: bool):
+    if not progress:
+        return None
+    from tqdm import tqdm
+
+    unit = "run" if sweep.kind == "runs" else "point"
+    return tqdm(total=sweep.size, initial=summary.skipped, desc=sweep.name, unit=unit,
+                file=sys.stderr, mininterval=0.5, smoothing=0.1)
+
+
+def _run_dask(tasks, sweep: Sweep, summary: SweepSummary, record, workers, scheduler) -> None:
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise ProblemError("parallel sweeps need Dask: pip install 'tetherocp[sweep]' "
+                           "(or run serially with --workers 0)") from None
+    with contextlib.ExitStack() as stack:
+        if scheduler is not None:
+            try:
+                client = stack.enter_context(Client(scheduler, timeout="10s"))
+            except (OSError, TimeoutError) as exc:
+                raise ProblemError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+            summary.workers = len(client.nthreads())
+        else:
+            n = workers if workers is not None else default_workers()
+            n = max(1, min(n, len(tasks)))
+            # One single-threaded process per worker: CasADi's VM and the filter loop are
+            # serial Python-level code, so threads would only contend for the GIL. No
+            # dashboard: nothing should open a port beyond the cluster's own loopback ones.
+            # No spilling: results are a few numbers, and Dask spills by pickling to disk.
+            import dask
+
+            stack.enter_context(dask.config.set({"distributed.worker.memory.target": False,
+                                                 "distributed.worker.memory.spill": False}))
+            cluster = stack.enter_context(LocalCluster(
+                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                host="127.0.0.1"))
+            client = stack.enter_context(Client(cluster))
+            summary.workers = n
+        # Unique keys: a submission never picks up a result an earlier sweep (say, the one
+        # before --resume) left on a shared scheduler.
+        futures = {}
+        for fn, spec, _ in tasks:
+            fut = client.submit(fn, spec, pure=False, key=_task_key(sweep, fn, spec))
+            futures[fut.key] = fut
+        try:
+            for fut in as_completed(list(futures.values())):
+                futures.pop(fut.key, None)
+                try:
+                    value = fut.result()
+                except ProblemError as exc:
+                    # A worker that cannot read the base files fails every task alike.
+                    raise ProblemError(f"worker: {exc}") from None
+                except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: resume reruns it
+                    summary.lost += 1
+                    summary.errors.append(f"{fut.key}: {type(exc).__name__}: {exc}")
+                    continue
+                finally:
+                    fut.release()
+                record(value, client)
+        finally:
+            for fut in futures.values():
+                fut.cancel()
+
+
+def _task_key(sweep: Sweep, fn, spec: dict) -> str:
+    import uuid
+
+    what = f"run-{spec['index']}" if fn is run_one else f"row-{spec['row']}"
+    return f"tetherocp-sweep-{sweep.name}-{what}-{uuid.uuid4().hex[:8]}"

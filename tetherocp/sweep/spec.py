@@ -1,0 +1,510 @@
+"""Sweep files: parse, validate and expand them into runs (see :mod:`tetherocp.sweep`)."""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tetherocp.problem import Problem, ProblemError, load_problem
+
+#: Tables of a problem file; a key ``table.name`` in one of them changes the problem.
+PROBLEM_TABLES = ("tether", "orbit", "current")
+#: Tables of a scenario file.
+SCENARIO_TABLES = ("run", "truth", "sensors", "filter", "control")
+
+#: Default threshold of the ``stable`` column, as a fraction of the tether length: a finished
+#: run is stable when the truth's tip stays within this distance of the reference orbit's
+#: tip over the final orbit. Half a length is about 30 deg of libration off the reference
+#: cycle: far above the filtered controller's tracking error (about 0.2 L over the final
+#: orbit of the 30-orbit Fig. 8 run) and far below a tether that has left the cycle (a
+#: tumbling tether's tip comes up to 2 L from the reference's).
+STABLE_FRACTION_OF_LENGTH = 0.5
+
+_TOP = {
+    "name": str, "description": str, "scenario": str, "problem": str, "kind": str,
+    "combine": str, "seed": int, "seed_runs": bool, "traces": bool,
+    "stable_threshold_m": (int, float), "nodes": int, "backend": str,
+    "axes": dict, "overrides": dict,
+}
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One swept key.
+
+    Attributes
+    ----------
+    key : str
+        Dotted key, ``"table.name"`` (scenario or problem table).
+    values : tuple
+        Its values, in order (Python ``int``, ``float``, ``bool`` or ``str``).
+    target : str
+        ``"scenario"`` or ``"problem"``: what the key changes.
+    """
+
+    key: str
+    values: tuple
+    target: str
+
+    @property
+    def kind(self) -> str:
+        """Storage kind of the values: ``"int"``, ``"float"``, ``"bool"`` or ``"str"``."""
+        return _value_kind(self.values)
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A validated sweep.
+
+    Attributes
+    ----------
+    name : str
+        The sweep's name (file stem by default).
+    kind : str
+        ``"runs"`` (scenarios) or ``"stability"`` (periodic-orbit chart).
+    source : pathlib.Path
+        The sweep file.
+    text : str
+        Its TOML text.
+    base_path : pathlib.Path
+        Absolute path of the base scenario (``runs``) or problem (``stability``).
+    base_text : str
+        The base file's text.
+    problem_text : str
+        The base problem's TOML text.
+    scenario_text : str
+        The base scenario's TOML text (empty for a stability chart).
+    axes : tuple of Axis
+        In file order. For a stability chart the first axis gives the rows (solved in
+        parallel), the second the points along a row (solved in order, each warm-started
+        from the previous one).
+    combine : str
+        ``"grid"`` (Cartesian product, last axis fastest) or ``"zip"``.
+    seed : int
+        The sweep seed.
+    seed_runs : bool
+        Derive every run's ``run.seed`` from the sweep seed (see :meth:`run_seed`).
+    traces : bool
+        Store every run's full trace (or every orbit of a chart).
+    overrides : tuple of (str, value)
+        Settings applied to every run before the axis values.
+    stable_threshold_m : float
+        Tip deviation (m) below which a finished run counts as stable (default:
+        :data:`STABLE_FRACTION_OF_LENGTH` times the tether length).
+    nodes : int
+        Polynomial degree N of the chart's collocation (stability only).
+    backend : str
+        Per-step kernels: ``"vm"``, ``"c"`` or ``"auto"`` (runs only; not part of the
+        definition, since it does not change the results beyond rounding).
+    """
+
+    name: str
+    kind: str
+    source: Path
+    text: str
+    base_path: Path
+    base_text: str
+    problem_text: str
+    scenario_text: str
+    axes: tuple[Axis, ...]
+    combine: str = "grid"
+    seed: int = 0
+    seed_runs: bool = True
+    traces: bool = False
+    overrides: tuple = ()
+    stable_threshold_m: float = 5000.0
+    nodes: int = 80
+    backend: str = "vm"
+    description: str = ""
+    _points: tuple = field(default=(), repr=False, compare=False)
+
+    # -- expansion -----------------------------------------------------------------------
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """Number of values per axis (grid) or (n,) for a zip."""
+        if self.combine == "zip":
+            return (len(self.axes[0].values),)
+        return tuple(len(a.values) for a in self.axes)
+
+    @property
+    def size(self) -> int:
+        """Number of runs (or chart points)."""
+        return len(self._points)
+
+    def point(self, index: int) -> dict:
+        """Axis values of run ``index``: ``{key: value}`` in axis order."""
+        return dict(zip((a.key for a in self.axes), self._points[index], strict=True))
+
+    def points(self) -> list[dict]:
+        """Axis values of every run, by index."""
+        return [self.point(i) for i in range(self.size)]
+
+    def run_seed(self, index: int) -> int | None:
+        """The ``run.seed`` of run ``index``, or None to keep the scenario's (or the axis's).
+
+        With ``seed_runs``, the seed is drawn from ``numpy.random.SeedSequence([seed, r])``
+        where ``r`` is the run's ``run.seed`` axis value when there is such an axis (so runs
+        that share a replicate share their noise across the other axes: common random
+        numbers), otherwise the run index. It depends only on the sweep seed and the run,
+        never on the worker or the order of execution.
+        """
+        if not self.seed_runs or self.kind != "runs":
+            return None
+        point = self.point(index)
+        r = point.get("run.seed", index)
+        state = np.random.SeedSequence([self.seed, int(r)]).generate_state(1, np.uint64)[0]
+        # Shifted into int64's range so that it round-trips through TOML and HDF5 as is.
+        return int(state >> np.uint64(1))
+
+    # -- identity -------------------------------------------------------------------------
+    def definition(self) -> dict:
+        """Everything that determines the results, as plain JSON data.
+
+        ``--resume`` refuses a file whose stored definition differs from this one.
+        """
+        return {
+            "name": self.name,
+            "kind": self.kind,
+            "base": self.base_path.name,
+            "base_sha256": _sha(self.base_text),
+            "problem_sha256": _sha(self.problem_text),
+            "combine": self.combine,
+            "seed": self.seed,
+            "seed_runs": self.seed_runs,
+            "traces": self.traces,
+            "overrides": [[k, v] for k, v in self.overrides],
+            "axes": [[a.key, list(a.values)] for a in self.axes],
+            "stable_threshold_m": self.stable_threshold_m,
+            "nodes": self.nodes if self.kind == "stability" else None,
+        }
+
+    def definition_json(self) -> str:
+        """:meth:`definition` as canonical JSON text."""
+        return json.dumps(self.definition(), sort_keys=True)
+
+    # -- tasks ----------------------------------------------------------------------------
+    def run_spec(self, index: int) -> dict:
+        """Plain-data description of run ``index`` for a worker (see
+        :func:`tetherocp.sweep.tasks.run_one`)."""
+        settings = list(self.overrides) + list(self.point(index).items())
+        seed = self.run_seed(index)
+        if seed is not None:
+            settings = [(k, v) for k, v in settings if k != "run.seed"] + [("run.seed", seed)]
+        return {
+            "index": int(index),
+            "scenario_path": str(self.base_path),
+            "scenario_sha256": _sha(self.base_text),
+            "settings": [[k, v] for k, v in settings],
+            "traces": self.traces,
+            "backend": self.backend,
+        }
+
+    def rows(self) -> list[list[int]]:
+        """Stability chart: the point indices of each row (first axis), in solve order."""
+        if len(self.axes) == 1:
+            return [list(range(self.size))]
+        n_col = len(self.axes[1].values)
+        return [list(range(r * n_col, (r + 1) * n_col)) for r in range(len(self.axes[0].values))]
+
+    def row_spec(self, row: int) -> dict:
+        """Plain-data description of chart row ``row`` for a worker (see
+        :func:`tetherocp.sweep.tasks.solve_row`)."""
+        indices = self.rows()[row]
+        return {
+            "row": int(row),
+            "problem_path": str(self.base_path),
+            "problem_sha256": _sha(self.base_text),
+            "overrides": [[k, v] for k, v in self.overrides],
+            "points": [[i, [[k, v] for k, v in self.point(i).items()]] for i in indices],
+            "nodes": self.nodes,
+            "traces": self.traces,
+        }
+
+
+def _sha(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _value_kind(values) -> str:
+    if all(isinstance(v, bool) for v in values):
+        return "bool"
+    if all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        return "int"
+    if all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+        return "float"
+    if all(isinstance(v, str) for v in values):
+        return "str"
+    return "mixed"
+
+
+def _number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def expand_axis(source: str, key: str, spec) -> tuple:
+    """The values of one ``[axes]`` entry.
+
+    Parameters
+    ----------
+    source : str
+        The sweep file (for messages).
+    key : str
+        The axis key (for messages).
+    spec : list or dict
+        A list of values, ``{start, stop, step}`` (stop included when it lies on the
+        grid), ``{linspace = [start, stop, n]}`` or ``{range = [start, stop]}`` /
+        ``{range = [start, stop, step]}`` (integers, stop excluded, like Python's range).
+
+    Raises
+    ------
+    ProblemError
+        Naming the axis, when the spec is malformed or gives no values.
+    """
+    where = f"{source}: [axes] {key!r}"
+    if isinstance(spec, list):
+        values = tuple(spec)
+    elif isinstance(spec, dict):
+        forms = {frozenset(("start", "stop", "step")), frozenset(("linspace",)),
+                 frozenset(("range",))}
+        if frozenset(spec) not in forms:
+            raise ProblemError(
+                f"{where} = {spec!r}: expected a list of values, {{start, stop, step}}, "
+                "{linspace = [start, stop, n]} or {range = [start, stop(, step)]}"
+            )
+        if "step" in spec:
+            start, stop, step = spec["start"], spec["stop"], spec["step"]
+            if not all(_number(v) for v in (start, stop, step)) or step == 0 or \
+                    (stop - start) / step < -1e-9:
+                raise ProblemError(f"{where}: start = {start!r}, stop = {stop!r}, step = "
+                                   f"{step!r} must be finite numbers with a step > 0 towards stop")
+            count = int(math.floor((stop - start) / step + 1e-9)) + 1
+            ints = all(isinstance(v, int) for v in (start, stop, step))
+            # start + k·step, rounded to 12 significant digits so that 0.25-steps print as
+            # 0.75 rather than 0.7500000000000001 (the values are labels as well as inputs).
+            values = tuple(start + k * step if ints else float(f"{start + k * step:.12g}")
+                           for k in range(count))
+        elif "linspace" in spec:
+            ls = spec["linspace"]
+            if not (isinstance(ls, list) and len(ls) == 3 and _number(ls[0]) and _number(ls[1])
+                    and isinstance(ls[2], int) and not isinstance(ls[2], bool) and ls[2] >= 1):
+                raise ProblemError(f"{where}: linspace = {ls!r} must be [start, stop, n] "
+                                   "with numbers start, stop and an integer n >= 1")
+            values = tuple(float(f"{v:.12g}") for v in np.linspace(ls[0], ls[1], ls[2]))
+        else:
+            rg = spec["range"]
+            if not (isinstance(rg, list) and len(rg) in (2, 3) and
+                    all(isinstance(v, int) and not isinstance(v, bool) for v in rg)) or \
+                    (len(rg) == 3 and rg[2] == 0):
+                raise ProblemError(f"{where}: range = {rg!r} must be [start, stop] or "
+                                   "[start, stop, step] of integers (stop excluded), step != 0")
+            values = tuple(range(*rg))
+    else:
+        raise ProblemError(f"{where} = {spec!r}: expected a list of values or a table "
+                           "({start, stop, step}, {linspace = …} or {range = …})")
+    if not values:
+        raise ProblemError(f"{where} is empty: an axis needs at least one value")
+    kind = _value_kind(values)
+    if kind == "mixed":
+        raise ProblemError(f"{where} = {list(values)!r} mixes types; give numbers, strings or "
+                           "booleans, not a mixture")
+    if kind == "float" and not all(math.isfinite(v) for v in values):
+        raise ProblemError(f"{where} has a non-finite value: {list(values)!r}")
+    return values
+
+
+def _target(source: str, where: str, key: str, kind: str) -> str:
+    table, dot, name = key.partition(".")
+    if not dot or not name:
+        raise ProblemError(f"{source}: {where} {key!r} is not a dotted key 'table.name' "
+                           "(e.g. 'sensors.tension_std_N' or 'current.mean_eps')")
+    if table in PROBLEM_TABLES:
+        return "problem"
+    if table in SCENARIO_TABLES and kind == "runs":
+        return "scenario"
+    tables = PROBLEM_TABLES if kind == "stability" else SCENARIO_TABLES + PROBLEM_TABLES
+    raise ProblemError(f"{source}: {where} {key!r}: unknown table {table!r}; a {kind!r} sweep "
+                       f"varies keys of the tables {', '.join(tables)}")
+
+
+def _apply(base_scenario, base_problem: Problem, target: str, key: str, value):
+    """Apply one setting to the base (validates key and value); returns (scenario, problem)."""
+    if target == "scenario":
+        return base_scenario.with_value(key, value), base_problem
+    return base_scenario, base_problem.with_value(key, value)
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read and validate a sweep file.
+
+    Every axis value and override is applied to the base scenario or problem once, so an
+    unknown key or an out-of-range value is reported before anything runs.
+
+    Raises
+    ------
+    ProblemError
+        On a missing or unreadable file, invalid TOML, or a missing, unknown or malformed
+        key; the message names the file and the key.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProblemError(f"{path}: cannot read sweep file ({exc})") from None
+    return parse_sweep(text, path)
+
+
+def parse_sweep(text: str, path: str | Path) -> Sweep:
+    """Validate sweep TOML ``text`` as if read from ``path`` (relative paths resolve beside
+    it); see :func:`load_sweep`."""
+    from tetherocp.scenario import load_scenario
+
+    path = Path(path)
+    src = str(path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProblemError(f"{src}: not valid TOML ({exc})") from None
+    for key, value in data.items():
+        if key not in _TOP:
+            raise ProblemError(f"{src}: unknown key {key!r}; allowed: {', '.join(_TOP)}")
+        kind_ok = isinstance(value, _TOP[key]) and not (
+            isinstance(value, bool) and _TOP[key] in (int, (int, float)))
+        if not kind_ok:
+            expected = {str: "a string", int: "an integer", bool: "true or false",
+                        dict: "a table", (int, float): "a number"}[_TOP[key]]
+            raise ProblemError(f"{src}: {key} = {value!r} must be {expected}")
+
+    kind = data.get("kind", "runs")
+    if kind not in ("runs", "stability"):
+        raise ProblemError(f"{src}: kind = {kind!r} is not allowed; expected 'runs' or "
+                           "'stability'")
+    combine = data.get("combine", "grid")
+    if combine not in ("grid", "zip"):
+        raise ProblemError(f"{src}: combine = {combine!r} is not allowed; expected 'grid' "
+                           "(every combination) or 'zip' (the i-th values together)")
+    backend = data.get("backend", "vm")
+    if backend not in ("vm", "c", "auto"):
+        raise ProblemError(f"{src}: backend = {backend!r} is not allowed; expected 'vm', 'c' "
+                           "or 'auto'")
+    seed = data.get("seed", 0)
+    if seed < 0:
+        raise ProblemError(f"{src}: seed = {seed!r} is not allowed; expected an integer >= 0")
+    nodes = data.get("nodes", 80)
+    if not 10 <= nodes <= 400:
+        raise ProblemError(f"{src}: nodes = {nodes!r} is not allowed; expected an integer "
+                           "from 10 to 400 (the collocation degree N)")
+    threshold = float(data.get("stable_threshold_m", 1.0))
+    if not (math.isfinite(threshold) and threshold > 0):
+        raise ProblemError(f"{src}: stable_threshold_m = {threshold!r} must be a distance "
+                           "> 0 m")
+
+    # The base: a scenario for runs, a problem for a chart.
+    base_key = "scenario" if kind == "runs" else "problem"
+    other = "problem" if kind == "runs" else "scenario"
+    if other in data:
+        raise ProblemError(f"{src}: {other} = {data[other]!r} is not allowed with kind = "
+                           f"{kind!r}; a {kind!r} sweep names a {base_key} file")
+    if base_key not in data:
+        raise ProblemError(f"{src}: missing key {base_key!r} (path of the base {base_key} "
+                           "TOML, relative to the sweep file)")
+    base_path = (path.parent / data[base_key]).resolve()
+    if not base_path.is_file():
+        raise ProblemError(f"{src}: {base_key} = {data[base_key]!r}: no such file "
+                           f"({base_path})")
+    if kind == "runs":
+        scenario = load_scenario(base_path)
+        problem = scenario.problem
+    else:
+        scenario = None
+        problem = load_problem(base_path)
+    base_text = base_path.read_text(encoding="utf-8")
+    problem_text = problem.text  # as written in its file; the overrides are stored apart
+    if "stable_threshold_m" not in data:
+        threshold = STABLE_FRACTION_OF_LENGTH * problem.params.length_m
+
+    # Overrides, applied in file order (they are validated like axis values).
+    overrides = []
+    for key, value in data.get("overrides", {}).items():
+        if isinstance(value, dict):
+            raise ProblemError(f"{src}: [overrides] {key!r} = {value!r}: write a dotted key in "
+                               "quotes, e.g. \"run.orbits\" = 0.05")
+        target = _target(src, "[overrides]", key, kind)
+        try:
+            scenario, problem = _apply(scenario, problem, target, key, value)
+        except ProblemError as exc:
+            raise ProblemError(f"{src}: [overrides] {key!r} = {value!r}: {exc}") from None
+        overrides.append((key, value))
+
+    raw_axes = data.get("axes", {})
+    if not raw_axes:
+        raise ProblemError(f"{src}: missing table [axes] (at least one swept key)")
+    axes = []
+    for key, spec in raw_axes.items():
+        target = _target(src, "[axes]", key, kind)
+        if key in dict(overrides):
+            raise ProblemError(f"{src}: [axes] {key!r} is also set in [overrides]; keep one")
+        values = expand_axis(src, key, spec)
+        for value in values:
+            try:
+                _apply(scenario, problem, target, key, value)
+            except ProblemError as exc:
+                raise ProblemError(f"{src}: [axes] {key!r} value {value!r}: {exc}") from None
+        axes.append(Axis(key, values, target))
+    if kind == "runs" and "run.seed" in dict(overrides) and data.get("seed_runs", True):
+        raise ProblemError(f"{src}: [overrides] 'run.seed' conflicts with seed_runs = true "
+                           "(which derives every run's seed); set seed_runs = false")
+
+    if combine == "zip":
+        lengths = {a.key: len(a.values) for a in axes}
+        if len(set(lengths.values())) > 1:
+            detail = ", ".join(f"{k!r} has {n}" for k, n in lengths.items())
+            raise ProblemError(f"{src}: combine = 'zip' needs axes of equal length; {detail}")
+        points = tuple(zip(*(a.values for a in axes), strict=True))
+    else:
+        for a in axes:
+            # A repeated value would only run the same combinations twice (a zip may repeat).
+            if len(set(a.values)) != len(a.values):
+                raise ProblemError(f"{src}: [axes] {a.key!r} repeats a value: {list(a.values)!r}")
+        points = tuple(itertools.product(*(a.values for a in axes)))
+    if kind == "stability":
+        if combine != "grid":
+            raise ProblemError(f"{src}: combine = {combine!r} is not allowed with kind = "
+                               "'stability'; a chart is a grid")
+        if len(axes) > 2:
+            raise ProblemError(f"{src}: a stability chart has one or two [axes] (rows, then "
+                               f"the key continued along a row); got {len(axes)}: "
+                               f"{', '.join(a.key for a in axes)}")
+        if any(a.kind not in ("int", "float") for a in axes):
+            raise ProblemError(f"{src}: the axes of a stability chart must be numeric")
+    if len(points) > 1_000_000:
+        raise ProblemError(f"{src}: {len(points)} runs; a sweep is limited to 1,000,000")
+
+    return Sweep(
+        name=data.get("name", path.stem),
+        kind=kind,
+        source=path,
+        text=text,
+        base_path=base_path,
+        base_text=base_text,
+        problem_text=problem_text,
+        scenario_text=base_text if kind == "runs" else "",
+        axes=tuple(axes),
+        combine=combine,
+        seed=seed,
+        seed_runs=data.get("seed_runs", True),
+        traces=data.get("traces", False),
+        overrides=tuple(overrides),
+        stable_threshold_m=threshold,
+        nodes=nodes,
+        backend=backend,
+        description=data.get("description", ""),
+        _points=points,
+    )
+

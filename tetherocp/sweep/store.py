@@ -1,0 +1,365 @@
+"""The results file of a sweep: one HDF5 file, appended to as runs finish.
+
+Layout (schema ``tetherocp.sweep/1``)::
+
+    /                   attrs: schema, tetherocp/casadi/numpy versions, created, problem
+                        (base problem TOML), scenario (base scenario TOML, runs only),
+                        sweep (the sweep file's TOML), sweep_name, sweep_source, kind,
+                        combine, axis_keys, shape, n_total, definition (JSON, checked by
+                        --resume), stable_threshold_m, complete (true once every run is in)
+    /axes/<key>         the axis's values (attr target: "scenario" or "problem")
+    /table/index        int64, run index (rows are in completion order: sort by index)
+    /table/status       "ok" or "failed"
+    /table/error        exception type and message of a failed run, else ""
+    /table/seed         int64, the run's run.seed (-1 for chart points)
+    /table/wall_seconds task wall time (build + run), s
+    /table/worker       host:pid of the worker
+    /table/stable       1.0 stable, 0.0 not, NaN unknown (see the package notes)
+    /table/values/<key> the run's value of each axis
+    /table/metrics/<m>  float64 per metric (NaN where a run has none: failed, or a metric
+                        its scenario does not produce); attr unit where known
+    /traces/<index>/…   with traces = true: the run-file arrays (time/nu, truth/x, …) or,
+                        for a chart, the orbit (nu, tau, x, current, multipliers)
+    /grid/<m>           stability charts: metric m on the (rows, columns) grid, NaN where a
+                        point failed or is not computed yet
+
+The file is created once (atomically, with its header and empty tables) and then opened
+for appending; every finished run's row is written and flushed at once, so an interrupted
+sweep keeps all finished runs and ``--resume`` completes it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from tetherocp.io import FileFormatError, atomic_h5, open_h5
+from tetherocp.problem import ProblemError
+from tetherocp.sweep.spec import Sweep
+
+SWEEP_SCHEMA = "tetherocp.sweep/1"
+_STR = h5py.string_dtype("utf-8")
+_GZIP = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
+_KIND_DTYPE = {"int": np.int64, "float": np.float64, "bool": np.bool_, "str": _STR}
+
+#: Tolerance of a chart point's ``stable`` flag: max |μ| ≤ 1 + this. The conservative
+#: dumbbell's orbits are at best marginally stable (multipliers in reciprocal pairs on the
+#: unit circle), so "stable" means |μ| = 1 to the monodromy's accuracy.
+CHART_STABLE_TOL = 1e-6
+
+_UNITS = {
+    "tip_error_mean_m": "m", "midpoint_error_mean_m": "m", "tip_error_max_m": "m",
+    "tip_deviation_final_m": "m", "midpoint_deviation_final_m": "m",
+    "theta_error_mean_deg": "deg", "phi_error_mean_deg": "deg",
+    "wall_seconds": "s", "solve_seconds": "s", "in_plane_deg": "deg",
+    "out_of_plane_deg": "deg", "current_convergence_orbits": "orbits", "orbits": "orbits",
+    "within_99_bounds": "1 (fraction)", "max_multiplier": "1",
+}
+
+
+def stable_flag(record: dict, kind: str, threshold_m: float) -> float:
+    """The ``stable`` column of one record (1.0, 0.0 or NaN)."""
+    if record["status"] != "ok":
+        return 0.0
+    m = record["metrics"]
+    if kind == "stability":
+        mu = m.get("max_multiplier", math.nan)
+        return math.nan if math.isnan(mu) else float(mu <= 1.0 + CHART_STABLE_TOL)
+    dev = m.get("tip_deviation_final_m")
+    if dev is None or math.isnan(dev):
+        return math.nan
+    return float(dev < threshold_m)
+
+
+def _column(group, name: str, dtype, fill=None):
+    kwargs = {"fillvalue": fill} if fill is not None else {}
+    return group.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(256,),
+                                **kwargs)
+
+
+class SweepStore:
+    """A sweep's results file opened for appending (use :meth:`create` or :meth:`resume`)."""
+
+    def __init__(self, path: Path, f: h5py.File, sweep: Sweep):
+        self.path = path
+        self.f = f
+        self.sweep = sweep
+        self._table = f["table"]
+        self._done = {int(i) for i in self._table["index"][()]}
+
+    # -- opening --------------------------------------------------------------------------
+    @classmethod
+    def create(cls, path: str | Path, sweep: Sweep) -> SweepStore:
+        """Create the file (header and empty table; atomically), then open it to append."""
+        path = Path(path)
+        with atomic_h5(path, SWEEP_SCHEMA, sweep.problem_text) as f:
+            f.attrs["scenario"] = sweep.scenario_text
+            f.attrs["sweep"] = sweep.text
+            f.attrs["sweep_name"] = sweep.name
+            f.attrs["sweep_source"] = str(sweep.source)
+            f.attrs["description"] = sweep.description
+            f.attrs["kind"] = sweep.kind
+            f.attrs["combine"] = sweep.combine
+            f.attrs["axis_keys"] = [a.key for a in sweep.axes]
+            f.attrs["shape"] = np.asarray(sweep.shape, dtype=np.int64)
+            f.attrs["n_total"] = sweep.size
+            f.attrs["definition"] = sweep.definition_json()
+            f.attrs["stable_threshold_m"] = sweep.stable_threshold_m
+            f.attrs["overrides"] = json.dumps([[k, v] for k, v in sweep.overrides])
+            f.attrs["complete"] = False
+            g = f.create_group("axes")
+            for a in sweep.axes:
+                ds = g.create_dataset(a.key, data=np.asarray(a.values, dtype=_KIND_DTYPE[a.kind])
+                                      if a.kind != "str" else list(a.values), dtype=_KIND_DTYPE[a.kind])
+                ds.attrs["target"] = a.target
+            t = f.create_group("table")
+            _column(t, "index", np.int64)
+            _column(t, "status", _STR)
+            _column(t, "error", _STR)
+            _column(t, "seed", np.int64, -1)
+            _column(t, "wall_seconds", np.float64, np.nan)
+            _column(t, "worker", _STR)
+            _column(t, "stable", np.float64, np.nan)
+            v = t.create_group("values")
+            for a in sweep.axes:
+                _column(v, a.key, _KIND_DTYPE[a.kind])
+            t.create_group("metrics")
+            if sweep.kind == "stability":
+                g = f.create_group("grid")
+                g.attrs["rows"] = sweep.axes[0].key
+                g.attrs["columns"] = sweep.axes[1].key if len(sweep.axes) > 1 else ""
+                shape = sweep.shape if len(sweep.shape) == 2 else (1, sweep.shape[0])
+                from tetherocp.sweep.tasks import CHART_METRICS
+
+                for name in (*CHART_METRICS, "stable"):
+                    ds = g.create_dataset(name, shape=shape, dtype=np.float64, fillvalue=np.nan)
+                    if name in _UNITS:
+                        ds.attrs["unit"] = _UNITS[name]
+        return cls(path, h5py.File(path, "r+"), sweep)
+
+    @classmethod
+    def resume(cls, path: str | Path, sweep: Sweep) -> SweepStore:
+        """Reopen an existing results file of the same sweep to complete it.
+
+        Raises
+        ------
+        ProblemError
+            If the file is not a sweep file or was written for another sweep definition
+            (the message names the fields that differ).
+        """
+        path = Path(path)
+        try:
+            with open_h5(path, "tetherocp.sweep") as f:
+                stored = json.loads(str(f.attrs["definition"]))
+        except (FileFormatError, KeyError, json.JSONDecodeError) as exc:
+            raise ProblemError(f"{path}: cannot resume: {exc}") from None
+        current = json.loads(sweep.definition_json())
+        if stored != current:
+            keys = sorted(k for k in set(stored) | set(current) if stored.get(k) != current.get(k))
+            raise ProblemError(
+                f"{path}: cannot resume: the file was written for another sweep definition "
+                f"(differs in: {', '.join(keys)}); use a new output file, or the sweep file and "
+                "base files the results were started with"
+            )
+        return cls(path, h5py.File(path, "r+"), sweep)
+
+    # -- state ----------------------------------------------------------------------------
+    def done(self) -> set[int]:
+        """Indices already in the table."""
+        return set(self._done)
+
+    def rows(self) -> int:
+        """Rows written so far."""
+        return int(self._table["index"].shape[0])
+
+    # -- writing --------------------------------------------------------------------------
+    def append(self, records: list[dict]) -> None:
+        """Append finished records (see :func:`tetherocp.sweep.tasks.run_one`) and flush."""
+        records = [r for r in records if int(r["index"]) not in self._done]
+        if not records:
+            return
+        t = self._table
+        n0, k = self.rows(), len(records)
+        n1 = n0 + k
+        sweep = self.sweep
+        cols = {
+            "index": [int(r["index"]) for r in records],
+            "status": [r["status"] for r in records],
+            "error": [r["error"] for r in records],
+            "seed": [int(r.get("seed", -1)) for r in records],
+            "wall_seconds": [float(r.get("wall_seconds", np.nan)) for r in records],
+            "worker": [str(r.get("worker", "")) for r in records],
+            "stable": [stable_flag(r, sweep.kind, sweep.stable_threshold_m) for r in records],
+        }
+        for name, data in cols.items():
+            ds = t[name]
+            ds.resize((n1,))
+            ds[n0:n1] = data
+        for a in sweep.axes:
+            ds = t["values"][a.key]
+            ds.resize((n1,))
+            ds[n0:n1] = [sweep.point(int(r["index"]))[a.key] for r in records]
+        metrics = t["metrics"]
+        names = sorted({m for r in records for m in r["metrics"]} | set(metrics))
+        for name in names:
+            if name not in metrics:
+                ds = _column(metrics, name, np.float64, np.nan)
+                ds.resize((n0,))  # earlier rows stay NaN (fill value): they had no such metric
+                if name in _UNITS:
+                    ds.attrs["unit"] = _UNITS[name]
+            ds = metrics[name]
+            ds.resize((n1,))
+            ds[n0:n1] = [float(r["metrics"].get(name, np.nan)) for r in records]
+        for r in records:
+            if r.get("traces"):
+                g = self.f.require_group("traces").create_group(str(int(r["index"])))
+                for name, arr in r["traces"].items():
+                    arr = np.asarray(arr)
+                    g.create_dataset(name, data=arr, **(_GZIP if arr.size > 64 else {}))
+        if "grid" in self.f:
+            self._grid(records)
+        self.f.flush()
+        self._done.update(int(r["index"]) for r in records)
+
+    def _grid(self, records: list[dict]) -> None:
+        g = self.f["grid"]
+        n_col = g["max_multiplier"].shape[1]
+        for r in records:
+            i = int(r["index"])
+            row, col = divmod(i, n_col)
+            for name in g:
+                value = stable_flag(r, "stability", 0.0) if name == "stable" else \
+                    r["metrics"].get(name, np.nan)
+                g[name][row, col] = value
+
+    def close(self, complete: bool | None = None) -> None:
+        """Mark the file complete (when every run is in) and close it."""
+        if self.f.id.valid:
+            if complete is None:
+                complete = len(self._done) == self.sweep.size
+            self.f.attrs["complete"] = bool(complete)
+            self.f.close()
+
+
+@dataclass
+class SweepResults:
+    """A sweep's results file read back.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+        The file.
+    attrs : dict
+        Root attributes.
+    kind : str
+        ``"runs"`` or ``"stability"``.
+    axes : dict of str to numpy.ndarray
+        Each axis's values, in axis order.
+    table : dict of str to numpy.ndarray
+        The per-run columns, sorted by run index: ``index``, ``status``, ``error``,
+        ``seed``, ``wall_seconds``, ``worker``, ``stable``.
+    values : dict of str to numpy.ndarray
+        Each run's axis values (same order as ``table``).
+    metrics : dict of str to numpy.ndarray
+        Each metric per run (same order), NaN where missing.
+    grid : dict of str to numpy.ndarray
+        Stability charts: each metric on the (rows, columns) grid.
+    n_total : int
+        Runs the sweep defines.
+    """
+
+    path: Path
+    attrs: dict
+    kind: str
+    axes: dict
+    table: dict
+    values: dict
+    metrics: dict
+    grid: dict
+    n_total: int
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Boolean mask of the finished runs."""
+        return self.table["status"] == "ok"
+
+    @property
+    def n_done(self) -> int:
+        """Runs in the file (finished or failed)."""
+        return int(self.table["index"].size)
+
+    @property
+    def n_failed(self) -> int:
+        """Runs recorded as failed."""
+        return int(np.sum(~self.ok))
+
+    def traces(self, index: int) -> dict[str, np.ndarray]:
+        """The stored trace of run ``index`` (empty when the sweep stored none)."""
+        out: dict[str, np.ndarray] = {}
+        with _open_for_reading(self.path) as f:
+            key = f"traces/{int(index)}"
+            if key in f:
+                f[key].visititems(lambda n, o: out.__setitem__(n, o[()]) if hasattr(o, "shape")
+                                  else None)
+        return out
+
+
+def load_results(path: str | Path) -> SweepResults:
+    """Read a sweep results file (finished or not).
+
+    Raises
+    ------
+    FileFormatError
+        If the file is not a tetherocp sweep file.
+    """
+    path = Path(path)
+    with _open_for_reading(path) as f:
+        try:
+            attrs = dict(f.attrs)
+            t = f["table"]
+            order = np.argsort(t["index"][()], kind="stable")
+
+            def col(ds):
+                data = ds.asstr()[()] if ds.dtype.kind == "O" else ds[()]
+                return np.asarray(data)[order]
+
+            table = {name: col(t[name]) for name in t if isinstance(t[name], h5py.Dataset)}
+            values = {k: col(t["values"][k]) for k in attrs["axis_keys"]}
+            metrics = {k: col(t["metrics"][k]) for k in t["metrics"]}
+            axes = {}
+            for k in attrs["axis_keys"]:
+                ds = f["axes"][k]
+                axes[k] = np.asarray(ds.asstr()[()] if ds.dtype.kind == "O" else ds[()])
+            grid = {k: f["grid"][k][()] for k in f["grid"]} if "grid" in f else {}
+        except KeyError as exc:
+            raise FileFormatError(f"{path}: incomplete sweep file ({exc})") from None
+    return SweepResults(path=path, attrs=attrs, kind=str(attrs["kind"]), axes=axes, table=table,
+                        values=values, metrics=metrics, grid=grid, n_total=int(attrs["n_total"]))
+
+
+def _open_for_reading(path: Path) -> h5py.File:
+    """Open a sweep file for reading, also while a running sweep holds it open to append.
+
+    The writer holds HDF5's file lock; a reader (``tetherocp show`` on a running sweep)
+    then opens it without locking. Every append ends with a flush, so the reader sees the
+    table as of the last finished run (a best-effort live view: a read that races an
+    append can fail, and is simply repeated).
+    """
+    try:
+        return open_h5(path, "tetherocp.sweep")
+    except FileFormatError as exc:
+        if "lock" not in str(exc):
+            raise
+    try:
+        f = h5py.File(path, "r", locking=False)
+    except (OSError, ValueError) as exc:
+        raise FileFormatError(f"{path}: cannot open as HDF5 ({exc})") from None
+    if not str(f.attrs.get("schema", "")).startswith("tetherocp.sweep"):
+        f.close()
+        raise FileFormatError(f"{path}: not a tetherocp sweep file")
+    return f
