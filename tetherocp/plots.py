@@ -112,30 +112,40 @@ def plot_run(run, path) -> Path:
     mid_t, mid_e = run["truth/midpoint_m"], run["estimate/midpoint_m"]
     has_ref = "reference/tip_m" in run
     fig, axes = plt.subplots(3, 2, figsize=(11, 10), sharex=True)
+    has_est = bool(np.isfinite(tip_e).any())
     for col, (true, est, label) in enumerate(((tip_t, tip_e, "tip"), (mid_t, mid_e, "midpoint"))):
+        ref = run[f"reference/{'tip_m' if col == 0 else 'midpoint_m'}"] if has_ref else None
         ax = axes[0, col]
         ax.plot(orbits, true[:, 1], lw=0.8, label="y truth")
-        ax.plot(orbits, est[:, 1], "--", lw=0.8, label="y estimate")
         ax.plot(orbits, true[:, 2], lw=0.8, label="z truth")
-        ax.plot(orbits, est[:, 2], "--", lw=0.8, label="z estimate")
-        if has_ref:
-            ref = run[f"reference/{'tip_m' if col == 0 else 'midpoint_m'}"]
+        if has_est:
+            ax.plot(orbits, est[:, 1], "--", lw=0.8, label="y estimate")
+            ax.plot(orbits, est[:, 2], "--", lw=0.8, label="z estimate")
+        if ref is not None:
             ax.plot(orbits, ref[:, 1], ":", color="0.4", lw=0.8, label="y reference")
             ax.plot(orbits, ref[:, 2], ":", color="0.7", lw=0.8, label="z reference")
         ax.set_ylabel(f"{label} position, m")
         ax.legend(fontsize=7, ncol=2)
         ax = axes[1, col]
-        err = est - true
+        if has_est:
+            err, what = est - true, "estimation error"
+        elif ref is not None:
+            err, what = true - ref, "distance from the reference"
+        else:
+            ax.set_visible(False)
+            continue
         for i, name in enumerate("xyz"):
             ax.plot(orbits, err[:, i], lw=0.7, label=name)
         ax.plot(orbits, np.linalg.norm(err, axis=1), color="k", lw=0.8, label="|error|")
-        scale = np.percentile(np.abs(err[len(err) // 5 :]), 99.5) if len(err) > 10 else 1.0
-        ax.set_ylim(-3 * scale - 1e-9, 3 * scale + 1e-9)
-        ax.set_ylabel(f"{label} estimation error, m")
+        if has_est and len(err) > 10:
+            scale = np.nanpercentile(np.abs(err[len(err) // 5 :]), 99.5)
+            if np.isfinite(scale) and scale > 0:
+                ax.set_ylim(-3 * scale, 3 * scale)
+        ax.set_ylabel(f"{label} {what}, m")
         ax.legend(fontsize=7, ncol=4)
     ax = axes[2, 0]
     x_t, pd = run["truth/x"], run["estimate/p_diag"]
-    if "estimate/state_error" in run:
+    if "estimate/state_error" in run and np.isfinite(run["estimate/state_error"]).any():
         err = run["estimate/state_error"]
         n = x_t.shape[1] // 4
         bound = 2.5758 * np.sqrt(pd)
@@ -147,8 +157,9 @@ def plot_run(run, path) -> Path:
         ax.set_ylabel("segment 1 angle error, deg (dashed: 99 %)" if n > 1
                       else "angle error, deg (dashed: 99 %)")
         b = np.degrees(bound[len(bound) // 5 :, [0, n]])
-        lim = 2 * np.percentile(b, 99) if b.size else 1.0
-        ax.set_ylim(-lim, lim)
+        lim = 2 * np.nanpercentile(b, 99) if b.size else 1.0
+        if np.isfinite(lim) and lim > 0:
+            ax.set_ylim(-lim, lim)
         ax.legend(fontsize=7)
     ax.set_xlabel("orbits")
     ax = axes[2, 1]

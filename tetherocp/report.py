@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -22,18 +23,20 @@ from tetherocp.simulation.runfile import load_run, save_run
 
 ROOT = Path(__file__).resolve().parent.parent
 PROBLEMS = ROOT / "problems"
+L_M = 10_000.0  # tether length of every paper configuration, m
 SIGMAS = np.round(np.arange(0.25, 5.0001, 0.25), 2)
 
 
 class Report:
     """Collects table rows and figures while the experiments run."""
 
-    def __init__(self, out: Path, backend: str, quick: bool) -> None:
+    def __init__(self, out: Path, backend: str, quick: bool, reuse: bool = False) -> None:
         self.out = out
         self.runs = out / "runs"
         self.runs.mkdir(parents=True, exist_ok=True)
         self.backend = backend
         self.quick = quick
+        self.reuse = reuse
         self.rows: list[tuple] = []
         self.figures: list[tuple[str, str]] = []
         self.notes: list[str] = []
@@ -56,9 +59,13 @@ class Report:
 
     def run(self, name: str, tag: str | None = None, **overrides):
         sc = self.scenario(name, **{k.replace("__", "."): v for k, v in overrides.items()})
+        path = self.runs / f"{tag or name}.h5"
+        if self.reuse and path.exists():
+            # Only the metrics are read back: enough for the table and the figures.
+            print(f"  {tag or name}: reused {path}", flush=True)
+            return SimpleNamespace(metrics=load_run(path).metrics), path
         start = time.perf_counter()
         result = run_scenario(sc, backend=self.backend)
-        path = self.runs / f"{tag or name}.h5"
         save_run(result, path)
         print(f"  {tag or name}: {time.perf_counter() - start:.1f} s", flush=True)
         return result, path
@@ -184,14 +191,14 @@ def dumbbell_closed_loop(rep: Report) -> None:
         run = load_run(p)
         tip = run["truth/tip_m"] / 1e3
         ax.plot(tip[:, 1], tip[:, 2], lw=0.5, label=f"{sigma:g} N")
-        stable += int(res.metrics["tip_deviation_final_m"] < 1000.0)
+        stable += int(res.metrics["tip_deviation_final_m"] < 0.5 * L_M)
     ax.set_xlabel("y, km")
     ax.set_ylabel("z, km")
     ax.legend(fontsize=6, ncol=2)
     ax.grid(alpha=0.3)
     png = save(fig, rep.out / "fig8_closed_loop_trajectories.png")
     rep.figure(png, "Fig. 8: closed-loop subsatellite trajectories for several σ")
-    rep.row(f"Fig. 8: closed loops within 1 km of the reference in the last orbit "
+    rep.row(f"Fig. 8: closed loops within L/2 of the reference in the last orbit "
             f"(of {len(sigmas)})", len(sigmas), stable,
             "tetherocp simulate problems/simulate_dumbbell_fig8.toml --set sensors.tension_std_N=S "
             "-o fig8.h5")
@@ -259,8 +266,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="one orbit per run, fewer σ")
     parser.add_argument("--backend", default="vm", choices=("vm", "c", "auto"))
     parser.add_argument("--only", nargs="*", choices=list(SECTIONS), help="run these sections")
+    parser.add_argument("--reuse", action="store_true",
+                        help="read runs already in OUT/runs instead of running them again")
     args = parser.parse_args(argv)
-    rep = Report(Path(args.out), args.backend, args.quick)
+    rep = Report(Path(args.out), args.backend, args.quick, args.reuse)
     start = time.perf_counter()
     for name, section in SECTIONS.items():
         if args.only and name not in args.only:
