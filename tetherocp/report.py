@@ -76,8 +76,9 @@ class Report:
             "Part 2*",
             "",
             f"Produced by `make reproduce` ({'quick' if self.quick else 'full'} run, back end "
-            f"`{self.backend}`, {seconds / 60:.1f} min). Every number below is recomputed; "
-            "none is copied from the paper.",
+            f"`{self.backend}`, {seconds / 60:.1f} min"
+            f"{'; runs already in runs/ were reused' if self.reuse else ''}). Every number "
+            "below is recomputed; none is copied from the paper.",
             "",
             "| quantity | paper | ours | ours / paper | command |",
             "| --- | --- | --- | --- | --- |",
