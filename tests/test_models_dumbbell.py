@@ -266,9 +266,11 @@ def test_tip_positions_midpoint_geometry(theta, phi, dtheta, dphi):
         assert np.max(np.abs(positions[:, 0] - pos_ref)) < tol
         assert np.max(np.abs(positions[:, 1])) == 0.0
         assert np.max(np.abs(_np(model.midpoint(x)) - 0.5 * pos_ref)) < tol
-        # The rod is straight: the tip line and the tangent are the state itself.
-        np.testing.assert_array_equal(_np(model.libration(x)), x)
-        np.testing.assert_array_equal(_np(model.tangent(x)), x)
+        # The rod is straight: the tip line and the tangent are the rod's direction in
+        # canonical angles (θ in (−π, π], φ in [−π/2, π/2]), which for these states are the
+        # state itself; atan2 and the rate formulas round at the 1e-16 level.
+        np.testing.assert_allclose(_np(model.libration(x)), x, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(_np(model.tangent(x)), x, rtol=1e-12, atol=1e-14)
 
 
 def test_equilibrium_tension():
