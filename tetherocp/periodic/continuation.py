@@ -126,10 +126,12 @@ class Branch:
 def _point(problem: Problem, nodes: int, value: float, x: np.ndarray, key: str) -> BranchPoint:
     """Multipliers and amplitudes of an orbit on the branch."""
     prob = problem.with_value(key, value)
-    orbit = PeriodicOrbit(prob, collocation_for(prob, nodes - 1).nu, np.zeros(0), x,
-                          np.zeros(0), "Solve_Succeeded", 0, 0.0, 0.0)
-    orbit.tau = collocation_for(prob, nodes - 1).grid.tau
-    stab = compute_stability(orbit, methods=("collocation",))["collocation"]
+    colloc = collocation_for(prob, nodes - 1)
+    law = prob.current
+    orbit = PeriodicOrbit(prob, colloc.nu, colloc.grid.tau, x,
+                          law.mean + law.amplitude * np.sin(law.harmonic * colloc.nu),
+                          "Solve_Succeeded", 0, 0.0, 0.0)
+    stab = compute_stability(orbit, colloc, methods=("collocation",))["collocation"]
     amp = orbit.amplitudes_deg()
     return BranchPoint(float(value), x, stab.multipliers, amp["in_plane_deg"], amp["out_of_plane_deg"])
 
