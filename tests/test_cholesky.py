@@ -227,3 +227,53 @@ def test_triangular_solves(n, q):
     # cond(L) ~ 10: residuals of substitution are a few eps; 1e-13 is generous
     np.testing.assert_allclose(L @ X1, B, rtol=0, atol=1e-13)
     np.testing.assert_allclose(L.T @ X2, B, rtol=0, atol=1e-13)
+
+
+# ------------------------------------------------------------------- structured forms
+def _mx_and_sx(build, shapes):
+    """The same routine as an MX graph of kernels and as SX expressions (inlined)."""
+    mx = [ca.MX.sym(f"a{i}", *s) for i, s in enumerate(shapes)]
+    sx = [ca.SX.sym(f"a{i}", *s) for i, s in enumerate(shapes)]
+    return ca.Function("mx", mx, list(build(*mx))), ca.Function("sx", sx, list(build(*sx)))
+
+
+@pytest.mark.parametrize("n,m", [(1, 1), (3, 2), (4, 9), (6, 13)])
+def test_structured_forms_are_bit_identical(n, m):
+    """MX input builds the loop-structured graph; SX input inlines the same kernels.
+
+    Both must perform the same operations: equal to the last bit (finite data).
+    """
+    rng = np.random.default_rng(10 * n + m)
+    A = rng.normal(size=(n, m))
+    P = spd(rng, n, cond=1e4)
+    L = np.linalg.cholesky(P)
+    U = 0.1 * rng.normal(size=(n, 3))
+    cases = [
+        (lambda a: (tria(a),), [(n, m)], [A]),
+        (lambda a: chol(a), [(n, n)], [P]),
+        (lambda a: chol(a), [(n, n)], [P - 2 * np.eye(n)]),  # indefinite: modified pivots
+        (lambda s, x: cholupdate(s, x, 0.7), [(n, n), (n, 1)], [L, U[:, 0]]),
+        (lambda s, x: cholupdate(s, x, -1.3), [(n, n), (n, 1)], [L, U[:, 0]]),
+        (lambda s, u: cholupdate_columns(s, u, -1.0), [(n, n), (n, 3)], [L, U]),
+        (lambda s, u: cholupdate_columns(s, u, 2.0), [(n, n), (n, 3)], [L, U]),
+    ]
+    for build, shapes, args in cases:
+        f_mx, f_sx = _mx_and_sx(build, shapes)
+        for a, b in zip(evaluate(f_mx, *args), evaluate(f_sx, *args), strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_sequence_of_downdates_equals_one_at_a_time():
+    """cholupdate_columns rotates all columns per pivot: the same arithmetic as q
+    successive rank-1 downdates (each rotation sees the same operands)."""
+    rng = np.random.default_rng(2)
+    P = spd(rng, 6, cond=10.0)
+    U = 0.05 * rng.normal(size=(6, 4))
+    L1, ok1 = evaluate(_mx_and_sx(lambda s, u: cholupdate_columns(s, u, -1.0),
+                                  [(6, 6), (6, 4)])[0], np.linalg.cholesky(P), U)
+    L2 = np.linalg.cholesky(P)
+    for j in range(4):
+        L2, ok = evaluate(f_update(6, -1.0), L2, U[:, j])
+        assert ok.item() == 1.0
+    np.testing.assert_array_equal(L1, L2)
+    assert ok1.item() == 1.0

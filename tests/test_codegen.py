@@ -20,12 +20,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tetherocp.codegen import (
+    DEFAULT_BACKEND,
     Backend,
     CompiledLibrary,
     CompilerUnavailable,
+    StructuredFunction,
     cache_dir,
+    codegen_form,
     compile_functions,
     compiled,
+    expand_exactly,
     select,
 )
 from tetherocp.codegen.compile import CacheError, CodegenError, CompilerError, find_compiler
@@ -415,3 +419,87 @@ def test_select_compiles_under_labels(cache):
     clash = ca.Function("piecewise", [x, y], [x, y])
     with pytest.raises(ValueError, match="different Function"):
         select({"a": f, "b": clash}, "c")
+
+
+# --------------------------------------------------------------------------- codegen forms
+
+
+def _structured_pair():
+    """An MX graph of SX kernels and its exact expansion (the SR-UKF pattern).
+
+    The norm is taken in one kernel and squared outside it: an expansion that simplifies
+    across the call turns sq(sqrt(s)) - s into 0, the graph computes its rounding.
+    """
+    step = rk4_of(_oscillator(), "osc_step_form")
+    z = ca.SX.sym("z", 2)
+    norm = ca.Function("norm_form", [z], [ca.sqrt(ca.sumsqr(z))])
+    x, k = ca.MX.sym("x", 2), ca.MX.sym("k")
+    x1 = step(x, k)
+    y = ca.vertcat(step(x1, k), norm(x1) ** 2 - ca.sumsqr(x1))
+    graph = ca.Function("formed", [x, k], [y], ["x", "k"], ["y"])
+    return graph, expand_exactly(graph)
+
+
+def test_structured_function_behaves_as_its_function_and_compiles_its_form(cache):
+    graph, flat = _structured_pair()
+    f = StructuredFunction(flat, graph)
+    assert isinstance(f, ca.Function) and f.is_a("SXFunction") and codegen_form(f) is graph
+    assert codegen_form(graph) is graph
+    args = random_args(f, np.random.default_rng(5))
+    # the exact expansion performs the graph's operations: identical bits in the VM ...
+    for a, b in zip(f.call(args), graph.call(args), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # ... and C generated from the graph (not from the flat form) gives them too
+    lib = compile_functions([f], name="formlib")
+    assert "osc_step_form" in lib.source_path.read_text()  # the called kernel survives in C
+    for a, b in zip(lib["formed"].call(args), f.call(args), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_plain_expand_may_differ_but_expand_exactly_does_not():
+    """sq(sqrt(s)) is rewritten to s by the on-the-fly simplification of a plain expand:
+    exact algebra, not exact arithmetic; expand_exactly keeps the graph's operations."""
+    graph, flat = _structured_pair()
+    plain = graph.expand()
+    assert plain.n_instructions() < flat.n_instructions()
+    rng = np.random.default_rng(6)
+    differ = 0
+    for _ in range(200):
+        args = random_args(graph, rng)
+        ref = np.asarray(graph(*args))
+        np.testing.assert_array_equal(np.asarray(flat(*args)), ref)
+        differ += int(np.any(np.asarray(plain(*args)) != ref))
+    assert differ > 0  # otherwise this test would not show anything
+    assert ca.GlobalOptions.getSimplificationOnTheFly()  # restored after expand_exactly
+
+
+def test_structured_function_survives_a_copy():
+    import copy
+
+    graph, flat = _structured_pair()
+    original = StructuredFunction(flat, graph)
+    state = original.__getstate__()  # what pickle (e.g. a process pool) transports
+    restored = StructuredFunction.__new__(StructuredFunction)
+    restored.__setstate__(state)
+    args = random_args(graph, np.random.default_rng(7))
+    for f in (copy.copy(original), copy.deepcopy(original), restored):
+        assert isinstance(f, StructuredFunction) and f.codegen_form.is_a("MXFunction")
+        np.testing.assert_array_equal(np.asarray(f(*args)), np.asarray(graph(*args)))
+
+
+def test_structured_function_rejects_another_signature():
+    graph, flat = _structured_pair()
+    x = ca.SX.sym("x", 3)
+    with pytest.raises(ValueError, match="signature"):
+        StructuredFunction(ca.Function("formed", [x, ca.SX.sym("k")], [x]), graph)
+    with pytest.raises(ValueError, match="named"):
+        StructuredFunction(flat, ca.Function("other", graph.mx_in(), graph.call(graph.mx_in())))
+
+
+def test_default_backend_is_auto(cache):
+    assert DEFAULT_BACKEND == Backend.AUTO == "auto"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert Backend.resolve() == "c"  # a compiler exists here (module skip otherwise)
+    f = piecewise()
+    assert select({"p": f})["p"] is not f  # compiled by default

@@ -697,3 +697,90 @@ def test_unexpanded_mx_functions_agree():
         strict=True,
     ):
         np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)  # same ops, other order
+
+
+# --------------------------------------------------------------------------- C forms
+# The expanded (VM) Functions carry the form C is generated from: the flat arithmetic with
+# a lazy fallback for small filters, the loop-structured graph for large ones. Every form
+# performs the same operations (tetherocp.codegen.expand_exactly), so they agree to the
+# last bit; these tests compare them bitwise, also on the fallback branches.
+def _forms(fun):
+    from tetherocp.codegen import codegen_form
+
+    return fun, codegen_form(fun)
+
+
+def _assert_forms_agree(fun, *args):
+    flat, form = _forms(fun)
+    assert form is not flat and form.name() == flat.name()
+    for a, b in zip(num(flat, *args), num(form, *args), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def stacked_dumbbells(k: int):
+    """k independent dumbbells (nx = 4k) with range-bearing sensors: a larger filter."""
+    x, pf, ph = ca.SX.sym("x", 4 * k), ca.SX.sym("dnu", 1), ca.SX.sym("s", 3)
+    parts = [x[4 * j : 4 * j + 4] for j in range(k)]
+    f = ca.Function(f"f_db{k}", [x, pf], [ca.vertcat(*[_rk4(z, pf[0]) for z in parts])])
+    h = ca.Function(f"h_db{k}", [x, ph], [ca.vertcat(*[_range_bearing(z, ph) for z in parts])])
+    return f, h
+
+
+def test_small_filter_generates_flat_code_with_lazy_fallback():
+    f, h = dumbbell_models()
+    ukf = SquareRootUKF(f, h)
+    flat, form = _forms(ukf.predict)
+    # an MX wrapper around flat pieces: nothing of the MX structure but the lazy branch
+    assert form.is_a("MXFunction") and flat.n_instructions() < 20_000
+    rng = np.random.default_rng(12)
+    x, S = np.array([0.1, 0.0, 0.0, 0.1]), random_factor(rng, 4, 0.1)
+    _assert_forms_agree(ukf.predict, x, S, DNU, 0.01 * np.eye(4))
+    _assert_forms_agree(ukf.update, x, S, [0.9, 0.3], SENSOR, np.diag([0.02, 0.03]))
+
+
+def test_large_filter_generates_structured_code():
+    f, h = stacked_dumbbells(4)  # nx = 16, 33 sigma points
+    ukf = SquareRootUKF(f, h, name="db4")
+    assert ukf.predict.n_instructions() > 20_000  # above the flat-C limit
+    mx = SquareRootUKF(f, h, name="db4", expand=False)
+    rng = np.random.default_rng(13)
+    x = 0.1 * rng.normal(size=16)
+    S = random_factor(rng, 16, 0.05)
+    y = np.asarray(h(x, SENSOR)).ravel() + 0.01
+    _assert_forms_agree(ukf.predict, x, S, DNU, 0.01 * np.eye(16))
+    _assert_forms_agree(ukf.update, x, S, y, SENSOR, 0.02 * np.eye(8))
+    # expand=False is the structured graph itself
+    for a, b in zip(num(mx.predict, x, S, DNU, 0.01 * np.eye(16)),
+                    num(ukf.predict, x, S, DNU, 0.01 * np.eye(16)), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("kind", ["predict", "update"])
+def test_fallback_branches_agree_in_every_form(kind):
+    b = 1.0
+    f, h, _, _ = _quadratic_models(b)
+    for ukf in (SquareRootUKF(f, h, sigma=SIG_HUGE), SquareRootUKF(f, h, sigma=SIG_Q, rtol=0.95)):
+        if kind == "predict":
+            _assert_forms_agree(ukf.predict, np.zeros(2), np.eye(2), [], 0.1 * np.eye(2))
+            assert num(ukf.predict, np.zeros(2), np.eye(2), [], 0.1 * np.eye(2))[2] == 0.0
+        else:
+            _assert_forms_agree(ukf.update, np.zeros(2), np.eye(2), np.array([0.7]), [],
+                                np.array([[0.1]]))
+
+
+def test_compiled_large_filter_equals_vm(tmp_path, monkeypatch):
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no C compiler")
+    from tetherocp.codegen import compile_functions
+
+    monkeypatch.setenv("TETHEROCP_CACHE", str(tmp_path / "cache"))
+    f, h = stacked_dumbbells(3)
+    ukf = SquareRootUKF(f, h, name="db3")
+    lib = compile_functions([ukf.predict, ukf.update], "db3_filter")
+    rng = np.random.default_rng(14)
+    x, S = 0.1 * rng.normal(size=12), random_factor(rng, 12, 0.05)
+    y = np.asarray(h(x, SENSOR)).ravel() + 0.01
+    for fun, args in ((ukf.predict, (x, S, DNU, 0.01 * np.eye(12))),
+                      (ukf.update, (x, S, y, SENSOR, 0.02 * np.eye(6)))):
+        for a, c in zip(num(fun, *args), num(lib[fun.name()], *args), strict=True):
+            np.testing.assert_allclose(c, a, rtol=1e-12, atol=1e-15)  # bitwise on x86-64

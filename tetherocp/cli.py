@@ -277,14 +277,17 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--set", action="append", metavar="TABLE.KEY=VALUE",
                        help="override a scenario setting, e.g. --set sensors.tension_std_N=4")
         p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-        p.add_argument("--backend", choices=("vm", "c", "auto"), default="vm",
-                       help="run the per-step kernels in CasADi's VM (default) or as "
-                       "compiled C (cached; the first build of a large filter is slow)")
+        p.add_argument("--backend", choices=("vm", "c", "auto"), default="auto",
+                       help="where the per-step kernels run: compiled C (auto, the default, "
+                       "when a C compiler is found; cached, the first build of an n = 8 "
+                       "filter takes about 20 s) or CasADi's VM; both give the same numbers")
         p.set_defaults(func=_cmd_run)
 
+    from tetherocp.codegen.cli import add_parser as add_codegen_parser
     from tetherocp.sweep.cli import add_parser as add_sweep_parser
 
     add_sweep_parser(sub)
+    add_codegen_parser(sub)
     return parser
 
 

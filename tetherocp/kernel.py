@@ -80,7 +80,7 @@ class Kernel:
         return outs[0] if len(outs) == 1 else tuple(outs)
 
 
-def kernel_for(function: ca.Function, backend: str = "vm") -> Kernel:
+def kernel_for(function: ca.Function, backend: str = "auto") -> Kernel:
     """A :class:`Kernel` of ``function`` run in CasADi's VM or compiled to C.
 
     Parameters

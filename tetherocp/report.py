@@ -265,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
                                      "report/README.md with the figures.")
     parser.add_argument("--out", default=str(ROOT / "report"), help="output folder")
     parser.add_argument("--quick", action="store_true", help="one orbit per run, fewer σ")
-    parser.add_argument("--backend", default="vm", choices=("vm", "c", "auto"))
+    parser.add_argument("--backend", default="auto", choices=("vm", "c", "auto"))
     parser.add_argument("--only", nargs="*", choices=list(SECTIONS), help="run these sections")
     parser.add_argument("--reuse", action="store_true",
                         help="read runs already in OUT/runs instead of running them again")

@@ -4,32 +4,42 @@
 >>> lib = compile_functions([f1, f2], name="closed_loop", flags=("-O3",))  # doctest: +SKIP
 >>> lib["f1_name"](x)  # doctest: +SKIP
 
-See :mod:`tetherocp.codegen.compile` for the cache layout and its guarantees.
+See :mod:`tetherocp.codegen.compile` for the cache layout and its guarantees,
+:mod:`tetherocp.codegen.closed_loop` for the one-Function onboard step and
+:mod:`tetherocp.codegen.onboard` for the standalone C export.
 """
 
 from tetherocp.codegen.compile import (
+    DEFAULT_BACKEND,
     Backend,
     CacheError,
     CodegenError,
     CompiledLibrary,
     CompilerError,
     CompilerUnavailable,
+    StructuredFunction,
     cache_dir,
+    codegen_form,
     compile_functions,
     compiled,
+    expand_exactly,
     find_compiler,
     select,
 )
 
 __all__ = [
+    "DEFAULT_BACKEND",
     "Backend",
     "CacheError",
     "CodegenError",
     "CompiledLibrary",
     "CompilerError",
     "CompilerUnavailable",
+    "StructuredFunction",
     "cache_dir",
+    "codegen_form",
     "compile_functions",
+    "expand_exactly",
     "compiled",
     "find_compiler",
     "select",

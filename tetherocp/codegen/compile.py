@@ -20,6 +20,11 @@ temporary directory inside the cache and is promoted with :func:`os.replace`, so
 see either no file or a complete one, and concurrent builders of the same entry both
 succeed. A library whose sha256 does not match its sidecar is rebuilt, never loaded.
 
+A Function may carry the form C is to be generated from (:class:`StructuredFunction`,
+e.g. the SR-UKF's loop-structured MX graph behind its flat SX expansion): the library is
+built from that form, under the Function's name. Only the Functions' API is exported from
+the shared object (``-fvisibility=hidden``), so the generated helpers inline.
+
 POSIX only (``fcntl``, ``.so``), which is what the project targets.
 """
 
@@ -45,14 +50,18 @@ from pathlib import Path
 import casadi as ca
 
 __all__ = [
+    "DEFAULT_BACKEND",
     "Backend",
     "CacheError",
     "CodegenError",
     "CompiledLibrary",
     "CompilerError",
     "CompilerUnavailable",
+    "StructuredFunction",
     "cache_dir",
+    "codegen_form",
     "compile_functions",
+    "expand_exactly",
     "compiled",
     "find_compiler",
     "select",
@@ -60,7 +69,7 @@ __all__ = [
 
 #: Bumped whenever the way a library is built changes (command layout, options of the
 #: code generator, file naming), so entries built by an older recipe are not reused.
-_RECIPE_VERSION = "1"
+_RECIPE_VERSION = "2"
 
 #: Options of casadi.CodeGenerator. ``with_mem`` and ``main`` would add a memory-managed
 #: API and a ``main`` function that the loader does not need; ``with_header`` only matters
@@ -70,6 +79,13 @@ _CODEGEN_OPTIONS = {"with_header": True, "casadi_real": "double", "with_mem": Fa
 
 #: Flags always passed: position-independent code in a shared object.
 _FIXED_FLAGS = ("-fPIC", "-shared")
+
+#: Export only the Functions' API (what CasADi marks CASADI_SYMBOL_EXPORT). The generated
+#: runtime helpers (casadi_sq, casadi_copy, ...) are plain global functions; in a shared
+#: object every call to them would go through the PLT and could not be inlined (a global
+#: symbol may be interposed), which costs ~15 % in arithmetic-heavy kernels.
+_VISIBILITY_FLAGS = ("-fvisibility=hidden",
+                     '-DCASADI_SYMBOL_EXPORT=__attribute__((visibility("default")))')
 
 #: The compilers tried, in order, when $CC is not set.
 _COMPILER_CANDIDATES = ("cc", "gcc", "clang")
@@ -115,6 +131,116 @@ class CompilerError(CodegenError):
 
 class CacheError(CodegenError):
     """The cache directory is unusable or unsafe (not ours, or writable by others)."""
+
+
+# ------------------------------------------------------------------ codegen forms
+
+
+class StructuredFunction(ca.Function):
+    """A Function that is generated to C from another, equivalent Function.
+
+    The expanded (SX) form of a large kernel runs fastest in CasADi's virtual machine, but
+    as C it is one function with hundreds of thousands of statements, which compilers
+    take minutes over and which does not fit the instruction cache. An MX graph of the
+    same operations, calling small kernels in loops, compiles in seconds and runs faster.
+    This class is the SX Function (it behaves exactly like it: ``isinstance(f,
+    casadi.Function)``, the same name, signature and numbers) that remembers the MX form
+    for :func:`compile_functions`.
+
+    Parameters
+    ----------
+    function : casadi.Function
+        The Function to behave as (typically an expanded SXFunction).
+    codegen_form : casadi.Function
+        What to generate C from: same name, inputs, outputs and sparsity, the same
+        operations (so results agree to rounding).
+
+    Attributes
+    ----------
+    codegen_form : casadi.Function
+    """
+
+    def __init__(self, function: ca.Function, codegen_form: ca.Function) -> None:
+        super().__init__(function)
+        if codegen_form.name() != function.name():
+            raise ValueError(f"codegen form {codegen_form.name()!r} must be named like "
+                             f"{function.name()!r}")
+        same = (function.n_in() == codegen_form.n_in() and function.n_out() == codegen_form.n_out()
+                and all(function.sparsity_in(i) == codegen_form.sparsity_in(i)
+                        for i in range(function.n_in()))
+                and all(function.sparsity_out(i) == codegen_form.sparsity_out(i)
+                        for i in range(function.n_out())))
+        if not same:
+            raise ValueError(f"codegen form of {function.name()!r} has another signature")
+        self.codegen_form = codegen_form
+
+    # copies and pickling (process pools such as Dask's) keep the form; CasADi's own
+    # methods would call __init__ with the Function alone
+    def __copy__(self) -> StructuredFunction:
+        return StructuredFunction(ca.Function(self), self.codegen_form)
+
+    def __deepcopy__(self, memo=None) -> StructuredFunction:
+        return StructuredFunction(ca.Function(self), ca.Function(self.codegen_form))
+
+    def __getstate__(self) -> dict:
+        return {"serialization": ca.Function(self).serialize(),
+                "codegen_form": self.codegen_form.serialize()}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(ca.Function.deserialize(state["serialization"]),
+                      ca.Function.deserialize(state["codegen_form"]))
+
+
+def expand_exactly(f: ca.Function, cse: bool = False) -> ca.Function:
+    """SX expansion of ``f`` that performs exactly ``f``'s floating-point operations.
+
+    ``Function.expand`` inlines every Function ``f`` calls; CasADi then simplifies across
+    the former call boundaries on the fly (``sq(sqrt(x)) -> x``, ``a - (a + b) -> -b``,
+    ...), which is exact algebra but not exact arithmetic. With the simplification
+    switched off for the expansion (constant folding still happens), the expanded
+    Function gives the same bits as ``f`` evaluated as a graph or compiled to C, for
+    finite data; it has somewhat more instructions.
+
+    Parameters
+    ----------
+    f : casadi.Function
+        Usually an MX Function calling SX kernels.
+    cse : bool, default False
+        Also merge common subexpressions (identical operations on identical operands:
+        the same values, fewer instructions), with the simplification still off.
+
+    Returns
+    -------
+    casadi.Function
+        An SXFunction.
+    """
+    previous = ca.GlobalOptions.getSimplificationOnTheFly()
+    ca.GlobalOptions.setSimplificationOnTheFly(False)
+    try:
+        flat = f.expand()
+        if cse:
+            args = flat.sx_in()
+            flat = ca.Function(flat.name(), args, flat.call(args), flat.name_in(),
+                               flat.name_out(), {"cse": True})
+        return flat
+    finally:
+        ca.GlobalOptions.setSimplificationOnTheFly(previous)
+
+
+def codegen_form(f: ca.Function) -> ca.Function:
+    """The Function C is generated from for ``f`` (see :class:`StructuredFunction`).
+
+    Parameters
+    ----------
+    f : casadi.Function
+        Any Function.
+
+    Returns
+    -------
+    casadi.Function
+        ``f.codegen_form`` for a :class:`StructuredFunction`, else ``f``.
+    """
+    return getattr(f, "codegen_form", f)
 
 
 # --------------------------------------------------------------------------- cache dir
@@ -222,7 +348,7 @@ class Backend(enum.StrEnum):
     AUTO = "auto"
 
     @classmethod
-    def resolve(cls, backend: str | Backend) -> str:
+    def resolve(cls, backend: str | Backend = "auto") -> str:
         """The back end actually used for a requested one.
 
         Parameters
@@ -258,6 +384,11 @@ class Backend(enum.StrEnum):
             )
             return cls.VM.value
         return cls.C.value
+
+
+#: The back end a caller gets without asking: compiled C when a compiler is found (one
+#: RuntimeWarning and CasADi's virtual machine otherwise).
+DEFAULT_BACKEND = Backend.AUTO
 
 
 # --------------------------------------------------------------------------- library
@@ -324,7 +455,7 @@ def _generate_source(functions: Sequence[ca.Function], name: str) -> str:
     gen = ca.CodeGenerator(name, dict(_CODEGEN_OPTIONS))
     for f in functions:
         try:
-            gen.add(f)
+            gen.add(codegen_form(f))
         except RuntimeError as err:
             raise CodegenError(f"casadi cannot generate C code for Function {f.name()!r}: {err}") from err
     source = gen.dump()
@@ -512,6 +643,9 @@ def compile_functions(
             f"or use backend='vm'"
         )
     source = _generate_source(functions, name)
+    # only when the source marks its API with the macro, else nothing would be exported
+    if "CASADI_SYMBOL_EXPORT" in source:
+        flags = (*flags, *_VISIBILITY_FLAGS)
     key = _cache_key(source, command, flags, _compiler_version(command))
     directory = cache_dir()
     stem = f"{name}-{key[:16]}"
@@ -561,7 +695,7 @@ def compiled(f: ca.Function, flags: Sequence[str] = ("-O3",)) -> ca.Function:
 
 def select(
     functions: Mapping[str, ca.Function],
-    backend: str | Backend,
+    backend: str | Backend = DEFAULT_BACKEND,
     name: str = "kernels",
     flags: Sequence[str] = ("-O3",),
 ) -> dict[str, ca.Function]:
@@ -571,7 +705,7 @@ def select(
     ----------
     functions : mapping of str to casadi.Function
         Keys are the caller's labels; they need not equal the Function names.
-    backend : {"c", "vm", "auto"}
+    backend : {"c", "vm", "auto"}, default "auto"
         Resolved with :meth:`Backend.resolve` (so ``"c"``/``"auto"`` fall back to the VM,
         with a warning, when there is no compiler).
     name : str

@@ -156,7 +156,7 @@ class FilterStepper:
         ``(step, "predict" | "update")`` for every call that returned ``ok == 0``.
     """
 
-    def __init__(self, ukf, x0, S0, backend: str = "vm") -> None:
+    def __init__(self, ukf, x0, S0, backend: str = "auto") -> None:
         self.ukf = ukf
         self.backend = backend
         self.x = np.asarray(x0, dtype=float).reshape(-1)

@@ -37,15 +37,26 @@ Design choices (see also the class docstring):
 * Augmented noise (Eq. 22): points along noise directions a model does not take
   (measurement noise in predict, process noise in update) coincide with the central
   point; they are merged into the central weight instead of being evaluated.
+
+Structure (for C): each Function is built as an MX graph -- the model mapped over the
+sigma points (a loop in C), the QR and rank-1 up/downdates as small SX kernels applied
+column by column (:mod:`tetherocp.estimation.cholesky`), the fallback as a lazy branch (a
+``Function.if_else``: evaluated only when taken). With ``expand=True`` the public Function
+is that graph's exact SX expansion (the VM's fastest form), carrying a form to generate C
+from (:class:`tetherocp.codegen.StructuredFunction`): the graph itself for large filters,
+for small ones the flat arithmetic with the lazy fallback. All forms perform the same
+floating-point operations, so the VM and C agree to the last bit.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import casadi as ca
 import numpy as np
 
+from tetherocp.codegen.compile import StructuredFunction, expand_exactly
 from tetherocp.estimation.cholesky import (
     DEFAULT_RTOL,
     chol,
@@ -58,6 +69,13 @@ from tetherocp.estimation.cholesky import (
 from tetherocp.estimation.sigma import SigmaPoints, SigmaWeights
 
 __all__ = ["SquareRootUKF"]
+
+
+#: Up to this many SX instructions the expanded Function is also the one generated to C:
+#: a few thousand statements compile in well under a second and run faster than the
+#: structured graph, whose copies and calls cost more than they save at that size (the
+#: dumbbell filter: ~3,000; the flexible n = 8 filter: ~500,000).
+_FLAT_CODEGEN_LIMIT = 20_000
 
 
 # --------------------------------------------------------------------------- helpers
@@ -82,32 +100,43 @@ def _sigma_set(x, S, noise_factor, gamma: float):
 
     Returns
     -------
-    X : casadi.SX, shape (nx, 2 n_a + 1)
+    X : casadi.MX, shape (nx, 2 n_a + 1)
         State part, columns ``[x, x + gamma S, x (nn times), x - gamma S, x (nn times)]``.
-    N : casadi.SX or None, shape (nn, 2 n_a + 1)
+    N : casadi.MX or None, shape (nn, 2 n_a + 1)
         Noise part (None if ``noise_factor`` is None).
     """
-    nx = S.shape[0]
     nn = 0 if noise_factor is None else noise_factor.shape[0]
-    na = nx + nn
-    center = ca.vertcat(x, ca.SX.zeros(nn, 1))
+    na = S.shape[0] + nn
+    center = ca.vertcat(x, ca.MX.zeros(nn, 1))
     D = S if noise_factor is None else ca.diagcat(S, noise_factor)
     C = ca.repmat(center, 1, na)
     pts = ca.horzcat(center, C + gamma * D, C - gamma * D)
     if noise_factor is None:
         return pts, None
+    nx = S.shape[0]
     return pts[:nx, :], pts[nx:, :]
 
 
-def _mean(Y, Wi: float):
-    """Weighted mean ``W0m Y_0 + Wi sum_{i>0} Y_i`` (Eqs. 26, 33).
+def _moments(Y, Wi: float):
+    """Weighted mean ``W0m Y_0 + Wi sum_{i>0} Y_i`` (Eqs. 26, 33) and the deviations.
 
-    Evaluated as ``Y_0 + Wi sum_{i>0} (Y_i - Y_0)`` (the weights sum to one): the large
-    negative W0m of alpha = 0.5 (-41.7 for L = 32) would otherwise multiply the rounding
-    of ``Y_0`` by ``|W0m|``.
+    Evaluated as ``Y_0 + t`` with ``t = Wi sum_{i>0} (Y_i - Y_0)`` (the weights sum to
+    one): the large negative W0m of alpha = 0.5 (-41.7 for L = 32) would otherwise
+    multiply the rounding of ``Y_0`` by ``|W0m|``. The central deviation is ``-t``
+    itself, which is what ``Y_0 - (Y_0 + t)`` is exactly; written so, it has no
+    cancellation, and CasADi's SX simplification (which rewrites ``a - (a + b)`` to
+    ``-b``) gives the expanded and the MX forms the same operations.
+
+    Returns
+    -------
+    mean : MX, shape (n, 1)
+    dY : MX, shape (n, N)
+        ``Y - mean``, column 0 being ``-t``.
     """
     y0 = Y[:, 0]
-    return y0 + Wi * ca.sum2(Y[:, 1:] - ca.repmat(y0, 1, Y.shape[1] - 1))
+    t = Wi * ca.sum2(Y[:, 1:] - ca.repmat(y0, 1, Y.shape[1] - 1))
+    mean = y0 + t
+    return mean, ca.horzcat(-t, Y[:, 1:] - ca.repmat(mean, 1, Y.shape[1] - 1))
 
 
 def _sqrt_cov(dY, W0c: float, Wi: float, sqrt_noise, rtol: float):
@@ -115,11 +144,11 @@ def _sqrt_cov(dY, W0c: float, Wi: float, sqrt_noise, rtol: float):
 
     Returns
     -------
-    S_sr : SX
+    S_sr : MX
         ``Cholupdate(qr([sqrt(Wi) dY_1:, sqrt_noise]), dY_0, W0c)``.
-    ok : SX
+    ok : MX
         Downdate flag (1 if ``W0c >= 0``).
-    S_qr : SX
+    S_qr : MX
         The QR factor before the central update (the covariance without the centre).
     """
     cols = [np.sqrt(Wi) * dY[:, 1:]]
@@ -130,113 +159,203 @@ def _sqrt_cov(dY, W0c: float, Wi: float, sqrt_noise, rtol: float):
     return S_sr, ok, S_qr
 
 
-def _gain(Pxy, Sy):
-    """Gain ``K = (Pxy / Sy^T) / Sy`` (Eq. 37) and ``U = K Sy`` by triangular solves.
+@functools.cache
+def _gain_kernel(nx: int, ny: int) -> ca.Function:
+    """``(Pxy[nx,ny], Sy[ny,ny]) -> (K, Z)``: gain ``K = (Pxy / Sy^T) / Sy`` (Eq. 37).
 
-    With ``Z = Sy^{-1} Pxy^T``: ``K^T = Sy^{-T} Z`` and ``K Sy = Z^T``, and
-    ``K Py K^T = Z^T Z`` is symmetric by construction.
-
-    Returns
-    -------
-    K : SX, shape (nx, ny)
-    Z : SX, shape (ny, nx)
+    With ``Z = Sy^{-1} Pxy^T`` (triangular solves): ``K^T = Sy^{-T} Z`` and ``K Sy = Z^T``,
+    and ``K Py K^T = Z^T Z`` is symmetric by construction.
     """
+    Pxy, Sy = ca.SX.sym("Pxy", nx, ny), ca.SX.sym("Sy", ny, ny)
     Z = solve_lower(Sy, Pxy.T)
     K = solve_lower_t(Sy, Z).T
+    return ca.Function(f"gain_{nx}x{ny}", [Pxy, Sy], [K, Z], ["Pxy", "Sy"], ["K", "Z"])
+
+
+def _gain(Pxy, Sy):
+    """Gain ``K`` and ``Z = Sy^{-1} Pxy^T`` (see :func:`_gain_kernel`)."""
+    K, Z = _gain_kernel(Pxy.shape[0], Pxy.shape[1])(Pxy, Sy)
     return K, Z
 
 
-def _predict_moments(Xp, sqrtQ, W0c: float, Wi: float, rtol: float):
+class _LazyGraph:
+    """An MX graph whose fallback branches are evaluated only when taken.
+
+    :meth:`lazy` stands for ``main if ok else fallback(*args)``: it returns placeholder
+    symbols and records the branch. :meth:`finish` turns the graph into a Function in
+    which each branch is a ``casadi.Function.if_else`` (a Switch): generated C and the MX
+    virtual machine run only the branch selected, so the O(nx^3) refactorisation costs
+    nothing on the normal path (an expanded SX Function evaluates both and selects).
+    """
+
+    def __init__(self) -> None:
+        self._lazies: list = []
+
+    def lazy(self, name: str, ok, main: list, args: list, fallback) -> list:
+        """Placeholders for ``main if ok else fallback(*args)`` (dense, shaped like main)."""
+        main = [ca.densify(m) for m in main]
+        args = [ca.densify(a) for a in args]
+        ms = [ca.MX.sym(f"main{i}", m.sparsity()) for i, m in enumerate(main)]
+        as_ = [ca.MX.sym(f"arg{i}", a.sparsity()) for i, a in enumerate(args)]
+        fb = [ca.densify(o) for o in fallback(*as_)]
+        keep = ca.Function(f"{name}_keep", ms + as_, ms)
+        refactor = ca.Function(f"{name}_fallback", ms + as_, fb)
+        holders = [ca.MX.sym(f"{name}_out{i}", m.sparsity()) for i, m in enumerate(main)]
+        self._lazies.append((name, [ok, *main, *args], keep, refactor, holders))
+        return holders
+
+    def finish(self, fname: str, inputs: list, outputs: list, names_in: list,
+               names_out: list, pieces: bool = False) -> ca.Function:
+        """The Function ``inputs -> outputs``.
+
+        Every output must be a placeholder of :meth:`lazy` or free of them.
+
+        Parameters
+        ----------
+        pieces : bool, default False
+            Expand the part before the branches and each branch to SX, keeping only the
+            Switches in MX (for small filters: flat C with a lazy fallback). Otherwise the
+            structured MX graph is kept as built.
+        """
+        feeds = [e for lz in self._lazies for e in lz[1]]
+        holders = [h for lz in self._lazies for h in lz[4]]
+
+        def holder_index(o):
+            for i, h in enumerate(holders):
+                if ca.is_equal(o, h):
+                    return i
+            return None
+
+        where = [holder_index(o) for o in outputs]
+        plain = [o for o, w in zip(outputs, where, strict=True) if w is None]
+        main = ca.Function(f"{fname}_main", inputs, feeds + plain)
+        branches = [(lz[0], lz[2], lz[3], len(lz[1])) for lz in self._lazies]
+        if pieces:
+            # merging common subexpressions shares, e.g., the field's sin/cos of nu among
+            # the sigma points (the same values: simplification stays off)
+            main = expand_exactly(main, cse=True)
+        syms = [ca.MX.sym(n, i.sparsity()) for n, i in zip(names_in, inputs, strict=True)]
+        vals = main.call(syms)
+        chosen, pos = [], 0
+        for name, keep, refactor, n in branches:
+            if pieces:
+                keep, refactor = expand_exactly(keep), expand_exactly(refactor, cse=True)
+            chosen += ca.Function.if_else(name, keep, refactor).call(vals[pos:pos + n])
+            pos += n
+        rest = iter(vals[pos:])
+        final = [chosen[w] if w is not None else next(rest) for w in where]
+        return ca.Function(fname, syms, final, names_in, names_out)
+
+
+def _predict_moments(graph: _LazyGraph, Xp, sqrtQ, W0c: float, Wi: float, rtol: float,
+                     name: str):
     """Predicted mean and factor from propagated points (Eqs. 26, 28, 29 + fallback).
 
     Parameters
     ----------
-    Xp : SX, shape (nx, N)
+    graph : _LazyGraph
+        Receives the fallback branch.
+    Xp : MX, shape (nx, N)
         Propagated sigma points, centre first.
-    sqrtQ : SX or None
+    sqrtQ : MX or None
         Additive process-noise root (None in the augmented filter).
     W0c, Wi : float
         Central (merged) and non-central covariance weights.
     rtol : float
         Positive-definiteness margin.
+    name : str
+        Prefix of the fallback Functions.
 
     Returns
     -------
-    x_pred : SX (nx, 1); S_pred : SX (nx, nx); ok : SX scalar
+    x_pred : MX (nx, 1); S_pred : MX (nx, nx); ok : MX scalar
     """
-    npts = Xp.shape[1]
-    xm = _mean(Xp, Wi)
-    dX = Xp - ca.repmat(xm, 1, npts)
+    xm, dX = _moments(Xp, Wi)
     S_sr, ok_sr, S_qr = _sqrt_cov(dX, W0c, Wi, sqrtQ, rtol)
+    S_sr = ca.densify(S_sr)
     if W0c >= 0:
-        return xm, ca.densify(S_sr), ca.SX(ok_sr)  # an update cannot fail
-    # fallback (1): the same covariance formed explicitly,
-    # S_qr S_qr^T = sum_{i>0} Wc_i dX_i dX_i^T + Q, plus the negative centre term
-    d0 = dX[:, 0]
-    S1, ok1 = chol(S_qr @ S_qr.T + W0c * (d0 @ d0.T), rtol)
-    # fallback (2): drop the negative centre term, conservative and PSD
-    S_fb = ca.if_else(ok1, S1, S_qr)
-    return xm, ca.densify(ca.if_else(ok_sr, S_sr, S_fb)), ca.SX(ok_sr)
+        return xm, S_sr, ok_sr  # an update cannot fail
+
+    def fallback(S_qr, d0):
+        # (1): the same covariance formed explicitly,
+        # S_qr S_qr^T = sum_{i>0} Wc_i dX_i dX_i^T + Q, plus the negative centre term
+        S1, ok1 = chol(S_qr @ S_qr.T + W0c * (d0 @ d0.T), rtol)
+        # (2): drop the negative centre term, conservative and PSD
+        return [ca.if_else(ok1, S1, S_qr)]
+
+    (S_pred,) = graph.lazy(f"{name}_refactor", ok_sr, [S_sr], [S_qr, dX[:, 0]], fallback)
+    return xm, S_pred, ok_sr
 
 
-def _update_moments(x, S, Y, y, sqrtR, W0c: float, Wi: float, gamma: float, rtol: float):
+def _update_moments(graph: _LazyGraph, x, S, Y, y, sqrtR, W0c: float, Wi: float, gamma: float,
+                    rtol: float, name: str):
     """Measurement update from the redrawn points (Eqs. 33-39 + fallback).
 
     Parameters
     ----------
-    x : SX, shape (nx, 1)
+    graph : _LazyGraph
+        Receives the fallback branch.
+    x : MX, shape (nx, 1)
         Predicted mean (centre of the redrawn points).
-    S : SX, shape (nx, nx)
+    S : MX, shape (nx, nx)
         Lower-triangular predicted factor the points were drawn from.
-    Y : SX, shape (ny, N)
+    Y : MX, shape (ny, N)
         Measurement sigma points, ordered ``[centre, +gamma S, +noise, -gamma S, -noise]``.
-    y : SX, shape (ny, 1)
+    y : MX, shape (ny, 1)
         Measurement.
-    sqrtR : SX or None
+    sqrtR : MX or None
         Additive measurement-noise root (None in the augmented filter).
     W0c, Wi, gamma : float
         Central (merged) and non-central covariance weights, spread.
     rtol : float
         Positive-definiteness margin.
+    name : str
+        Prefix of the fallback Functions.
 
     Returns
     -------
-    x_new, S_new, ok, innovation, Sy : SX
+    x_new, S_new, ok, innovation, Sy : MX
     """
     nx, npts = S.shape[0], Y.shape[1]
     na = (npts - 1) // 2
-    yhat = _mean(Y, Wi)
+    yhat, dY = _moments(Y, Wi)
     nu = y - yhat
-    dY = Y - ca.repmat(yhat, 1, npts)
     Sy_sr, oky, Sy_qr = _sqrt_cov(dY, W0c, Wi, sqrtR, rtol)
+    Sy_sr, Sy_qr = ca.densify(Sy_sr), ca.densify(Sy_qr)
     # Eq. 36 with the redrawn points: dX_0 = 0, dX_j = +-gamma S_j, dX = 0 along noise
     Pxy = (Wi * gamma) * (S @ (dY[:, 1 : nx + 1] - dY[:, na + 1 : na + nx + 1]).T)
-    Ppred = S @ S.T
 
     K, Z = _gain(Pxy, Sy_sr)
     S_sr, okd = cholupdate_columns(S, Z.T, -1.0, rtol)  # Eq. 39, U = K Sy = Z^T
     ok_sr = ca.logic_and(oky, okd)
-    sr = (x + K @ nu, S_sr, Sy_sr)
+    main = [x + K @ nu, S_sr, Sy_sr]
 
-    # fallback (1): Py formed explicitly, P = P_pred - K Py K^T, refactored
-    e0 = dY[:, 0]
-    Sy1, okA = chol(Sy_qr @ Sy_qr.T + W0c * (e0 @ e0.T), rtol) if W0c < 0 else (Sy_sr, 1)
-    K1, Z1 = _gain(Pxy, Sy1)
-    S1, okB = chol(Ppred - Z1.T @ Z1, rtol)
-    fb = (x + K1 @ nu, S1, Sy1)
-    if W0c < 0:
-        # fallback (2): negative centre weight dropped from Py; then [P, Pxy; Pxy^T, Py]
-        # is a positive-weight sum plus R, so the Schur complement P - Pxy Py^-1 Pxy^T is
-        # PSD by construction
-        K2, Z2 = _gain(Pxy, Sy_qr)
-        S2, _ = chol(Ppred - Z2.T @ Z2, rtol)
-        fb = _select(ca.logic_and(okA, okB), fb, (x + K2 @ nu, S2, Sy_qr))
-    x_out, S_out, Sy_out = _select(ok_sr, sr, fb)
-    return x_out, ca.densify(S_out), ca.SX(ok_sr), nu, ca.densify(Sy_out)
+    def fallback(S, Pxy, Sy_sr, Sy_qr, e0, x, nu):
+        # (1): Py formed explicitly, P = P_pred - K Py K^T, refactored
+        Ppred = S @ S.T
+        if W0c < 0:
+            Sy1, okA = chol(Sy_qr @ Sy_qr.T + W0c * (e0 @ e0.T), rtol)
+        else:
+            Sy1, okA = Sy_sr, 1
+        K1, Z1 = _gain(Pxy, Sy1)
+        S1, okB = chol(Ppred - Z1.T @ Z1, rtol)
+        fb = (x + K1 @ nu, S1, Sy1)
+        if W0c < 0:
+            # (2): negative centre weight dropped from Py; then [P, Pxy; Pxy^T, Py] is a
+            # positive-weight sum plus R, so the Schur complement P - Pxy Py^-1 Pxy^T is
+            # PSD by construction
+            K2, Z2 = _gain(Pxy, Sy_qr)
+            S2, _ = chol(Ppred - Z2.T @ Z2, rtol)
+            fb = _select(ca.logic_and(okA, okB), fb, (x + K2 @ nu, S2, Sy_qr))
+        return list(fb)
+
+    x_out, S_out, Sy_out = graph.lazy(f"{name}_refactor", ok_sr, main,
+                                      [S, Pxy, Sy_sr, Sy_qr, dY[:, 0], x, nu], fallback)
+    return x_out, S_out, ok_sr, nu, Sy_out
 
 
 def _select(cond, a, b):
-    """Elementwise ``if_else`` for a tuple of equally shaped SX expressions."""
+    """Elementwise ``if_else`` for a tuple of equally shaped expressions."""
     return tuple(ca.if_else(cond, ai, bi) for ai, bi in zip(a, b, strict=True))
 
 
@@ -280,9 +399,10 @@ class SquareRootUKF:
     name : str, default "ukf"
         Prefix of the Function names (``<name>_predict``, ``<name>_update``, ...).
     expand : bool, default True
-        Expand the Functions to SX (fastest in the VM, one flat instruction list). Set to
-        False if ``f`` or ``h`` contain MX-only operations (e.g. an integrator); the
-        linear algebra is SX either way.
+        Expand the Functions to SX (fastest in the VM, one flat instruction list; C is
+        still generated from the structured graph, see the module notes). False keeps the
+        MX graph (lazy fallback in the VM too), and is needed if ``f`` or ``h`` contain
+        MX-only operations (e.g. an integrator); the kernels are SX either way.
     rtol : float, default 1e-12
         Positive-definiteness margin of downdates and Cholesky pivots (see
         :data:`tetherocp.estimation.cholesky.DEFAULT_RTOL`). Raising it (e.g. to 0.5)
@@ -310,8 +430,8 @@ class SquareRootUKF:
     * The update redraws its sigma points from ``(x_pred, S_pred)`` (see module notes).
     * The filter does not wrap angles: residuals are plain differences; compare angle
       states in Cartesian coordinates.
-    * Cost: the fallback branches are evaluated every call (SX has no lazy branch); they
-      are O(nx^3) and small next to 2L + 1 model evaluations for the tether models.
+    * Cost: the O(nx^3) fallback runs only when taken in the MX graph and in C; the
+      expanded (SX) Functions evaluate it every call (SX has no lazy branch).
     """
 
     def __init__(
@@ -397,69 +517,90 @@ class SquareRootUKF:
         y = self.h.call(args)[0]
         return ca.Function(name, args, [y[list(rows)]], self.h.name_in(), ["y"])
 
-    def _finish(self, F: ca.Function) -> ca.Function:
-        return F.expand() if self.expand else F
+    def _finish(self, build, fname: str, names_in: list, names_out: list) -> ca.Function:
+        """The public Function, and the form C is generated from.
+
+        ``build(cse)`` returns ``(graph, inputs, outputs)`` of the MX graph, with the model
+        rebuilt with common-subexpression elimination if ``cse``. ``expand=False``: the
+        structured MX graph (lazy fallback, small kernels in loops). ``expand=True``: an
+        SX expansion, one flat instruction list, the fastest in CasADi's virtual machine;
+        as C, though, the flexible filters' expansion is hundreds of thousands of
+        statements in one function, which compilers take minutes over. So the expansion
+        carries an equivalent form to generate C from
+        (:class:`~tetherocp.codegen.StructuredFunction`): for small filters the flat
+        arithmetic with the fallback kept lazy, for large ones the structured graph. All
+        forms perform the same operations, so they agree to the last bit.
+        """
+        graph, inputs, outputs = build(False)
+        F = graph.finish(fname, inputs, outputs, names_in, names_out)
+        if not self.expand:
+            return F
+        # the VM's expansion uses the CSE'd model (an RK4 step of the flexible n = 8
+        # model: 4525 -> 4043 instructions): merged nodes compute identical values; in C
+        # the merging lengthens live ranges and costs more than it saves
+        vgraph, vin, vout = build(True)
+        vF = vgraph.finish(fname, vin, vout, names_in, names_out)
+        flat = expand_exactly(vF)
+        if flat.n_instructions() <= _FLAT_CODEGEN_LIMIT:
+            flat = expand_exactly(vF, cse=True)  # cheap at this size, shares work between points
+            F = graph.finish(fname, inputs, outputs, names_in, names_out, pieces=True)
+        return StructuredFunction(flat, F)
+
+    def _model(self, fun: ca.Function, npts: int, cse: bool) -> ca.Function:
+        """``fun`` evaluated at every sigma point: a loop in generated C."""
+        if self.expand and not fun.is_a("SXFunction"):
+            fun = expand_exactly(fun)
+        if cse and fun.is_a("SXFunction"):
+            fun = expand_exactly(fun, cse=True)  # simplification off: same values
+        return fun.map(npts)
 
     def _build_predict(self) -> ca.Function:
         nx, nq = self.nx, (self.nv if self.augmented else self.nx)
         gamma = self.weights.gamma
         _, W0c, Wi = _center_weights(self.weights, self.nw)
-        rtol = self.rtol
 
-        # 1) sigma points (SX): state part and, if augmented, process-noise part
-        xs, Ss, Qs = ca.SX.sym("x", nx), ca.SX.sym("S", nx, nx), ca.SX.sym("sqrtQ", nq, nq)
-        X, V = _sigma_set(xs, ca.tril(Ss), ca.tril(Qs) if self.augmented else None, gamma)
-        npts = X.shape[1]
-        draw = ca.Function(f"{self.name}_predict_draw", [xs, Ss, Qs],
-                           [X, V if V is not None else ca.SX(0, npts)])
+        def build(cse: bool):
+            x, S = ca.MX.sym("x", nx), ca.MX.sym("S", nx, nx)
+            p, sq = ca.MX.sym("p", self.np_f), ca.MX.sym("sqrtQ", nq, nq)
+            # 1) sigma points: state part and, if augmented, process-noise part (Eqs. 22-24)
+            X, V = _sigma_set(x, ca.tril(S), ca.tril(sq) if self.augmented else None, gamma)
+            npts = X.shape[1]
+            # 2) the process model at every point (Eq. 25)
+            fmap = self._model(self.f, npts, cse)
+            P = ca.repmat(p, 1, npts)
+            Xn = fmap(X, V, P) if self.augmented else fmap(X, P)
+            # 3) moments of the propagated points (Eqs. 26, 28, 29)
+            graph = _LazyGraph()
+            outs = _predict_moments(graph, Xn, None if self.augmented else sq, W0c, Wi,
+                                    self.rtol, f"{self.name}_predict")
+            return graph, [x, S, p, sq], list(outs)
 
-        # 2) moments of the propagated points (SX), Eqs. 26, 28, 29
-        Xp = ca.SX.sym("Xp", nx, npts)
-        outs = _predict_moments(Xp, None if self.augmented else Qs, W0c, Wi, rtol)
-        core = ca.Function(f"{self.name}_predict_core", [Xp, Qs], list(outs))
-
-        # 3) assemble in MX: draw -> f.map -> moments
-        x, S = ca.MX.sym("x", nx), ca.MX.sym("S", nx, nx)
-        p, sq = ca.MX.sym("p", self.np_f), ca.MX.sym("sqrtQ", nq, nq)
-        Xd, Vd = draw(x, S, sq)
-        fmap = self.f.map(npts)
-        P = ca.repmat(p, 1, npts)
-        Xn = fmap(Xd, Vd, P) if self.augmented else fmap(Xd, P)
-        x_pred, S_pred, ok = core(Xn, sq)
-        F = ca.Function(f"{self.name}_predict", [x, S, p, sq], [x_pred, S_pred, ok],
-                        ["x", "S", "p", "sqrtQ"], ["x_pred", "S_pred", "ok"])
-        return self._finish(F)
+        return self._finish(build, f"{self.name}_predict", ["x", "S", "p", "sqrtQ"],
+                            ["x_pred", "S_pred", "ok"])
 
     def _build_update(self, h: ca.Function, fname: str) -> ca.Function:
         nx, ny = self.nx, h.size1_out(0)
         nr = self.nw if self.augmented else ny
         gamma = self.weights.gamma
         _, W0c, Wi = _center_weights(self.weights, self.nv)
-        rtol = self.rtol
 
-        # 1) redraw sigma points from the prediction (Eq. 31, redraw variant)
-        xs, Ss, Rs = ca.SX.sym("x", nx), ca.SX.sym("S", nx, nx), ca.SX.sym("sqrtR", nr, nr)
-        X, Wn = _sigma_set(xs, ca.tril(Ss), ca.tril(Rs) if self.augmented else None, gamma)
-        npts = X.shape[1]
-        draw = ca.Function(f"{fname}_draw", [xs, Ss, Rs],
-                           [X, Wn if Wn is not None else ca.SX(0, npts)])
+        def build(cse: bool):
+            x, S = ca.MX.sym("x_pred", nx), ca.MX.sym("S_pred", nx, nx)
+            y, p = ca.MX.sym("y", ny), ca.MX.sym("p", self.np_h)
+            sr = ca.MX.sym("sqrtR", nr, nr)
+            # 1) redraw sigma points from the prediction (Eq. 31, redraw variant)
+            Sl = ca.tril(S)
+            X, Wn = _sigma_set(x, Sl, ca.tril(sr) if self.augmented else None, gamma)
+            npts = X.shape[1]
+            # 2) the measurement model at every point (Eq. 32)
+            hmap = self._model(h, npts, cse)
+            P = ca.repmat(p, 1, npts)
+            Y = hmap(X, Wn, P) if self.augmented else hmap(X, P)
+            # 3) moments, gain and factor update (Eqs. 33-39)
+            graph = _LazyGraph()
+            outs = _update_moments(graph, x, Sl, Y, y, None if self.augmented else sr, W0c,
+                                   Wi, gamma, self.rtol, fname)
+            return graph, [x, S, y, p, sr], list(outs)
 
-        # 2) moments and gain (SX), Eqs. 33-39
-        Y, yv = ca.SX.sym("Y", ny, npts), ca.SX.sym("y", ny)
-        outs = _update_moments(xs, ca.tril(Ss), Y, yv, None if self.augmented else Rs,
-                               W0c, Wi, gamma, rtol)
-        core = ca.Function(f"{fname}_core", [xs, Ss, Y, yv, Rs], list(outs))
-
-        # 3) assemble in MX: draw -> h.map -> moments and gain
-        x, S = ca.MX.sym("x_pred", nx), ca.MX.sym("S_pred", nx, nx)
-        y, p = ca.MX.sym("y", ny), ca.MX.sym("p", self.np_h)
-        sr_ = ca.MX.sym("sqrtR", nr, nr)
-        Xd, Wd = draw(x, S, sr_)
-        hmap = h.map(npts)
-        P = ca.repmat(p, 1, npts)
-        Yd = hmap(Xd, Wd, P) if self.augmented else hmap(Xd, P)
-        outs = core(x, S, Yd, y, sr_)
-        F = ca.Function(fname, [x, S, y, p, sr_], list(outs),
-                        ["x_pred", "S_pred", "y", "p", "sqrtR"],
-                        ["x", "S", "ok", "innovation", "Sy"])
-        return self._finish(F)
+        return self._finish(build, fname, ["x_pred", "S_pred", "y", "p", "sqrtR"],
+                            ["x", "S", "ok", "innovation", "Sy"])

@@ -9,7 +9,7 @@ __all__ = ["Experiment", "RunResult", "build_experiment", "compute_metrics", "ru
 
 
 def run_scenario(scenario, progress: bool = False, reference=None,
-                 backend: str = "vm") -> RunResult:
+                 backend: str = "auto") -> RunResult:
     """Build and run a scenario; the result carries its metrics.
 
     ``backend`` is ``"vm"``, ``"c"`` or ``"auto"`` (see :func:`tetherocp.simulation.run`).

@@ -68,7 +68,7 @@ class RunResult:
         return self.nu / self.experiment.scenario.problem.params.omega_rad_s
 
 
-def run(exp: Experiment, progress: bool = False, backend: str = "vm") -> RunResult:
+def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunResult:
     """Run ``exp`` to the end.
 
     Parameters
@@ -78,8 +78,8 @@ def run(exp: Experiment, progress: bool = False, backend: str = "vm") -> RunResu
     progress : bool
         Show a progress bar.
     backend : str
-        ``"vm"``, ``"c"`` or ``"auto"``: where the per-step Functions (filter predict and
-        update, sensors, controller) run; the truth integrator runs in CasADi either way.
+        ``"vm"``, ``"c"`` or ``"auto"`` (C when a compiler is found): where the per-step
+        Functions (filter predict and update, sensors, controller, truth step) run.
 
     Raises
     ------
@@ -93,6 +93,8 @@ def run(exp: Experiment, progress: bool = False, backend: str = "vm") -> RunResu
     h, steps = exp.h, exp.steps
     law = exp.scenario.problem.current
     noise_std = np.diag(exp.sqrt_r)
+    if exp.truth is not None:
+        exp.truth.backend = backend
     filtering = exp.scenario["filter"]["enabled"]
     if exp.mode == "filtered" and not filtering:
         raise ValueError("control.mode = 'filtered' needs filter.enabled = true")

@@ -1,0 +1,312 @@
+"""Per-step cost of the SR-UKF: CasADi VM, compiled C, and FilterPy's UKF as the peer.
+
+Dumbbell, on the settings of problems/estimate_dumbbell_fig6.toml (truth = the 45 deg,
+ε̄ = 1.5 periodic orbit repeated, tension-only sensor with 0.25 N noise, 1 s filter step,
+a measurement every 10 s), three orbits, the same measurements for every filter:
+
+* SR-UKF, VM: ``predict``/``update`` Functions in CasADi's virtual machine, called
+  through buffer-bound kernels from the Python loop;
+* SR-UKF, C: the same Functions compiled (the default back end when a compiler exists);
+* SR-UKF, C, one call: the whole run as one compiled ``mapaccum`` of the onboard step
+  (update if measured + predict; open loop here), i.e. no Python per step;
+* FilterPy ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints`` (same alpha, beta,
+  kappa, so the same sigma points), its process model an RK4 step of the same dumbbell
+  equations written in plain NumPy below (checked against the model's CasADi rhs).
+
+Also the flexible n = 8 filter (problems/estimate_case1.toml: 32 states, 65 sigma points,
+6 sensors): predict and update in the VM and compiled, and the cold compile time.
+
+Times are the best of several repetitions (wall clock, single thread): on a shared
+machine the best is the least disturbed. Errors are the mean Euclidean tip-position
+error at the measurement steps of the final orbit, m.
+
+    OPENBLAS_NUM_THREADS=1 python benchmarks/bench_filter.py [--orbits 1] [--repeat 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+FIG6 = ROOT / "problems" / "estimate_dumbbell_fig6.toml"
+CASE1 = ROOT / "problems" / "estimate_case1.toml"
+
+
+# ------------------------------------------------------------------ NumPy dumbbell peer
+def numpy_dumbbell(params):
+    """The dumbbell rhs, RK4 step and tension sensor of Eqs. (1)-(3) in plain NumPy."""
+    si, ci = math.sin(params.inclination_rad), math.cos(params.inclination_rad)
+    w0 = params.perigee_rad
+    tension_scale = (params.subsatellite_mass_kg + 0.5 * params.tether_mass_kg) * \
+        params.omega_rad_s**2 * params.length_m
+
+    def rhs(x, nu, eps):
+        th, ph, dth, dph = x
+        u = w0 + nu
+        st, ct, sp, cp = math.sin(th), math.cos(th), math.sin(ph), math.cos(ph)
+        tp = sp / cp
+        ddth = 2 * (dth + 1) * dph * tp - 3 * st * ct - eps * (
+            si * tp * (2 * math.sin(u) * ct - math.cos(u) * st) + ci)
+        ddph = -sp * cp * ((dth + 1) ** 2 + 3 * ct**2) + eps * (
+            2 * math.sin(u) * st + math.cos(u) * ct) * si
+        return np.array([dth, dph, ddth, ddph])
+
+    def rk4(x, h, nu, eps):
+        k1 = rhs(x, nu, eps)
+        k2 = rhs(x + 0.5 * h * k1, nu + 0.5 * h, eps)
+        k3 = rhs(x + 0.5 * h * k2, nu + 0.5 * h, eps)
+        k4 = rhs(x + h * k3, nu + h, eps)
+        return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    def measure(x, nu=0.0, eps=0.0):
+        th, ph, dth, dph = x
+        cp2 = math.cos(ph) ** 2
+        tension = tension_scale * (dph**2 + (dth + 1) ** 2 * cp2 + 3 * math.cos(th) ** 2 * cp2 - 1)
+        return tension * np.array([math.cos(th) * math.cos(ph), math.sin(th) * math.cos(ph),
+                                   math.sin(ph)])
+
+    return rhs, rk4, measure
+
+
+def best_of(fn, repeat: int) -> float:
+    """Smallest wall time of ``repeat`` calls of ``fn``, s."""
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+# ------------------------------------------------------------------------- dumbbell
+def dumbbell_problem(orbits: float):
+    from tetherocp.scenario import load_scenario
+    from tetherocp.simulation import build_experiment
+
+    scenario = load_scenario(FIG6).with_value("run.orbits", float(orbits))
+    exp = build_experiment(scenario)
+    steps, h = exp.steps, exp.h
+    nu = h * np.arange(steps + 1)
+    x_true = exp.reference.interpolate(nu)
+    eps = np.array([float(exp.reference_law(v)) for v in nu])
+    measured = np.arange(steps + 1) % exp.measure_every == 0
+    clean = np.asarray(exp.truth_model.measure.map(steps + 1)(x_true.T, nu[None, :],
+                                                               eps[None, :])).T
+    rng = np.random.default_rng(6)
+    Y = clean + np.diag(exp.sqrt_r) * rng.standard_normal(clean.shape)
+    return exp, nu, x_true, eps, measured, Y
+
+
+def tip_error(exp, x_est, x_true, rows) -> float:
+    tip = exp.truth_model.tip.map(len(rows))
+    a = np.asarray(tip(x_est[rows].T)[0]).T
+    b = np.asarray(tip(x_true[rows].T)[0]).T
+    return float(np.mean(np.linalg.norm(a - b, axis=1)))
+
+
+def run_srukf(exp, nu, eps, measured, Y, backend):
+    """The Python-loop filter (update if measured, then predict); returns estimates, time."""
+    from tetherocp.kernel import kernel_for
+
+    predict = kernel_for(exp.ukf.predict, backend)
+    update = kernel_for(exp.ukf.update, backend)
+    x, S = exp.x_est0.copy(), exp.s0.copy()
+    out = np.empty((nu.size, x.size))
+    t_pred = t_upd = 0.0
+    for k in range(nu.size):
+        if measured[k]:
+            t0 = time.perf_counter()
+            x, S, _, _, _ = update(x, S, Y[k], [nu[k], eps[k]], exp.sqrt_r)
+            t_upd += time.perf_counter() - t0
+        out[k] = x
+        t0 = time.perf_counter()
+        x, S, _ = predict(x, S, [nu[k], eps[k]], exp.sqrt_q)
+        t_pred += time.perf_counter() - t0
+    return out, t_pred, t_upd
+
+
+def run_filterpy(exp, nu, eps, measured, Y):
+    from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+
+    _, rk4, measure = numpy_dumbbell(exp.filter_model.params)
+    sig = exp.ukf.sigma
+    points = MerweScaledSigmaPoints(4, alpha=sig.alpha, beta=sig.beta,
+                                    kappa=sig.kappa_for(4))
+
+    def fx(x, dt, nu=0.0, eps=0.0):
+        return rk4(x, dt, nu, eps)
+
+    def hx(x, nu=0.0, eps=0.0):
+        return measure(x, nu, eps)
+
+    ukf = UnscentedKalmanFilter(dim_x=4, dim_z=3, dt=exp.h, hx=hx, fx=fx, points=points)
+    ukf.x = exp.x_est0.copy()
+    ukf.P = exp.s0 @ exp.s0.T
+    ukf.Q = exp.sqrt_q @ exp.sqrt_q.T
+    ukf.R = exp.sqrt_r @ exp.sqrt_r.T
+    out = np.empty((nu.size, 4))
+    t_pred = t_upd = 0.0
+    for k in range(nu.size):
+        if measured[k]:
+            t0 = time.perf_counter()
+            ukf.update(Y[k], nu=nu[k], eps=eps[k])
+            t_upd += time.perf_counter() - t0
+        out[k] = ukf.x
+        t0 = time.perf_counter()
+        ukf.predict(nu=nu[k], eps=eps[k])
+        t_pred += time.perf_counter() - t0
+    return out, t_pred, t_upd
+
+
+def bench_dumbbell(orbits: float, repeat: int):
+    from tetherocp.codegen import compiled
+    from tetherocp.codegen.closed_loop import onboard_steps_function
+    from tetherocp.kernel import Kernel
+
+    exp, nu, x_true, eps, measured, Y = dumbbell_problem(orbits)
+    rhs_np, _, measure_np = numpy_dumbbell(exp.filter_model.params)
+    # the peer's equations are the model's: same numbers at a random point
+    rng = np.random.default_rng(0)
+    xr = rng.normal(size=4) * 0.3
+    assert np.allclose(rhs_np(xr, 0.7, 1.5), np.asarray(exp.filter_model.rhs(xr, 0.7, 1.5)).ravel(),
+                       rtol=1e-12, atol=1e-12)
+    assert np.allclose(measure_np(xr), np.asarray(exp.filter_model.measure(xr, 0.7, 1.5)).ravel(),
+                       rtol=1e-12, atol=1e-9)
+    steps, n_upd = nu.size, int(measured.sum())
+    # the error is taken over the final orbit, after the initial transient
+    rows = np.flatnonzero(measured & (nu >= nu[-1] - 2 * np.pi))
+    results = {}
+    for label, backend in (("SR-UKF, CasADi VM", "vm"), ("SR-UKF, compiled C", "c")):
+        run_srukf(exp, nu[:20], eps, measured, Y, backend)  # build/load outside the timing
+        best = None
+        for _ in range(repeat):
+            est, tp, tu = run_srukf(exp, nu, eps, measured, Y, backend)
+            if best is None or tp + tu < best[1] + best[2]:
+                best = (est, tp, tu)
+        results[label] = best
+    try:
+        best = None
+        for _ in range(repeat):
+            est, tp, tu = run_filterpy(exp, nu, eps, measured, Y)
+            if best is None or tp + tu < best[1] + best[2]:
+                best = (est, tp, tu)
+        results["FilterPy UKF, NumPy RK4"] = best
+    except np.linalg.LinAlgError as exc:
+        results["FilterPy UKF, NumPy RK4"] = (None, math.nan, math.nan, str(exc))
+
+    # whole run in compiled mapaccum calls (chunks of `chunk` steps)
+    chunk = 100
+    many = Kernel(compiled(onboard_steps_function(exp, chunk)))
+    n = steps - steps % chunk
+
+    def onboard_run():
+        x, S, u = exp.x_est0.copy(), exp.s0.copy(), float(eps[0])
+        est = np.empty((n, 4))
+        for s in range(0, n, chunk):
+            sl = slice(s, s + chunk)
+            X, S, U, XU, _, _ = many(x, S, u, Y[sl].T, measured[sl][None, :].astype(float),
+                                     nu[sl][None, :], [0.0, 0.0])
+            est[sl] = XU.T
+            x, u = X[:, -1], float(np.ravel(U)[-1])
+        return est
+
+    est_onboard = onboard_run()
+    t_onboard = best_of(onboard_run, max(repeat, 30))  # ~0.05 s a run: repeats are cheap
+
+    print(f"\nDumbbell SR-UKF (L = 4, 9 sigma points), {orbits:g} orbits: {steps} steps, "
+          f"{n_upd} updates (tension only, 0.25 N), best of {repeat}; tip error: mean over "
+          "the final orbit")
+    print(f"{'filter':<32}{'predict us':>12}{'update us':>12}{'us/step':>10}{'speed-up':>10}"
+          f"{'tip err m':>11}")
+    peer = results["FilterPy UKF, NumPy RK4"]
+    peer_step = (peer[1] + peer[2]) / steps if peer[0] is not None else math.nan
+    for label, res in results.items():
+        if res[0] is None:
+            print(f"{label:<32}  failed: {res[3]}")
+            continue
+        est, tp, tu = res[:3]
+        per_step = (tp + tu) / steps
+        print(f"{label:<32}{1e6 * tp / steps:>12.1f}{1e6 * tu / n_upd:>12.1f}"
+              f"{1e6 * per_step:>10.1f}{peer_step / per_step:>9.0f}x"
+              f"{tip_error(exp, est, x_true, rows):>11.3f}")
+    per_step = t_onboard / n
+    rows_o = rows[rows < n]
+    print(f"{'SR-UKF, C, mapaccum x' + str(chunk):<32}{'':>12}{'':>12}{1e6 * per_step:>10.2f}"
+          f"{peer_step / per_step:>9.0f}x{tip_error(exp, est_onboard, x_true, rows_o):>11.3f}")
+    ours = results["SR-UKF, compiled C"][0]
+    print(f"compiled vs VM estimates: max |difference| "
+          f"{np.abs(ours - results['SR-UKF, CasADi VM'][0]).max():.1e}; onboard vs loop "
+          f"{np.abs(est_onboard - ours[:n]).max():.1e}")
+
+
+# ------------------------------------------------------------------------ flexible n8
+def bench_flexible(repeat: int):
+    from tetherocp.codegen import compile_functions
+    from tetherocp.kernel import Kernel
+    from tetherocp.scenario import load_scenario
+    from tetherocp.simulation import build_experiment
+
+    t0 = time.perf_counter()
+    exp = build_experiment(load_scenario(CASE1))
+    t_build = time.perf_counter() - t0
+    ukf = exp.ukf
+    x = exp.x_est0
+    S = exp.s0
+    p = np.array([0.0, 5.0])
+    y = np.asarray(exp.ukf.h(x, p)).ravel()
+    with tempfile.TemporaryDirectory() as cold:
+        old = os.environ.get("TETHEROCP_CACHE")
+        os.environ["TETHEROCP_CACHE"] = cold
+        try:
+            t0 = time.perf_counter()
+            lib = compile_functions([ukf.predict, ukf.update], "bench_flexible8")
+            t_cold = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            compile_functions([ukf.predict, ukf.update], "bench_flexible8")
+            t_load = time.perf_counter() - t0
+        finally:
+            if old is None:
+                del os.environ["TETHEROCP_CACHE"]
+            else:
+                os.environ["TETHEROCP_CACHE"] = old
+        kernels = {"CasADi VM": (Kernel(ukf.predict), Kernel(ukf.update)),
+                   "compiled C": (Kernel(lib[ukf.predict.name()]), Kernel(lib[ukf.update.name()]))}
+        print(f"\nFlexible n = 8 SR-UKF ({ukf.nx} states, {2 * ukf.L + 1} sigma points, "
+              f"{ukf.ny} sensors): build {t_build:.1f} s, compile (cold) {t_cold:.1f} s, "
+              f"load from cache {1e3 * t_load:.0f} ms; {ukf.predict.n_instructions()} / "
+              f"{ukf.update.n_instructions()} SX instructions (predict / update)")
+        print(f"{'back end':<32}{'predict us':>12}{'update us':>12}{'us/step':>10}")
+        for label, (kp, ku) in kernels.items():
+            n = 20 if label == "CasADi VM" else 200
+            tp = best_of(lambda kp=kp, n=n: [kp(x, S, p, exp.sqrt_q) for _ in range(n)], repeat) / n
+            tu = best_of(lambda ku=ku, n=n: [ku(x, S, y, p, exp.sqrt_r) for _ in range(n)],
+                         repeat) / n
+            print(f"{label:<32}{1e6 * tp:>12.0f}{1e6 * tu:>12.0f}"
+                  f"{1e6 * (tp + tu / exp.measure_every):>10.0f}")
+        a = kernels["CasADi VM"][0](x, S, p, exp.sqrt_q)
+        b = kernels["compiled C"][0](x, S, p, exp.sqrt_q)
+        diff = max(np.abs(np.asarray(ai) - np.asarray(bi)).max() for ai, bi in zip(a, b, strict=True))
+        print(f"compiled vs VM predict: max |difference| {diff:.1e}")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--orbits", type=float, default=3.0, help="dumbbell run length")
+    parser.add_argument("--repeat", type=int, default=3, help="repetitions (best is shown)")
+    parser.add_argument("--skip-flexible", action="store_true")
+    args = parser.parse_args(argv)
+    bench_dumbbell(args.orbits, args.repeat)
+    if not args.skip_flexible:
+        bench_flexible(args.repeat)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,209 @@
+"""The VM and compiled-C back ends give the same closed-loop numbers.
+
+Oracle: the same run in CasADi's virtual machine. The flat SX Functions the VM runs are
+expansions made with CasADi's on-the-fly simplification off
+(:func:`tetherocp.codegen.expand_exactly`), so they perform exactly the floating-point
+operations of the structured graphs generated to C; compiled without -ffast-math (no
+reassociation; no contraction into FMA on the default x86-64 target) the two agree to the
+last bit. The stated tolerance, 1e-12 relative, leaves room for a platform whose compiler
+contracts multiply-adds (one rounding per operation, a filter that contracts errors).
+
+The kernels are compiled into a private cache for this module (cold builds: a few seconds
+for the dumbbell, ~10 s for the flexible n = 4 filter).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tetherocp.codegen import compiled, find_compiler
+from tetherocp.codegen.closed_loop import (
+    OnboardStepper,
+    onboard_step_function,
+    onboard_steps_function,
+)
+from tetherocp.kernel import Kernel, kernel_for
+from tetherocp.problem import load_problem
+from tetherocp.scenario import load_scenario
+from tetherocp.simulation import build_experiment, run, run_scenario
+from tetherocp.simulation.truth import TruthStepper
+
+pytestmark = pytest.mark.skipif(find_compiler() is None, reason="no C compiler on this machine")
+
+PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
+RTOL, ATOL = 1e-12, 1e-14
+
+
+@pytest.fixture(scope="module", autouse=True)
+def private_cache(tmp_path_factory):
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TETHEROCP_CACHE", str(tmp_path_factory.mktemp("kernel_cache")))
+        yield
+
+
+def assert_same_run(a, b):
+    for name in ("x_est", "p_diag", "x_true", "u"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=RTOL, atol=ATOL,
+                                   err_msg=name)
+    assert a.fallback_count == b.fallback_count and a.update_count == b.update_count
+
+
+def test_dumbbell_estimation_vm_equals_c():
+    scenario = load_scenario(PROBLEMS / "estimate_dumbbell_fig6.toml").with_value("run.orbits", 0.05)
+    vm = run_scenario(scenario, backend="vm")
+    c = run_scenario(scenario, backend="c")
+    assert vm.update_count > 20  # the run fuses measurements, not only predicts
+    assert_same_run(vm, c)
+
+
+def test_flexible_n4_open_loop_vm_equals_c(tmp_path):
+    path = tmp_path / "flexible_n4_open.toml"
+    path.write_text(
+        f'problem = "{(PROBLEMS / "flexible_n4_case1.toml").as_posix()}"\n'
+        '[truth]\ninitial = "equilibrium"\n[control]\nmode = "open"\n'
+    )
+    scenario = load_scenario(path).with_value("run.orbits", 0.05)
+    exp = build_experiment(scenario)
+    # large enough that C is generated from the structured graph, not the flat one
+    assert exp.ukf.predict.codegen_form is not exp.ukf.predict
+    vm = run_scenario(scenario, backend="vm")
+    c = run_scenario(scenario, backend="c")
+    assert np.ptp(vm.x_est[:, 0]) > 1e-3  # the estimate moves: a non-trivial comparison
+    assert_same_run(vm, c)
+
+
+def _replay(step: Kernel, exp, result):
+    """Feed the loop's measurements through one onboard step per filter step."""
+    ys = {int(s): result.y[i] for i, s in enumerate(result.step) if np.all(np.isfinite(result.y[i]))}
+    x, S = exp.x_est0.copy(), exp.s0.copy()
+    u_prev = float(exp.scenario.problem.current.expression(0.0))
+    xs, us = [], []
+    for k in range(exp.steps + 1):
+        y = ys.get(k, np.zeros(exp.ukf.ny))
+        x, S, u, x_upd, _, ok_u, ok_p = step(x, S, y, float(k in ys), k * exp.h, u_prev, exp.gains)
+        assert ok_u.item() == 1.0 and ok_p.item() == 1.0
+        u_prev = float(u.item())
+        xs.append(x_upd)
+        us.append(u_prev)
+    return np.array(xs)[result.step], np.array(us)[result.step]
+
+
+def test_onboard_step_equals_python_loop():
+    """update-if-measured + controller + predict in one Function = the loop's path."""
+    scenario = load_scenario(PROBLEMS / "simulate_dumbbell_fig8.toml").with_value("run.orbits", 0.05)
+    exp = build_experiment(scenario)
+    result = run(exp, backend="vm")
+    fresh = build_experiment(scenario)  # same seed: same initial estimate
+    step = onboard_step_function(fresh)
+    assert step.name_out()[:3] == ["x_next", "S_next", "u"]
+    for f in (step, compiled(step)):
+        x_est, u = _replay(Kernel(f), fresh, result)
+        np.testing.assert_allclose(x_est, result.x_est, rtol=RTOL, atol=ATOL)
+        np.testing.assert_allclose(u, result.u, rtol=RTOL, atol=ATOL)
+
+
+def _onboard_loop(exp, backend):
+    """loop.run's filtered path with OnboardStepper in place of FilterStepper + controller."""
+    stepper = OnboardStepper(exp, backend)
+    measure = kernel_for(exp.truth_model.measure, backend)
+    x_true, u_prev = exp.x_true0.copy(), float(exp.reference_law(0.0))
+    xs, us, ps = [], [], []
+    for k in range(exp.steps + 1):
+        nu, y = k * exp.h, None
+        if k % exp.measure_every == 0:
+            clean = measure(x_true, nu, u_prev)
+            y = clean + np.diag(exp.sqrt_r) * exp.rng.standard_normal(clean.size)
+        u = stepper.step(k, nu, y)
+        if k % exp.record_every == 0:
+            xs.append(stepper.x)
+            us.append(u)
+            ps.append(stepper.variances())
+        if k == exp.steps:
+            break
+        x_true = exp.truth.step(x_true, nu, u)
+        u_prev = u
+    return np.array(xs), np.array(us), np.array(ps), stepper
+
+
+@pytest.mark.parametrize("backend", ["vm", "c"])
+def test_onboard_stepper_is_a_drop_in_for_the_loop(backend):
+    scenario = load_scenario(PROBLEMS / "simulate_dumbbell_fig8.toml").with_value("run.orbits", 0.05)
+    result = run(build_experiment(scenario), backend=backend)
+    x, u, p, stepper = _onboard_loop(build_experiment(scenario), backend)
+    n = len(x)
+    np.testing.assert_allclose(x, result.x_est[:n], rtol=RTOL, atol=ATOL)
+    np.testing.assert_allclose(u, result.u[:n], rtol=RTOL, atol=ATOL)
+    np.testing.assert_allclose(p, result.p_diag[:n], rtol=RTOL, atol=ATOL)
+    assert len(stepper.update_steps) == result.update_count
+    assert len(stepper.fallback_steps) == result.fallback_count
+
+
+def test_onboard_mapaccum_equals_single_steps():
+    scenario = load_scenario(PROBLEMS / "simulate_dumbbell_fig8.toml")
+    exp = build_experiment(scenario)
+    n = 25
+    many = onboard_steps_function(exp, n)
+    one = Kernel(onboard_step_function(exp))
+    rng = np.random.default_rng(3)
+    Y = 1e-3 * rng.normal(size=(exp.ukf.ny, n))
+    has_y = (np.arange(n) % 10 == 0).astype(float)
+    nu = exp.h * np.arange(n)
+    x, S, u = exp.x_est0, exp.s0, 1.2
+    X, U = [], []
+    for k in range(n):
+        x, S, uk, _, _, _, _ = one(x, S, Y[:, k], has_y[k], nu[k], u, exp.gains)
+        u = float(uk.item())
+        X.append(x)
+        U.append(u)
+    for f in (many, compiled(many)):
+        Xn, S_last, Un, _, oku, okp = Kernel(f)(exp.x_est0, exp.s0, 1.2, Y, has_y[None, :],
+                                                  nu[None, :], exp.gains)
+        np.testing.assert_allclose(Xn, np.array(X).T, rtol=RTOL, atol=ATOL)
+        np.testing.assert_allclose(Un.ravel(), U, rtol=RTOL, atol=ATOL)
+        np.testing.assert_allclose(S_last, S, rtol=RTOL, atol=ATOL)
+        assert np.all(oku == 1.0) and np.all(okp == 1.0)
+
+
+def test_onboard_step_refuses_truth_feedback():
+    scenario = load_scenario(PROBLEMS / "simulate_dumbbell_fig8.toml")
+    with pytest.raises(ValueError, match="exact"):
+        onboard_step_function(build_experiment(scenario.with_value("control.mode", "exact")))
+
+
+def test_truth_dop853_matches_cvodes():
+    """The compiled DOP853 truth against CVODES at a tighter tolerance.
+
+    Flexible n = 4 tether, 5 deg disturbed, 300 one-second steps with a varying current;
+    CVODES at 1e-14 is the reference. Both integrators control the local error at their
+    tolerance; measured against the reference here, CVODES at 1e-12 (the truth DOP853
+    replaces) is off by 4e-10 and DOP853 at 1e-12 by 7e-12 on states of up to 0.43.
+    1e-9 absolute asserts "at least as accurate as the CVODES truth", with margin.
+    """
+    model = load_problem(PROBLEMS / "flexible_n4_case1.toml").model
+    h = 2 * np.pi / 5668.0  # 1 s in true anomaly at R = 6870 km (omega ~ 1.1e-3 rad/s)
+    x0 = np.zeros(model.nx)
+    x0[: model.n] = np.radians(5.0)
+    x0[model.n : 2 * model.n] = np.radians(-5.0)
+    fast = TruthStepper(model.rhs, h, 1e-12, 1e-12, backend="c")
+    ref = TruthStepper(model.rhs, h, 1e-14, 1e-14, method="cvodes")
+    xa, xb = x0.copy(), x0.copy()
+    for k in range(300):
+        u = 5.0 + np.sin(2 * k * h) + 0.3 * np.sin(k)
+        xa = fast.step(xa, k * h, u)
+        xb = ref.step(xb, k * h, u)
+    assert fast.steps_taken >= 300 and np.abs(xa).max() > 0.05
+    np.testing.assert_allclose(xa, xb, rtol=0, atol=1e-9)
+    # same numbers in the VM (the expansion performs the compiled step's operations)
+    vm = TruthStepper(model.rhs, h, 1e-12, 1e-12, backend="vm")
+    c = TruthStepper(model.rhs, h, 1e-12, 1e-12, backend="c")
+    np.testing.assert_array_equal(vm.step(x0, 0.0, 5.0), c.step(x0, 0.0, 5.0))
+
+
+def test_truth_step_on_a_diverged_state_raises():
+    model = load_problem(PROBLEMS / "flexible_n4_case1.toml").model
+    stepper = TruthStepper(model.rhs, 1e-3, 1e-12, 1e-12, backend="c")
+    with pytest.raises(RuntimeError, match="diverge"):
+        stepper.step(np.full(model.nx, np.nan), 0.0, 5.0)

@@ -1,0 +1,99 @@
+"""The ``tetherocp codegen`` command (registered by :func:`add_parser`)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from tetherocp.problem import ProblemError
+
+_DESCRIPTION = """\
+With --onboard: write a standalone C99 package for FILE's filter, controller and models
+to DIR (CasADi-generated kernels, a small API with static work buffers, the reference
+tables, an example main.c and a Makefile; `make -C DIR` builds ./onboard, which runs a
+built-in closed loop, or with --stdin reads lines "nu y_1 ... y_ny has_y" and prints the
+control u per line). FILE is a scenario, or a problem (then default filter settings,
+closed loop when its stored reference orbit exists).
+
+Without --onboard: compile the scenario's per-step kernels (filter predict and update,
+sensors, controller, truth step) into the kernel cache, so later runs with
+--backend c start at once, and print the build times.
+"""
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``tetherocp codegen`` on an ``argparse`` sub-parsers object.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        From ``ArgumentParser.add_subparsers``.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        The sub-command's parser (its ``func`` default is :func:`cmd_codegen`).
+    """
+    p = subparsers.add_parser(
+        "codegen", help="export onboard C code, or build the compiled-kernel cache",
+        description=_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("file", metavar="PROBLEM_OR_SCENARIO", help="problem or scenario TOML")
+    p.add_argument("--onboard", action="store_true", help="write the standalone C package")
+    p.add_argument("-o", "--output", metavar="DIR", help="output directory (with --onboard)")
+    p.set_defaults(func=cmd_codegen)
+    return p
+
+
+def cmd_codegen(args) -> int:
+    """Run ``tetherocp codegen``; returns the exit status (0).
+
+    Raises
+    ------
+    tetherocp.problem.ProblemError
+        For bad input (unreadable file, invalid keys, --onboard without -o, a scenario
+        that cannot be exported).
+    """
+    if args.onboard:
+        if not args.output:
+            raise ProblemError("tetherocp codegen --onboard needs -o DIR")
+        from tetherocp.codegen.onboard import export_onboard
+
+        t0 = time.perf_counter()
+        result = export_onboard(args.file, args.output)
+        print(f"{result.scenario.name}: onboard C for a {result.nx}-state filter, "
+              f"{result.ny} sensors, control mode {result.scenario['control']['mode']!r}, "
+              f"written in {time.perf_counter() - t0:.1f} s")
+        for path in result.files:
+            print(f"  {path}")
+        print(f"build: make -C {result.out_dir}   run: {result.out_dir}/onboard [--stdin]")
+        return 0
+    if args.output:
+        raise ProblemError("-o DIR is only used with --onboard")
+    return _warm_cache(args.file)
+
+
+def _warm_cache(path) -> int:
+    from tetherocp.codegen.compile import Backend, compiled
+    from tetherocp.scenario import load_scenario
+    from tetherocp.simulation import build_experiment
+
+    if Backend.resolve("auto") != "c":
+        raise ProblemError("no C compiler found; nothing to build (runs use CasADi's VM)")
+    scenario = load_scenario(path)
+    exp = build_experiment(scenario)
+    kernels = {"filter predict": exp.ukf.predict, "filter update": exp.ukf.update,
+               "sensors": exp.truth_model.measure}
+    if exp.controller is not None:
+        kernels["controller"] = exp.controller.function
+    if exp.truth is not None and getattr(exp.truth, "method", "cvodes") != "cvodes":
+        kernels["truth step"] = exp.truth.step_function()
+    total = 0.0
+    for label, f in kernels.items():
+        t0 = time.perf_counter()
+        compiled(f)
+        dt = time.perf_counter() - t0
+        total += dt
+        print(f"  {label:<15} {f.name():<32} {dt:7.2f} s")
+    print(f"{scenario.name}: {len(kernels)} kernels ready in {total:.1f} s")
+    return 0

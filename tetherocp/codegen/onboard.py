@@ -1,0 +1,640 @@
+"""Standalone C99 export of the onboard filter, controller and models.
+
+:func:`export_onboard` writes a self-contained directory that builds with any C99
+compiler and nothing else (no Python, no CasADi runtime, no allocation)::
+
+    onboard_kernels.c/.h   the CasADi-generated Functions (see below)
+    onboard.h/.c           the API: a filter struct holding the estimate, its factor and
+                           static work buffers sized by the generated SZ_* macros, and
+                           onboard_init() / onboard_advance()
+    onboard_data.h/.c      tables: initial estimate and factor, gains, the current law,
+                           the controller's reference Fourier series, the reference orbit
+                           at its nodes, the example's truth initial state and noise levels
+    main.c                 example: ``./onboard [STEPS [SEED]]`` runs a built-in closed
+                           loop (truth integrated by RK4 substeps in C, pseudo-random
+                           sensor noise; exit status 1 if it diverges), ``--stdin``
+                           reads lines ``nu y_1 ... y_ny has_y``, prints ``u`` per line
+    Makefile               ``make`` builds ./onboard with -std=c99 -Wall -Wextra -Werror
+
+Generated Functions (all with CasADi's calling convention ``f(arg, res, iw, w, mem)``):
+
+``onboard_step``
+    :func:`tetherocp.codegen.closed_loop.onboard_step_function`: filter update if a
+    measurement is present, controller, filter predict.
+``onboard_control``
+    ``(x, nu, gains) -> u``: the controller alone (the reference law in open loop).
+``onboard_predict``, ``onboard_update``
+    The SR-UKF steps (``sqrtQ``/``sqrtR`` are inputs here).
+``onboard_rhs``, ``onboard_measure``
+    The filter model's dx/dν and sensor model ``(x, nu, u)``.
+``onboard_truth_step``, ``onboard_truth_measure``
+    The example's truth: RK4 over one filter step (``substeps`` stages) and its sensors.
+
+CasADi's generated functions take ``iw``, ``w`` and ``mem`` whether they use them or
+not; to compile warning-free under ``-Wall -Wextra`` the export marks each unused
+parameter with ``(void)name;`` (the only change made to CasADi's output).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import tempfile
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from tetherocp.codegen.closed_loop import onboard_step_function
+from tetherocp.codegen.compile import codegen_form
+from tetherocp.problem import Problem, ProblemError, load_problem
+from tetherocp.scenario import Scenario, load_scenario
+
+__all__ = ["OnboardExport", "export_onboard"]
+
+#: RK4 stages per filter step of the example's truth model (C side). For the flexible
+#: n = 8 tether, |lambda| h / 20 ~ 7e-3: local error ~ 1e-13 per step.
+TRUTH_SUBSTEPS = 20
+
+_KERNELS = "onboard_kernels"
+
+
+@dataclass
+class OnboardExport:
+    """What :func:`export_onboard` wrote.
+
+    Attributes
+    ----------
+    out_dir : pathlib.Path
+        The directory.
+    files : list of pathlib.Path
+        Files written.
+    scenario : Scenario
+        The scenario exported (built from defaults for a problem file).
+    nx, ny : int
+        Filter state and measurement dimensions.
+    work : dict
+        ``{function name: (sz_arg, sz_res, sz_iw, sz_w)}`` of the generated Functions.
+    """
+
+    out_dir: Path
+    files: list[Path]
+    scenario: Scenario
+    nx: int
+    ny: int
+    work: dict = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------- scenario
+def _scenario_for_problem(problem: Problem, tmp: Path) -> Scenario:
+    """A scenario with default settings around ``problem``.
+
+    Closed loop (``filtered``) when the problem's stored reference orbit exists
+    (``../solutions/<name>.h5`` next to the problem file), open loop otherwise.
+    """
+    source = Path(problem.source)
+    if source.is_file():
+        problem_path = source.resolve()
+    else:
+        problem_path = tmp / "problem.toml"
+        problem_path.write_text(problem.text, encoding="utf-8")
+    lines = [f'name = "{problem.name}_onboard"', f'problem = "{problem_path.as_posix()}"']
+    orbit = problem_path.parent.parent / "solutions" / f"{problem.name}.h5"
+    if orbit.is_file():
+        lines += [f'reference = "{orbit.resolve().as_posix()}"', "[truth]",
+                  'initial = "reference"', "[control]", 'mode = "filtered"']
+    path = tmp / "scenario.toml"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return load_scenario(path)
+
+
+def _as_scenario(item, tmp: Path) -> Scenario:
+    """A Scenario from a Scenario, a Problem, or the path of either's TOML file."""
+    if isinstance(item, Scenario):
+        return item
+    if isinstance(item, Problem):
+        return _scenario_for_problem(item, tmp)
+    path = Path(item)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProblemError(f"{path}: cannot read file ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ProblemError(f"{path}: not valid TOML ({exc})") from None
+    if "problem" in data:
+        return load_scenario(path)
+    return _scenario_for_problem(load_problem(path), tmp)
+
+
+# ------------------------------------------------------------------------ functions
+def _renamed(f: ca.Function, name: str) -> ca.Function:
+    """``f`` under another name (an MX wrapper calling the form C is generated from)."""
+    g = codegen_form(f)
+    args = g.mx_in()
+    return ca.Function(name, args, g.call(args), g.name_in(), g.name_out())
+
+
+def _functions(exp, truth_substeps: int) -> list[ca.Function]:
+    from tetherocp.models import rk4_step
+
+    step = codegen_form(onboard_step_function(exp, name="onboard_step"))
+    fm, tm = exp.filter_model, exp.truth_model
+    if exp.controller is not None:
+        control = _renamed(exp.controller.function, "onboard_control")
+    else:
+        x, nu, g = ca.SX.sym("x", fm.nx), ca.SX.sym("nu"), ca.SX.sym("gains", 2)
+        control = ca.Function("onboard_control", [x, nu, g], [exp.reference_law(nu)],
+                              ["x", "nu", "gains"], ["u"])
+    # one RK4 stage as an SX kernel, chained in MX: the C has one copy of the stage (an
+    # inlined chain of 20 stages of the n = 8 model would be ~90,000 statements)
+    stage = rk4_step(tm.rhs, substeps=1, name="onboard_truth_rk4")
+    x, nu, u = ca.MX.sym("x", tm.nx), ca.MX.sym("nu"), ca.MX.sym("u")
+    dt = exp.h / truth_substeps
+    xk = x
+    for j in range(truth_substeps):
+        xk = stage(xk, nu + j * dt, u, dt)
+    truth = ca.Function("onboard_truth_step", [x, nu, u], [xk], ["x", "nu", "u"], ["x_next"])
+    return [
+        step,
+        control,
+        _renamed(exp.ukf.predict, "onboard_predict"),
+        _renamed(exp.ukf.update, "onboard_update"),
+        _renamed(fm.rhs, "onboard_rhs"),
+        _renamed(fm.measure, "onboard_measure"),
+        truth,
+        _renamed(tm.measure, "onboard_truth_measure"),
+    ]
+
+
+# ---------------------------------------------------------------- source fix-ups
+#: A function definition header on one line: (name, parameter list), ending in "{".
+_DEF = re.compile(r"^(?:CASADI_SYMBOL_EXPORT\s+)?(?:static\s+)?[A-Za-z_][\w\s\*]*?\b(\w+)"
+                  r"\(([^()]*)\)\s*\{\s*$")
+
+
+def mark_unused_parameters(source: str) -> str:
+    """Insert ``(void)p;`` for each parameter a function body of ``source`` never uses.
+
+    Applies to multi-line function definitions whose header is one line ending in ``{``
+    and whose body ends with ``}`` in column 0 (how CasADi writes them).
+
+    Parameters
+    ----------
+    source : str
+        C source.
+
+    Returns
+    -------
+    str
+        The source with the markers added.
+    """
+    lines = source.split("\n")
+    out = []
+    i = 0
+    while i < len(lines):
+        line = lines[i]
+        m = _DEF.match(line)
+        if not m or m.group(2).strip() in ("", "void"):
+            out.append(line)
+            i += 1
+            continue
+        end = i + 1
+        while end < len(lines) and lines[end] != "}":
+            end += 1
+        body = "\n".join(lines[i + 1:end])
+        names = [re.findall(r"\w+", p)[-1] for p in m.group(2).split(",") if p.strip()]
+        unused = [n for n in names if not re.search(rf"\b{re.escape(n)}\b", body)]
+        out.append(line)
+        if unused:
+            out.append("  " + " ".join(f"(void){n};" for n in unused))
+        out.extend(lines[i + 1:end + 1])
+        i = end + 1
+    return "\n".join(out)
+
+
+# ------------------------------------------------------------------------ C writers
+def _c_array(name: str, values, ctype: str = "casadi_real", per_line: int = 4) -> str:
+    vals = np.asarray(values, dtype=float).ravel(order="F")
+    if vals.size == 0:
+        vals = np.zeros(1)
+    items = [repr(float(v)) if np.isfinite(v) else "0.0" for v in vals]
+    rows = [", ".join(items[k:k + per_line]) for k in range(0, len(items), per_line)]
+    return f"const {ctype} {name}[{vals.size}] = {{\n  " + ",\n  ".join(rows) + "\n};\n"
+
+
+def _header(exp, fns) -> str:
+    sc = exp.scenario
+    nx, ny = exp.ukf.nx, exp.ukf.ny
+    sizes = []
+    for kind in ("ARG", "RES", "IW", "W"):
+        terms = " ".join(f"ONBOARD_MAX({f.name()}_SZ_{kind}," for f in fns)
+        sizes.append(f"#define ONBOARD_SZ_{kind} ONBOARD_MAX({terms} 1{')' * len(fns)}, 1)")
+    unit = "eps (dimensionless)" if exp.filter_model.kind == "dumbbell" else "A"
+    return f"""/* Onboard estimation and control of an electrodynamic tether: public API.
+ * Generated by tetherocp from scenario "{sc.name}" (problem "{sc.problem.name}").
+ * Filter model: {exp.filter_model.kind}, n = {exp.filter_model.n}; control mode: {exp.mode}.
+ * States (DESIGN order [theta_1..n, phi_1..n, rates]), rad and rad per unit true anomaly;
+ * controls in {unit}; matrices column-major, factors lower-triangular (P = S S^T). */
+#ifndef TETHEROCP_ONBOARD_H
+#define TETHEROCP_ONBOARD_H
+
+#include "{_KERNELS}.h"
+
+#define ONBOARD_NX {nx}            /* filter state dimension */
+#define ONBOARD_NY {ny}            /* measurement dimension */
+#define ONBOARD_NX_TRUTH {exp.truth_model.nx}      /* example truth state dimension */
+#define ONBOARD_STEP_S {sc['filter']['step_s']!r}      /* filter step, s */
+#define ONBOARD_STEP_NU {exp.h!r}  /* filter step in true anomaly, rad */
+#define ONBOARD_MEASURE_EVERY {exp.measure_every}  /* filter steps between measurements */
+#define ONBOARD_STEPS {exp.steps}  /* steps of the scenario's run */
+
+/* Work-space sizes of the generated functions (CasADi's SZ_* macros); no function
+ * allocates: all memory is in the onboard_filter struct, owned by the caller. */
+#define ONBOARD_MAX(a, b) ((a) > (b) ? (a) : (b))
+{chr(10).join(sizes)}
+
+typedef struct {{
+  casadi_real x[ONBOARD_NX];               /* estimate after the last advance */
+  casadi_real S[ONBOARD_NX * ONBOARD_NX];  /* its covariance factor */
+  casadi_real x_upd[ONBOARD_NX];           /* estimate the control was computed from */
+  casadi_real u_prev;                      /* control applied during the last step */
+  casadi_real gains[2];                    /* k1, k2 */
+  int ok_update, ok_predict;               /* 0: a factorisation fallback was taken */
+  /* scratch */
+  casadi_real x_next[ONBOARD_NX];
+  casadi_real S_next[ONBOARD_NX * ONBOARD_NX];
+  casadi_real S_upd[ONBOARD_NX * ONBOARD_NX];
+  casadi_real y[ONBOARD_NY];
+  const casadi_real* arg[ONBOARD_SZ_ARG];
+  casadi_real* res[ONBOARD_SZ_RES];
+  casadi_int iw[ONBOARD_SZ_IW];
+  casadi_real w[ONBOARD_SZ_W];
+}} onboard_filter;
+
+/* Initial estimate, factor, gains and u_prev = u_ref(0) of the exported scenario. */
+void onboard_init(onboard_filter* f);
+
+/* One filter step at true anomaly nu (rad): fuse y (ONBOARD_NY values) if has_y, compute
+ * the control *u, predict to nu + ONBOARD_STEP_NU with it. Returns 0, or 1 when the
+ * generated function reports an error. */
+int onboard_advance(onboard_filter* f, casadi_real nu, const casadi_real* y, int has_y,
+                    casadi_real* u);
+
+/* 0 when the work-space macros cover what every generated function asks for. */
+int onboard_check_work(void);
+
+#endif
+"""
+
+
+def _api_source(fns) -> str:
+    checks = "\n".join(
+        f"  if ({f.name()}_work(&a, &r, &i, &w)) return 1;\n"
+        f"  if (a > ONBOARD_SZ_ARG || r > ONBOARD_SZ_RES || i > ONBOARD_SZ_IW || "
+        f"w > ONBOARD_SZ_W) return 1;" for f in fns)
+    return f"""/* Onboard API: see onboard.h. Generated by tetherocp. */
+#include <string.h>
+
+#include "onboard.h"
+#include "onboard_data.h"
+
+void onboard_init(onboard_filter* f) {{
+  memcpy(f->x, onboard_x0, sizeof f->x);
+  memcpy(f->S, onboard_S0, sizeof f->S);
+  memcpy(f->x_upd, onboard_x0, sizeof f->x_upd);
+  memcpy(f->gains, onboard_gains, sizeof f->gains);
+  f->u_prev = onboard_u_ref(0.0);
+  f->ok_update = f->ok_predict = 1;
+}}
+
+int onboard_advance(onboard_filter* f, casadi_real nu, const casadi_real* y, int has_y,
+                    casadi_real* u) {{
+  casadi_real flag = has_y ? 1.0 : 0.0, ok_u = 1.0, ok_p = 1.0, u_new = 0.0;
+  int k;
+  for (k = 0; k < ONBOARD_NY; ++k) f->y[k] = (has_y && y) ? y[k] : 0.0;
+  f->arg[0] = f->x;
+  f->arg[1] = f->S;
+  f->arg[2] = f->y;
+  f->arg[3] = &flag;
+  f->arg[4] = &nu;
+  f->arg[5] = &f->u_prev;
+  f->arg[6] = f->gains;
+  f->res[0] = f->x_next;
+  f->res[1] = f->S_next;
+  f->res[2] = &u_new;
+  f->res[3] = f->x_upd;
+  f->res[4] = f->S_upd;
+  f->res[5] = &ok_u;
+  f->res[6] = &ok_p;
+  if (onboard_step(f->arg, f->res, f->iw, f->w, 0)) return 1;
+  memcpy(f->x, f->x_next, sizeof f->x);
+  memcpy(f->S, f->S_next, sizeof f->S);
+  f->u_prev = u_new;
+  f->ok_update = ok_u != 0.0;
+  f->ok_predict = ok_p != 0.0;
+  if (u) *u = u_new;
+  return 0;
+}}
+
+int onboard_check_work(void) {{
+  casadi_int a, r, i, w;
+{checks}
+  return 0;
+}}
+"""
+
+
+def _data(exp) -> tuple[str, str]:
+    law = exp.scenario.problem.current
+    ref = exp.reference
+    ctrl = exp.controller
+    parts = [
+        "/* Tables of the exported scenario. Generated by tetherocp. */",
+        '#include <math.h>\n\n#include "onboard_data.h"\n',
+        "/* initial estimate and covariance factor (column-major) */",
+        _c_array("onboard_x0", exp.x_est0),
+        _c_array("onboard_S0", exp.s0),
+        "/* feedback gains k1, k2 */",
+        _c_array("onboard_gains", exp.gains),
+        "/* example only: truth initial state, sensor noise standard deviations */",
+        _c_array("onboard_truth_x0", exp.x_true0),
+        _c_array("onboard_sensor_std", np.diag(exp.sqrt_r)),
+        f"/* current law u_ref = mean + amplitude sin(harmonic nu) */\n"
+        f"const casadi_real onboard_u_ref_mean = {law.mean!r};\n"
+        f"const casadi_real onboard_u_ref_amplitude = {law.amplitude!r};\n"
+        f"const int onboard_u_ref_harmonic = {int(law.harmonic)};\n",
+    ]
+    header = [
+        "/* Tables of the exported scenario (see onboard_data.c). Generated by tetherocp. */",
+        "#ifndef TETHEROCP_ONBOARD_DATA_H\n#define TETHEROCP_ONBOARD_DATA_H\n",
+        f'#include "{_KERNELS}.h"\n',
+        f"extern const casadi_real onboard_x0[{exp.ukf.nx}];",
+        f"extern const casadi_real onboard_S0[{exp.ukf.nx ** 2}];",
+        "extern const casadi_real onboard_gains[2];",
+        f"extern const casadi_real onboard_truth_x0[{exp.truth_model.nx}];",
+        f"extern const casadi_real onboard_sensor_std[{exp.ukf.ny}];",
+        "extern const casadi_real onboard_u_ref_mean, onboard_u_ref_amplitude;",
+        "extern const int onboard_u_ref_harmonic;",
+    ]
+    if ctrl is not None:
+        e, t = ctrl.reference.libration, ctrl.reference.tangent
+        parts += [
+            "/* controller reference terms: Fourier series a_0 + sum_k a_k cos k nu + b_k sin k nu\n"
+            " * of E_ref (libration) and of the tangent energy-rate term (the controller has\n"
+            " * them built in; the tables are for monitoring) */",
+            f"const int onboard_eref_harmonics = {e.harmonics};",
+            _c_array("onboard_eref_a", e.a), _c_array("onboard_eref_b", e.b),
+            f"const int onboard_etan_harmonics = {t.harmonics};",
+            _c_array("onboard_etan_a", t.a), _c_array("onboard_etan_b", t.b),
+        ]
+        header += [
+            "#define ONBOARD_HAS_REFERENCE_SERIES 1",
+            "extern const int onboard_eref_harmonics, onboard_etan_harmonics;",
+            f"extern const casadi_real onboard_eref_a[{e.a.size}], onboard_eref_b[{e.b.size}];",
+            f"extern const casadi_real onboard_etan_a[{t.a.size}], onboard_etan_b[{t.b.size}];",
+        ]
+    if ref is not None:
+        parts += [
+            "/* reference periodic orbit at its collocation nodes: nu (rad) and states\n"
+            " * (row k = node k, ONBOARD reference model's state layout) */",
+            f"const int onboard_reference_nodes = {ref.nu.size};",
+            f"const int onboard_reference_nx = {ref.x.shape[1]};",
+            _c_array("onboard_reference_nu", ref.nu),
+            _c_array("onboard_reference_x", ref.x.T),  # column-major of x.T = row-major x
+        ]
+        header += [
+            "#define ONBOARD_HAS_REFERENCE_ORBIT 1",
+            "extern const int onboard_reference_nodes, onboard_reference_nx;",
+            f"extern const casadi_real onboard_reference_nu[{ref.nu.size}];",
+            f"extern const casadi_real onboard_reference_x[{ref.x.size}];",
+        ]
+    parts.append("""casadi_real onboard_fourier(const casadi_real* a, const casadi_real* b, int harmonics,
+                            casadi_real nu) {
+  casadi_real s = a[0];
+  int k;
+  for (k = 1; k <= harmonics; ++k) s += a[k] * cos(k * nu) + b[k] * sin(k * nu);
+  return s;
+}
+
+casadi_real onboard_u_ref(casadi_real nu) {
+  return onboard_u_ref_mean + onboard_u_ref_amplitude * sin(onboard_u_ref_harmonic * nu);
+}
+""")
+    header += [
+        "",
+        "/* a[0] + sum_{k=1..harmonics} a[k] cos(k nu) + b[k] sin(k nu) */",
+        "casadi_real onboard_fourier(const casadi_real* a, const casadi_real* b, int harmonics,",
+        "                            casadi_real nu);",
+        "/* the reference current law u_ref(nu) */",
+        "casadi_real onboard_u_ref(casadi_real nu);",
+        "\n#endif\n",
+    ]
+    return "\n".join(parts), "\n".join(header)
+
+
+_MAIN = r"""/* Example closed loop with the exported onboard filter and controller.
+ *
+ *   ./onboard [STEPS [SEED]]  built-in closed loop: the truth model integrated by RK4
+ *                       substeps (onboard_truth_step), its sensors plus Gaussian
+ *                       pseudo-noise (SEED) every ONBOARD_MEASURE_EVERY steps; prints one
+ *                       line per measurement: step, nu (rad), u, first truth and
+ *                       estimate states; exit status 1 if the loop diverges
+ *   ./onboard --stdin   reads lines "nu y_1 ... y_NY has_y" and prints the control u
+ *                       computed at each line (then predicts to the next step)
+ *
+ * Generated by tetherocp. */
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "onboard.h"
+#include "onboard_data.h"
+
+static onboard_filter filter; /* static: the work space may be large for a stack */
+
+static int run_stdin(void) {
+  casadi_real nu, y[ONBOARD_NY], flag, u;
+  int k;
+  onboard_init(&filter);
+  while (scanf("%lf", &nu) == 1) {
+    for (k = 0; k < ONBOARD_NY; ++k) {
+      if (scanf("%lf", &y[k]) != 1) {
+        fprintf(stderr, "onboard: expected %d measurements after nu\n", ONBOARD_NY);
+        return 2;
+      }
+    }
+    if (scanf("%lf", &flag) != 1) {
+      fprintf(stderr, "onboard: expected has_y at the end of the line\n");
+      return 2;
+    }
+    if (onboard_advance(&filter, nu, y, flag != 0.0, &u)) return 1;
+    printf("%.17g\n", u);
+  }
+  return 0;
+}
+
+/* xorshift64* and Box-Muller: reproducible noise without a library */
+static unsigned long long rng_state = 0x9E3779B97F4A7C15ULL;
+
+static double uniform01(void) {
+  rng_state ^= rng_state >> 12;
+  rng_state ^= rng_state << 25;
+  rng_state ^= rng_state >> 27;
+  return ((rng_state * 0x2545F4914F6CDD1DULL) >> 11) * (1.0 / 9007199254740992.0);
+}
+
+static double gaussian(void) {
+  double u1 = uniform01(), u2 = uniform01();
+  if (u1 < 1e-300) u1 = 1e-300;
+  return sqrt(-2.0 * log(u1)) * cos(6.283185307179586 * u2);
+}
+
+static int run_builtin(long steps) {
+  static casadi_real x_true[ONBOARD_NX_TRUTH], x_next[ONBOARD_NX_TRUTH];
+  static const casadi_real* arg[ONBOARD_SZ_ARG];
+  static casadi_real* res[ONBOARD_SZ_RES];
+  static casadi_int iw[ONBOARD_SZ_IW];
+  static casadi_real w[ONBOARD_SZ_W];
+  casadi_real y[ONBOARD_NY], nu, u, u_prev;
+  long k;
+  int i;
+  onboard_init(&filter);
+  memcpy(x_true, onboard_truth_x0, sizeof x_true);
+  u_prev = filter.u_prev;
+  for (k = 0; k <= steps; ++k) {
+    int has_y = (k % ONBOARD_MEASURE_EVERY) == 0;
+    nu = k * ONBOARD_STEP_NU;
+    if (has_y) {
+      arg[0] = x_true;
+      arg[1] = &nu;
+      arg[2] = &u_prev;
+      res[0] = y;
+      if (onboard_truth_measure(arg, res, iw, w, 0)) return 1;
+      for (i = 0; i < ONBOARD_NY; ++i) y[i] += onboard_sensor_std[i] * gaussian();
+    }
+    if (onboard_advance(&filter, nu, y, has_y, &u)) return 1;
+    if (!(fabs(u) < HUGE_VAL) || !(fabs(x_true[0]) < HUGE_VAL)) {
+      fprintf(stderr, "onboard: the closed loop diverged at step %ld (u = %g)\n", k, u);
+      return 1;
+    }
+    if (has_y) {
+      printf("%ld %.6f %.9g %.9g %.9g\n", k, nu, u, x_true[0], filter.x_upd[0]);
+    }
+    if (k == steps) break;
+    arg[0] = x_true;
+    arg[1] = &nu;
+    arg[2] = &u;
+    res[0] = x_next;
+    if (onboard_truth_step(arg, res, iw, w, 0)) return 1;
+    memcpy(x_true, x_next, sizeof x_true);
+    u_prev = u;
+  }
+  return 0;
+}
+
+int main(int argc, char** argv) {
+  if (onboard_check_work()) {
+    fprintf(stderr, "onboard: work-space macros too small for the generated functions\n");
+    return 1;
+  }
+  if (argc > 1 && strcmp(argv[1], "--stdin") == 0) return run_stdin();
+  if (argc > 2) rng_state = 0x9E3779B97F4A7C15ULL ^ strtoull(argv[2], NULL, 10);
+  if (rng_state == 0) rng_state = 1; /* xorshift needs a non-zero state */
+  return run_builtin(argc > 1 ? atol(argv[1]) : (long)ONBOARD_STEPS);
+}
+"""
+
+_MAKEFILE = """# Builds the onboard example. Generated by tetherocp.
+CC ?= cc
+CFLAGS ?= -std=c99 -O2 -Wall -Wextra -Werror
+LDLIBS = -lm
+SOURCES = main.c onboard.c onboard_data.c onboard_kernels.c
+
+onboard: $(SOURCES) onboard.h onboard_data.h onboard_kernels.h
+\t$(CC) $(CFLAGS) -o $@ $(SOURCES) $(LDLIBS)
+
+clean:
+\trm -f onboard
+
+.PHONY: clean
+"""
+
+
+def _write(path: Path, text: str, files: list[Path]) -> None:
+    """Write atomically (temporary file, then rename)."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+    files.append(path)
+
+
+def export_onboard(scenario_or_problem, out_dir, truth_substeps: int = TRUTH_SUBSTEPS,
+                   reference=None) -> OnboardExport:
+    """Write the standalone C99 onboard package (see the module notes).
+
+    Parameters
+    ----------
+    scenario_or_problem : Scenario, Problem, str or pathlib.Path
+        A scenario, or a problem (then default filter and sensor settings; closed loop
+        when the problem's reference orbit ``../solutions/<name>.h5`` exists, else open
+        loop), or the path of either's TOML file.
+    out_dir : str or pathlib.Path
+        Output directory (created if missing; files in it are replaced).
+    truth_substeps : int
+        RK4 stages per filter step of the example's truth model.
+    reference : PeriodicOrbit, optional
+        The reference orbit if already loaded.
+
+    Returns
+    -------
+    OnboardExport
+
+    Raises
+    ------
+    tetherocp.problem.ProblemError
+        For an unreadable or invalid file, a missing reference orbit, or a scenario whose
+        control mode needs the truth (``exact``).
+    """
+    from tetherocp.simulation import build_experiment
+
+    out = Path(out_dir)
+    with tempfile.TemporaryDirectory(prefix="tetherocp-onboard-") as tmpname:
+        tmp = Path(tmpname)
+        scenario = _as_scenario(scenario_or_problem, tmp)
+        exp = build_experiment(scenario, reference)
+        if exp.mode == "exact":
+            raise ProblemError(f"{scenario.source}: control.mode = 'exact' feeds back the truth; "
+                               "an onboard export needs 'filtered' or 'open'")
+        if not exp.scenario["filter"].get("enabled", True):
+            raise ProblemError(f"{scenario.source}: filter.enabled = false; the onboard "
+                               "export is the filter and controller")
+        fns = _functions(exp, int(truth_substeps))
+        gen = ca.CodeGenerator(_KERNELS, {"with_header": True, "casadi_real": "double",
+                                          "with_mem": False, "main": False})
+        for f in fns:
+            gen.add(f)
+        gen.generate(str(tmp) + os.sep)
+        kernels_c = mark_unused_parameters((tmp / f"{_KERNELS}.c").read_text())
+        kernels_h = (tmp / f"{_KERNELS}.h").read_text()
+        if "#error" in kernels_c:
+            raise ProblemError(f"{scenario.source}: CasADi cannot generate C for this scenario")
+    out.mkdir(parents=True, exist_ok=True)
+    files: list[Path] = []
+    data_c, data_h = _data(exp)
+    _write(out / f"{_KERNELS}.c", kernels_c, files)
+    _write(out / f"{_KERNELS}.h", "#ifndef TETHEROCP_ONBOARD_KERNELS_H\n"
+           "#define TETHEROCP_ONBOARD_KERNELS_H\n" + kernels_h + "#endif\n", files)
+    _write(out / "onboard.h", _header(exp, fns), files)
+    _write(out / "onboard.c", _api_source(fns), files)
+    _write(out / "onboard_data.h", data_h, files)
+    _write(out / "onboard_data.c", data_c, files)
+    _write(out / "main.c", _MAIN, files)
+    _write(out / "Makefile", _MAKEFILE, files)
+    work = {f.name(): (f.sz_arg(), f.sz_res(), f.sz_iw(), f.sz_w()) for f in fns}
+    shutil.rmtree(out / "__pycache__", ignore_errors=True)
+    return OnboardExport(out_dir=out, files=files, scenario=exp.scenario, nx=exp.ukf.nx,
+                         ny=exp.ukf.ny, work=work)
