@@ -15,7 +15,7 @@ from tetherocp.periodic.orbit import SolveError, load, solve
 ROOT = Path(__file__).resolve().parent.parent
 PROBLEMS, SOLUTIONS = ROOT / "problems", ROOT / "solutions"
 
-# Issue requirement: integrating a stored orbit from x(0) over one period at 1e-12 returns
+# Requirement: integrating a stored orbit from x(0) over one period at 1e-12 returns
 # to x(0) within 1e-9 (dumbbell) and 1e-7 (flexible n = 8). The orbits are unstable
 # (max |μ| up to 3), so this checks the transcription, the solver and the storage together.
 STORED = {
