@@ -4,7 +4,7 @@ Round-off reasoning used for the tolerances: the LGL nodes near +-1 are O(1/N^2)
 and each node carries an absolute error of about eps, so the entries of D (size up to
 N(N+1)/4) have relative errors up to about eps N^2. Applied to data f, the error of D f
 is therefore about C eps N^2 (||f|| + ||f'||) with a modest constant C; we allow C = 10,
-i.e. 8.9e-11 at N = 200 (the brief's ~1e-10), and observe about 1/10 of that.
+i.e. 8.9e-11 at N = 200 (the required ~1e-10), and observe about 1/10 of that.
 """
 
 import numpy as np

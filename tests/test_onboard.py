@@ -4,7 +4,7 @@ Oracle: the Python closed loop (:func:`tetherocp.simulation.run` in CasADi's VM)
 same scenario. The exported program is fed that run's measurements on stdin and must
 return the same control. The C code performs the same operations as the VM (see
 tests/test_backends.py), and the numbers cross the pipe as 17 significant digits
-(exact round trip), so agreement is to rounding; 1e-10 relative is the brief's figure and
+(exact round trip), so agreement is to rounding; 1e-10 relative is the required figure and
 leaves room for a compiler that contracts multiply-adds at -O2.
 """
 

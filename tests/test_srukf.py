@@ -257,7 +257,7 @@ def test_run_filter_multirate_equals_kalman():
 # --------------------------------------------------------------------------- 2. plain UKF
 # The oracle evaluates the same sigma points (the Cholesky factor is unique) and forms the
 # moments as explicit sums, the SR-UKF by QR and rank-1 updates. With O(1) states and
-# covariances ~0.1 both are accurate to ~1e-15; 1e-9 (the brief's figure) is far above
+# covariances ~0.1 both are accurate to ~1e-15; 1e-9 (the required figure) is far above
 # rounding and far below any modelling difference (a wrong weight changes P by ~1e-3).
 TOL_UT = 1e-9
 
