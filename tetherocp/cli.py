@@ -186,6 +186,37 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _cmd_problems(args) -> int:
+    from tetherocp.data import problems_dir, shipped_files, solutions_dir
+
+    files = shipped_files()
+    width = max(len(f.name) for f in files)
+    titles = {"problem": f"problems ({problems_dir()})", "scenario": "scenarios",
+              "sweep": "sweeps", "orbit": f"reference orbits ({solutions_dir()})"}
+    for kind, title in titles.items():
+        group = [f for f in files if f.kind == kind]
+        if group:
+            print(f"{title}:")
+            for f in group:
+                print(f"  {f.name:<{width}}  {f.description}")
+    print("Name any of these without a path, e.g. 'tetherocp periodic flexible_n8_fig9 -o x.h5'.")
+    return 0
+
+
+def _resolve_shipped(args) -> None:
+    # A positional file argument may name a shipped file ("flexible_n8_fig9"); a path that
+    # exists wins. show and plot read HDF5, so there a bare name is a shipped orbit.
+    from tetherocp.data import shipped
+
+    for attr in ("problem", "scenario", "sweep", "file", "guess"):
+        value = getattr(args, attr, None)
+        if isinstance(value, str) and not Path(value).exists():
+            kind = "orbit" if attr == "guess" or args.command in ("show", "plot") else "toml"
+            found = shipped(value, kind)
+            if found is not None:
+                setattr(args, attr, str(found))
+
+
 def _parse_value(text: str):
     import tomllib
 
@@ -283,6 +314,12 @@ def build_parser() -> argparse.ArgumentParser:
                        "filter takes about 20 s) or CasADi's VM; both give the same numbers")
         p.set_defaults(func=_cmd_run)
 
+    p = sub.add_parser("problems", help="list the problem, scenario, sweep and orbit files that ship",
+                       description="List the shipped problem, scenario and sweep files and "
+                       "reference orbits with their description line. Any command takes "
+                       "their names without a path; a path that exists wins.")
+    p.set_defaults(func=_cmd_problems)
+
     from tetherocp.codegen.cli import add_parser as add_codegen_parser
     from tetherocp.sweep.cli import add_parser as add_sweep_parser
 
@@ -300,6 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_BAD_INPUT
+    _resolve_shipped(args)
     try:
         return args.func(args)
     except (ProblemError, FileFormatError, ValueError) as exc:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tetherocp.data import problems_dir
 from tetherocp.periodic.orbit import PeriodicOrbit, solve
 from tetherocp.plots import plot_orbit, plot_run
 from tetherocp.scenario import load_scenario
@@ -19,8 +20,8 @@ from tetherocp.simulation import run_scenario
 from tetherocp.simulation.metrics import deviation_per_orbit
 from tetherocp.simulation.runfile import load_run, save_run
 
-ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_SCENARIO = ROOT / "problems" / "demo_fig9_filtered.toml"
+# The shipped copy, so the demo runs from an installed package as from the checkout.
+DEFAULT_SCENARIO = problems_dir() / "demo_fig9_filtered.toml"
 
 
 def run_demo(scenario_path: str | Path = DEFAULT_SCENARIO, out_dir: str | Path = "out",

@@ -41,6 +41,7 @@ from typing import Any
 import casadi as ca
 
 from tetherocp.constants import DIPOLE_T_M3, F_E_UNIFORM, MU_EARTH_M3_S2
+from tetherocp.data import resolve
 from tetherocp.models import TetherModel, TetherParameters, build_model
 
 
@@ -223,7 +224,8 @@ def load_problem(path: str | Path) -> Problem:
     Parameters
     ----------
     path : str or pathlib.Path
-        A TOML problem file.
+        A TOML problem file, or the name of a shipped one (``"flexible_n8_fig9"``); a path
+        that exists wins (:func:`tetherocp.data.resolve`).
 
     Raises
     ------
@@ -232,7 +234,7 @@ def load_problem(path: str | Path) -> Problem:
         wrong type or out of range; the message names the file, the key, the value and
         what is allowed.
     """
-    path = Path(path)
+    path = resolve(path)
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:

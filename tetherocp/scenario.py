@@ -50,6 +50,7 @@ import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from tetherocp.data import resolve, resolve_reference
 from tetherocp.problem import Problem, ProblemError, load_problem
 
 
@@ -175,13 +176,20 @@ class Scenario:
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file.
 
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        A TOML scenario file, or the name of a shipped one (``"simulate_case4_filtered"``);
+        a path that exists wins. The problem and reference orbit it names are relative to
+        it, else to the shipped problems folder (:func:`tetherocp.data.resolve_reference`).
+
     Raises
     ------
     ProblemError
         On a missing or unreadable file, invalid TOML, or a missing, unknown or
         out-of-range key (naming it), in the scenario or in the problem it names.
     """
-    path = Path(path)
+    path = resolve(path)
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
@@ -198,8 +206,8 @@ def load_scenario(path: str | Path) -> Scenario:
             raise ProblemError(f"{path}: {key} = {value!r} must be a string")
     if "problem" not in data:
         raise ProblemError(f"{path}: missing key 'problem' (path of the problem TOML)")
-    problem = load_problem(path.parent / data["problem"])
-    reference = path.parent / data["reference"] if "reference" in data else None
+    problem = load_problem(resolve_reference(path, data["problem"]))
+    reference = resolve_reference(path, data["reference"]) if "reference" in data else None
     settings = {}
     for table, spec in _SPEC.items():
         raw = data.get(table, {})
