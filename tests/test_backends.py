@@ -14,11 +14,10 @@ for the dumbbell, ~10 s for the flexible n = 4 filter).
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from tests.conftest import PROBLEMS
 from tetherocp.codegen import compiled, find_compiler
 from tetherocp.codegen.closed_loop import (
     OnboardStepper,
@@ -33,7 +32,6 @@ from tetherocp.simulation.truth import TruthStepper
 
 pytestmark = pytest.mark.skipif(find_compiler() is None, reason="no C compiler on this machine")
 
-PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
 RTOL, ATOL = 1e-12, 1e-14
 
 
@@ -59,6 +57,7 @@ def test_dumbbell_estimation_vm_equals_c():
     assert_same_run(vm, c)
 
 
+@pytest.mark.slow
 def test_flexible_n4_open_loop_vm_equals_c(tmp_path):
     path = tmp_path / "flexible_n4_open.toml"
     path.write_text(

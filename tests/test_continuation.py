@@ -2,18 +2,15 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 import tetherocp
+from tests.conftest import PROBLEMS
 from tetherocp.cli import main
 from tetherocp.periodic.continuation import continue_orbit, load_branch
 from tetherocp.periodic.orbit import solve
 from tetherocp.problem import ProblemError
-
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 
 
 @pytest.fixture(scope="module")

@@ -13,18 +13,17 @@ from __future__ import annotations
 import argparse
 import shutil
 import subprocess
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tests.conftest import PROBLEMS
 from tetherocp.codegen.cli import add_parser, cmd_codegen
 from tetherocp.codegen.onboard import export_onboard, mark_unused_parameters
 from tetherocp.problem import ProblemError
 from tetherocp.scenario import load_scenario
 from tetherocp.simulation import build_experiment, run
 
-PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
 SCENARIO = PROBLEMS / "simulate_dumbbell_fig8.toml"
 CC = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
 CFLAGS = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Werror"]

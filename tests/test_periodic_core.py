@@ -9,7 +9,6 @@ the orbit's grid does not resolve, the integrated monodromy at node counts where
 global scheme failed. Tolerances are stated with their reason.
 """
 
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -17,6 +16,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
+from tests.conftest import PROBLEMS
 from tetherocp.periodic import (
     PeriodicCollocation,
     floquet_exponents,
@@ -290,8 +290,7 @@ def fig9_orbit():
     import tetherocp
     from tetherocp.periodic import orbit
 
-    problem = tetherocp.load_problem(Path(__file__).resolve().parent.parent / "problems"
-                                     / "flexible_n8_fig9.toml")
+    problem = tetherocp.load_problem(PROBLEMS / "flexible_n8_fig9.toml")
     orb = orbit.solve(problem, 150, stability=())
     p = family_parameters(problem)
     m_int = monodromy_by_integration(orbit.collocation_for(problem, 150).rhs, orb.x[0], p)

@@ -2,18 +2,14 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import h5py
 import numpy as np
 import pytest
 
 import tetherocp
+from tests.conftest import PROBLEMS, SOLUTIONS
 from tetherocp.cli import main
 from tetherocp.periodic.orbit import SolveError, load, solve
-
-ROOT = Path(__file__).resolve().parent.parent
-PROBLEMS, SOLUTIONS = ROOT / "problems", ROOT / "solutions"
 
 # Requirement: integrating a stored orbit from x(0) over one period at 1e-12 returns
 # to x(0) within 1e-9 (dumbbell) and 1e-7 (flexible n = 8). The orbits are unstable

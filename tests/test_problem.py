@@ -4,17 +4,15 @@ from __future__ import annotations
 
 import math
 import tomllib
-from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import tetherocp
+from tests.conftest import PROBLEMS
 from tetherocp import ProblemError, load_problem, parse_problem
 from tetherocp.cli import main
-
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 
 GOOD = """
 [tether]

@@ -17,13 +17,12 @@ import h5py
 import numpy as np
 import pytest
 
+from tests.conftest import PROBLEMS
 from tetherocp.problem import ProblemError
 from tetherocp.sweep import load_results, load_sweep, plot_sweep, run_sweep, show_sweep
 from tetherocp.sweep.cli import add_parser
 from tetherocp.sweep.spec import expand_axis
 
-ROOT = Path(__file__).resolve().parent.parent
-PROBLEMS = ROOT / "problems"
 FIG6 = PROBLEMS / "estimate_dumbbell_fig6.toml"
 
 TINY = f"""
@@ -222,6 +221,7 @@ def test_traces_stored(tmp_path):
 
 
 # -- Dask --------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_local_cluster_equals_serial(serial_tiny, tmp_path):
     pytest.importorskip("distributed")
     sweep, serial_out, _ = serial_tiny
@@ -235,6 +235,7 @@ def test_local_cluster_equals_serial(serial_tiny, tmp_path):
     assert len(set(load_results(out).table["worker"])) >= 1
 
 
+@pytest.mark.slow
 def test_killed_worker_loses_no_finished_run(tmp_path):
     pytest.importorskip("distributed")
     sweep = load_sweep(_tiny(tmp_path, orbits=0.2, seeds=4))
