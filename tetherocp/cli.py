@@ -2,13 +2,17 @@
 
 Every command reports a one-line reason and exits non-zero on bad input (status 2) or on
 failure (status 1); no command leaves a partial output file behind (files are written
-atomically, after the computation succeeded).
+atomically, after the computation succeeded). Output paths are checked before the work
+starts (:func:`tetherocp.io.check_output`), so a bad output fails at once.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
+import warnings
 from pathlib import Path
 
 from tetherocp import __version__
@@ -16,15 +20,61 @@ from tetherocp.problem import ProblemError, load_problem
 
 EXIT_FAILURE = 1
 EXIT_BAD_INPUT = 2
+#: Status when the reader of our output went away (``tetherocp show … | head``): what a
+#: process killed by SIGPIPE reports (128 + 13), but without a traceback.
+EXIT_BROKEN_PIPE = 141
+
+#: Polynomial degrees N the periodic-orbit commands accept: below 10 no libration orbit is
+#: resolved, above 1000 the dense collocation matrices grow past what the machine holds
+#: (the work is O(N^2) per state and the paper used 150).
+NODES_RANGE = (10, 1000)
+#: Continuation steps accepted by ``tetherocp continue``.
+STEPS_RANGE = (1, 10_000)
+#: Most filter steps one closed-loop or estimation run may take (about 110 orbits of the
+#: paper's 6870 km orbit at 1 s); a run beyond it would take days.
+MAX_RUN_STEPS = 10_000_000
 
 
 class CommandError(RuntimeError):
     """A command failed for a reason worth one line (exit status 1)."""
 
 
+def _int_in(lo: int, hi: int):
+    """An argparse type: an integer from ``lo`` to ``hi``."""
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not lo <= n <= hi:
+            raise argparse.ArgumentTypeError(f"{n} is out of range; expected {lo} to {hi}")
+        return n
+    return parse
+
+
+def _finite_float(text: str) -> float:
+    """An argparse type: a finite number (argparse's ``float`` takes ``inf`` and ``nan``)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return v
+
+
+def _orbits(text: str) -> float:
+    v = _finite_float(text)
+    if not 0 < v <= 1000:
+        raise argparse.ArgumentTypeError(f"{v:g} is out of range; expected orbits in (0, 1000]")
+    return v
+
+
 def _cmd_demo(args) -> int:
     from tetherocp.demo import DEFAULT_SCENARIO, print_summary, run_demo
+    from tetherocp.io import check_output_dir
 
+    check_output_dir(args.out)
     summary = run_demo(args.scenario or DEFAULT_SCENARIO, out_dir=args.out, orbits=args.orbits,
                        progress=not args.quiet)
     print_summary(summary)
@@ -32,9 +82,11 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_periodic(args) -> int:
+    from tetherocp.io import check_output
     from tetherocp.periodic.orbit import SolveError, solve
 
     problem = load_problem(args.problem)
+    check_output(args.output, [("problem file", problem.source), ("guess orbit", args.guess)])
     methods = ("collocation",) if args.no_integration else ("collocation", "integration")
     try:
         orbit = solve(problem, nodes=args.nodes, guess=args.guess, stability=methods)
@@ -49,10 +101,12 @@ def _cmd_periodic(args) -> int:
 
 
 def _cmd_continue(args) -> int:
+    from tetherocp.io import check_output
     from tetherocp.periodic.continuation import continue_orbit
     from tetherocp.periodic.orbit import SolveError
 
     problem = load_problem(args.problem)
+    check_output(args.output, [("problem file", problem.source), ("guess orbit", args.guess)])
     try:
         branch = continue_orbit(problem, args.param, args.to, steps=args.steps, nodes=args.nodes,
                                 method=args.method, guess=args.guess, progress=not args.quiet)
@@ -82,6 +136,33 @@ def _print_stability(orbit) -> None:
           f"out-of-plane {amp['out_of_plane_deg']:.3f} deg")
 
 
+class _Reading:
+    """Turn any error while a file is read into a one-line :class:`FileFormatError`.
+
+    The readers check schema, members and shapes first; this is the net under them, so a
+    file damaged in a way no check foresaw is still reported as bad input, not a traceback.
+    """
+
+    def __init__(self, path):
+        self.path = path
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        from tetherocp.io import FileFormatError
+
+        if exc is None or isinstance(exc, ProblemError | FileFormatError | CommandError):
+            return False
+        if isinstance(exc, OSError) and exc.filename not in (None, str(self.path)):
+            return False  # an output could not be written: a failure, not a bad input
+        if isinstance(exc, KeyError | TypeError | IndexError | ValueError | RuntimeError
+                      | AttributeError | OSError | ZeroDivisionError):
+            raise FileFormatError(f"{self.path}: inconsistent file ({type(exc).__name__}: "
+                                  f"{_first_line(exc)})") from None
+        return False
+
+
 def _cmd_show(args) -> int:
     from tetherocp.io import file_schema
 
@@ -89,71 +170,82 @@ def _cmd_show(args) -> int:
     if schema.startswith("tetherocp.orbit"):
         from tetherocp.periodic.orbit import load
 
-        orbit = load(args.file)
+        with _Reading(args.file):
+            orbit = load(args.file)
         print(f"{args.file}: periodic orbit ({schema})")
         print(f"  problem: {orbit.problem.name} — {orbit.problem.description}")
         print(f"  model: {orbit.problem.model!r}")
         print(f"  current: {orbit.problem.current}")
         print(f"  solver: {orbit.solver}, status {orbit.status}, {orbit.iterations} iterations, "
               f"{orbit.solve_seconds:.3f} s, N = {orbit.nodes - 1}, residual {orbit.max_residual:.2e}")
-        _print_stability(orbit)
+        with _Reading(args.file):
+            _print_stability(orbit)
         return 0
     if schema.startswith("tetherocp.branch"):
         from tetherocp.periodic.continuation import load_branch
 
-        load_branch(args.file).print_summary()
+        with _Reading(args.file):
+            load_branch(args.file).print_summary()
         return 0
     if schema.startswith("tetherocp.run"):
         from tetherocp.simulation.runfile import load_run
 
-        run = load_run(args.file)
+        with _Reading(args.file):
+            run = load_run(args.file)
         a = run.attrs
         print(f"{args.file}: run ({schema}) of scenario {a.get('scenario_name')}")
         print(f"  mode {a.get('mode')}, truth n = {a.get('truth_n')}, filter n = {a.get('filter_n')}, "
               f"filter step {a.get('step_s')} s, measurements every {a.get('measurement_interval_s')} s")
         for key, value in sorted(run.metrics.items()):
-            print(f"  {key}: {value:.6g}")
+            try:
+                print(f"  {key}: {float(value):.6g}")
+            except (TypeError, ValueError):
+                print(f"  {key}: {value}")
         return 0
     if schema.startswith("tetherocp.sweep"):
         from tetherocp.sweep.report import show_sweep
 
-        show_sweep(args.file)
+        with _Reading(args.file):
+            show_sweep(args.file)
         return 0
-    raise CommandError(f"{args.file}: no viewer for schema {schema!r}")
+    raise ProblemError(f"{args.file}: no viewer for schema {schema!r}")
 
 
 def _cmd_plot(args) -> int:
-    from tetherocp.io import file_schema
+    from tetherocp.io import check_output, file_schema
 
     schema = file_schema(args.file)
     out = args.output or str(Path(args.file).with_suffix(".png"))
-    if schema.startswith("tetherocp.orbit"):
-        from tetherocp.periodic.orbit import load
-        from tetherocp.plots import plot_orbit
+    check_output(out, [("input file", args.file)])
+    with _Reading(args.file):
+        if schema.startswith("tetherocp.orbit"):
+            from tetherocp.periodic.orbit import load
+            from tetherocp.plots import plot_orbit
 
-        plot_orbit(load(args.file), out)
-    elif schema.startswith("tetherocp.branch"):
-        from tetherocp.periodic.continuation import load_branch
-        from tetherocp.plots import plot_branch
+            plot_orbit(load(args.file), out)
+        elif schema.startswith("tetherocp.branch"):
+            from tetherocp.periodic.continuation import load_branch
+            from tetherocp.plots import plot_branch
 
-        plot_branch(load_branch(args.file), out)
-    elif schema.startswith("tetherocp.run"):
-        from tetherocp.plots import plot_run
-        from tetherocp.simulation.runfile import load_run
+            plot_branch(load_branch(args.file), out)
+        elif schema.startswith("tetherocp.run"):
+            from tetherocp.plots import plot_run
+            from tetherocp.simulation.runfile import load_run
 
-        plot_run(load_run(args.file), out)
-    elif schema.startswith("tetherocp.sweep"):
-        from tetherocp.sweep.report import plot_sweep
+            plot_run(load_run(args.file), out)
+        elif schema.startswith("tetherocp.sweep"):
+            from tetherocp.sweep.report import plot_sweep
 
-        plot_sweep(args.file, out)
-    else:
-        raise CommandError(f"{args.file}: no plot for schema {schema!r}")
+            plot_sweep(args.file, out)
+        else:
+            raise ProblemError(f"{args.file}: no plot for schema {schema!r}")
     print(f"wrote {out}")
     return 0
 
 
 def _cmd_run(args) -> int:
     from tetherocp.estimation import NonFiniteFilterError
+    from tetherocp.io import check_output
     from tetherocp.scenario import load_scenario
     from tetherocp.simulation import run_scenario
     from tetherocp.simulation.runfile import save_run
@@ -165,25 +257,66 @@ def _cmd_run(args) -> int:
     if args.command == "estimate" and scenario["control"]["mode"] != "open":
         raise ProblemError(f"{args.scenario}: control.mode = {scenario['control']['mode']!r}; "
                            "'tetherocp estimate' runs open-loop scenarios (use 'simulate')")
+    _check_run_cost(scenario)
+    check_output(args.output, _scenario_inputs(scenario))
     try:
         result = run_scenario(scenario, progress=not args.quiet, backend=args.backend)
     except (NonFiniteFilterError, FloatingPointError) as exc:
         raise CommandError(f"{scenario.name}: {exc}") from None
     save_run(result, args.output)
+    if result.status == "diverged":
+        # A diverged run is a result: its file is kept (status "diverged") for plotting.
+        d = result.divergence
+        raise CommandError(f"{scenario.name}: diverged at step {d['step']} ({d['stage']}): "
+                           f"{d['reason']}; wrote {args.output} with status 'diverged'")
     m = result.metrics
     print(f"{scenario.name}: {m['orbits']:.2f} orbits in {m['wall_seconds']:.1f} s, "
           f"{int(m['updates'])} updates, {int(m['fallbacks'])} factorisation fallbacks")
-    print(f"  mean position error over the final {scenario['run']['metric_orbits']:g} orbits: "
+    print(f"  mean position error {_metric_window(scenario, m)}: "
           f"tip {m['tip_error_mean_m']:.3f} m, midpoint {m['midpoint_error_mean_m']:.3f} m")
     if "theta_error_mean_deg" in m:
         print(f"  mean angle error: in-plane {m['theta_error_mean_deg']:.3f} deg, out-of-plane "
               f"{m['phi_error_mean_deg']:.3f} deg; {100 * m['within_99_bounds']:.1f} % of state "
               "errors within the filter's 99 % bounds")
     if "current_convergence_orbits" in m:
-        print(f"  current within 5 % of the reference after {m['current_convergence_orbits']:.2f} "
-              "orbits")
+        settled = m["current_convergence_orbits"]
+        if math.isfinite(settled):
+            print(f"  current within 5 % of the reference after {settled:.2f} orbits")
+        else:
+            print("  the current never settled within 5 % of the reference")
     print(f"wrote {args.output}")
     return 0
+
+
+def _metric_window(scenario, metrics) -> str:
+    """The window the run's mean errors cover, in words that match what was computed.
+
+    The metrics average over the final ``run.metric_orbits`` orbits, or over the whole run
+    when it is shorter than that.
+    """
+    window = scenario["run"]["metric_orbits"]
+    ran = float(metrics.get("orbits", scenario["run"]["orbits"]))
+    if window >= ran - 1e-9:
+        return f"over the whole run ({ran:.3g} orbit{'s' if ran != 1 else ''})"
+    return f"over the final {window:g} orbit{'s' if window != 1 else ''}"
+
+
+def _scenario_inputs(scenario) -> list[tuple[str, object]]:
+    """The files a scenario's run reads: no output may be one of them."""
+    return [("scenario file", scenario.source), ("problem file", scenario.problem.source),
+            ("reference orbit", scenario.reference_path)]
+
+
+def _check_run_cost(scenario) -> None:
+    """Refuse a run whose filter step count is beyond :data:`MAX_RUN_STEPS`."""
+    period = scenario.problem.params.period_s
+    steps = scenario["run"]["orbits"] * period / scenario["filter"]["step_s"]
+    if not steps <= MAX_RUN_STEPS:
+        raise ProblemError(
+            f"{scenario.source}: run.orbits = {scenario['run']['orbits']:g} of {period:.4g} s "
+            f"at filter.step_s = {scenario['filter']['step_s']:g} is {steps:.3g} steps; a run "
+            f"is limited to {MAX_RUN_STEPS:,} (fewer orbits or a longer step)"
+        )
 
 
 def _cmd_problems(args) -> int:
@@ -226,12 +359,22 @@ def _parse_value(text: str):
         return text
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the package's error format: one line and exit status 2 (argparse's
+    own prints the whole usage first). Sub-command parsers inherit the class."""
+
+    def error(self, message: str):
+        _say("error", f"{self.prog}: {message} (see {self.prog} --help)")
+        raise SystemExit(EXIT_BAD_INPUT)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every sub-command."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="tetherocp",
         description="Periodic orbits, estimation and control of electrodynamic tethers.",
-        epilog="Exit status: 0 success, 1 failure (solver, divergence), 2 bad input.",
+        epilog="Exit status: 0 success, 1 failure (solver, divergence), 2 bad input, "
+        "141 when the reader of the output went away (e.g. `| head`).",
     )
     parser.add_argument("--version", action="version", version=f"tetherocp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -246,7 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", nargs="?",
                    help="closed-loop scenario TOML (default: problems/demo_fig9_filtered.toml)")
     p.add_argument("--out", default="out", help="output folder (default: out)")
-    p.add_argument("--orbits", type=float, help="override the scenario's duration, orbits")
+    p.add_argument("--orbits", type=_orbits, help="override the scenario's duration, orbits "
+                   "(0 to 1000)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_demo)
 
@@ -258,7 +402,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("problem", help="problem TOML")
     p.add_argument("-o", "--output", required=True, help="output HDF5 file")
-    p.add_argument("--nodes", type=int, default=150, help="polynomial degree N (default 150)")
+    p.add_argument("--nodes", type=_int_in(*NODES_RANGE), default=150,
+                   help=f"polynomial degree N, {NODES_RANGE[0]} to {NODES_RANGE[1]} (default 150)")
     p.add_argument("--guess", help="orbit HDF5 to start from (default: the equilibrium)")
     p.add_argument("--no-integration", action="store_true",
                    help="skip the integrated monodromy (faster for large n)")
@@ -275,9 +420,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--param", required=True,
                    help="current.mean_A, current.amplitude_A, current.mean_eps, "
                    "current.amplitude_eps, orbit.inclination_deg or orbit.perigee_deg")
-    p.add_argument("--to", type=float, required=True, help="target value, in the key's unit")
-    p.add_argument("--steps", type=int, default=20, help="number of steps (default 20)")
-    p.add_argument("--nodes", type=int, default=150, help="polynomial degree N (default 150)")
+    p.add_argument("--to", type=_finite_float, required=True,
+                   help="target value, in the key's unit")
+    p.add_argument("--steps", type=_int_in(*STEPS_RANGE), default=20,
+                   help=f"number of steps, up to {STEPS_RANGE[1]} (default 20)")
+    p.add_argument("--nodes", type=_int_in(*NODES_RANGE), default=150,
+                   help=f"polynomial degree N, {NODES_RANGE[0]} to {NODES_RANGE[1]} (default 150)")
     p.add_argument("--method", choices=("natural", "arclength"), default="natural")
     p.add_argument("--guess", help="orbit HDF5 to start from")
     p.add_argument("-o", "--output", required=True, help="output branch HDF5 file")
@@ -330,25 +478,96 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``tetherocp`` console script."""
-    from tetherocp.io import FileFormatError
 
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_BAD_INPUT
-    _resolve_shipped(args)
+    with warnings.catch_warnings():
+        warnings.showwarning = _one_line_warning({})
+        try:
+            _resolve_shipped(args)
+            return _run(args)
+        except BrokenPipeError:
+            # The reader of stdout went away (`| head`): nothing more to say to anyone. Point
+            # stdout at /dev/null so the interpreter's final flush cannot raise again.
+            with _suppress_os_error():
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, sys.stdout.fileno())
+            return EXIT_BROKEN_PIPE
+
+
+def _run(args) -> int:
+    """Run the command; every error becomes one line on stderr and its exit status."""
+    from tetherocp.codegen.compile import CodegenError, CompilerError
+    from tetherocp.io import FileFormatError
+
     try:
         return args.func(args)
+    except BrokenPipeError:
+        raise
     except (ProblemError, FileFormatError, ValueError) as exc:
-        print(f"tetherocp: error: {exc}", file=sys.stderr)
+        _say("error", _first_line(exc))
         return EXIT_BAD_INPUT
-    except CommandError as exc:
-        print(f"tetherocp: failed: {exc}", file=sys.stderr)
+    except CompilerError as exc:
+        tail = [line for line in exc.stderr.strip().splitlines() if line.strip()]
+        last = f"; the compiler said: {tail[-1].strip()}" if tail else ""
+        _say("failed", f"{_first_line(exc)}{last} (--backend vm runs without a compiler)")
+        return EXIT_FAILURE
+    except (CommandError, CodegenError) as exc:
+        _say("failed", _first_line(exc))
+        return EXIT_FAILURE
+    except MemoryError:
+        _say("failed", "out of memory")
+        return EXIT_FAILURE
+    except OSError as exc:
+        where = f"{exc.filename}: " if exc.filename else ""
+        _say("failed", f"{where}{exc.strerror or exc}")
         return EXIT_FAILURE
     except KeyboardInterrupt:
-        print("tetherocp: interrupted; no output written", file=sys.stderr)
+        _say("interrupted", "no output written")
         return 130
+    except Exception as exc:
+        # Solver and filter failures that a command did not word itself, or a bug: still
+        # one line (TETHEROCP_TRACEBACK=1 shows the traceback when debugging).
+        if os.environ.get("TETHEROCP_TRACEBACK"):
+            raise
+        _say("failed", f"{type(exc).__name__}: {_first_line(exc)}")
+        return EXIT_FAILURE
+
+
+def _first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (CasADi's run to dozens of lines)."""
+    text = str(exc).strip()
+    line = text.splitlines()[0] if text else type(exc).__name__
+    return line if len(line) <= 500 else line[:497] + "..."
+
+
+def _say(kind: str, message: str) -> None:
+    with _suppress_os_error():
+        print(f"tetherocp: {kind}: {message}", file=sys.stderr)
+
+
+def _suppress_os_error():
+    import contextlib
+
+    return contextlib.suppress(OSError)
+
+
+def _one_line_warning(seen: dict):
+    """A ``warnings.showwarning`` that prints each distinct warning once, on one line.
+
+    Several kernels resolve their back end; without a compiler each one warns, and the
+    default display adds the source line: four lines for one fact.
+    """
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = str(message).strip().splitlines()[0] if str(message).strip() else category.__name__
+        if text in seen:
+            return
+        seen[text] = True
+        _say("warning", text)
+    return show
 
 
 if __name__ == "__main__":

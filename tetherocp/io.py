@@ -1,30 +1,63 @@
-"""HDF5 files: self-describing, written atomically, no pickle.
+"""Files: self-describing HDF5, checked output paths, atomic writes, no pickle.
 
-Every file carries root attributes ``schema`` (the file kind and version, e.g.
-``"tetherocp.orbit/1"``), ``tetherocp_version``, ``casadi_version``, ``numpy_version``,
-``created`` (UTC, ISO 8601) and ``problem`` (the problem TOML text). Writers go to a
-temporary file beside the target and rename it into place only once the file is complete,
-so a failed or interrupted run never leaves a half-written file.
+Every HDF5 file carries root attributes ``schema`` (the file kind and version, e.g.
+``"tetherocp.orbit/1"``), ``tetherocp_version``, ``git_revision`` (empty outside a
+checkout), ``casadi_version``, ``numpy_version``,
+``created`` (UTC, ISO 8601) and ``problem`` (the problem TOML text).
+
+This module is the one output layer of the package:
+
+- :func:`check_output` / :func:`check_output_dir` resolve and check an output path before
+  any work starts (an existing, writable folder; a regular file or nothing; not one of the
+  run's inputs) and sweep up the temporary files a killed run left in that folder;
+- :func:`atomic_path` (and :func:`atomic_h5`, :func:`atomic_write_bytes`,
+  :func:`atomic_write_text` built on it) writes every output to a temporary name beside the
+  target and renames it into place only once it is complete, so a failed or interrupted
+  run never leaves a half-written file. Outputs get the permissions the umask gives a new
+  file (results are meant to be shared); only the kernel cache is private.
+
+Readers open files with :func:`open_h5`, which checks the schema and refuses, before any
+data is read, a file that declares more data than a tetherocp file ever holds or that
+pulls data from other files (external links, external or virtual datasets);
+:func:`read_array` checks a member's presence, kind and shape before reading it.
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import math
 import os
+import re
+import stat
 import tempfile
-from collections.abc import Iterator
+import time
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import casadi as ca
 import h5py
 import numpy as np
 
-from tetherocp import __version__
+from tetherocp.provenance import versions
+
+#: Largest dataset a reader accepts, bytes. The largest file the package writes is a long
+#: n = 16 run (about 4 million samples of 64 states: 2 GiB would be 4 times that); a
+#: declared shape above it is a damaged or hostile file, refused before anything is read
+#: (a compressed dataset can declare terabytes in a few kilobytes).
+MAX_DATASET_BYTES = 2 * 1024**3
+#: Largest total of all declared datasets of one file, bytes.
+MAX_FILE_BYTES = 8 * 1024**3
 
 
 class FileFormatError(ValueError):
-    """An HDF5 file is unreadable, of another kind, or of an unsupported schema."""
+    """An HDF5 file is unreadable, of another kind, of an unsupported schema, or its
+    contents do not fit what its kind requires."""
+
+
+class OutputPathError(ValueError):
+    """An output path cannot be used (missing or unwritable folder, not a regular file, or
+    one of the run's own inputs)."""
 
 
 def ipopt_version() -> str:
@@ -36,6 +69,146 @@ def ipopt_version() -> str:
         return str(solver.stats().get("version", "unknown"))
     except Exception:  # noqa: BLE001 - a version string is best effort only
         return "unknown"
+
+
+# --------------------------------------------------------------------------- temporaries
+
+#: Our temporary names: ``.<target name>.<pid>.<8 random characters>.tmp`` (tempfile's
+#: random part). The pid tells a later run whether the writer is still alive.
+_TMP_NAME = re.compile(r"\.(?P<target>.+)\.(?P<pid>\d+)\.[a-z0-9_]{8}\.tmp\Z")
+#: The names of earlier versions (no pid): ``.<target name>.<8 random characters>.tmp``.
+_OLD_TMP_NAME = re.compile(r"\.(?P<target>.+)\.[a-z0-9_]{8}\.tmp\Z")
+
+
+def _process_start() -> float:
+    """Start time of this process (Unix time, s): temporaries older than it cannot be
+    this process's own."""
+    try:
+        with open("/proc/self/stat", encoding="ascii") as fh:
+            # The command name (field 2) may hold spaces; fields after it are plain.
+            ticks = int(fh.read().rpartition(")")[2].split()[19])
+        with open("/proc/stat", encoding="ascii") as fh:
+            boot = next(int(line.split()[1]) for line in fh if line.startswith("btime"))
+        return boot + ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, StopIteration):
+        return time.time()
+
+
+_PROCESS_START = _process_start()
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's live process
+        return True
+    return True
+
+
+def remove_stale_temporaries(directory: str | Path) -> list[Path]:
+    """Delete the temporary files that killed writers left in ``directory``.
+
+    Only regular files of this user that match the package's own temporary-name pattern,
+    were last modified before this process started, and whose writer process is gone
+    (for names that carry its pid) are removed; anything else is left alone.
+
+    Parameters
+    ----------
+    directory : str or pathlib.Path
+        The folder to clean (missing or unreadable folders are ignored).
+
+    Returns
+    -------
+    list of pathlib.Path
+        The files removed.
+    """
+    removed = []
+    try:
+        entries = list(os.scandir(directory))
+    except OSError:
+        return removed
+    for entry in entries:
+        m = _TMP_NAME.match(entry.name)
+        if m is None and _OLD_TMP_NAME.match(entry.name) is None:
+            continue
+        try:
+            st = entry.stat(follow_symlinks=False)
+        except OSError:
+            continue
+        if not stat.S_ISREG(st.st_mode) or st.st_uid != os.getuid():
+            continue
+        if st.st_mtime >= _PROCESS_START or (m is not None and _alive(int(m["pid"]))):
+            continue
+        with contextlib.suppress(OSError):
+            os.unlink(entry.path)
+            removed.append(Path(entry.path))
+    return removed
+
+
+def _umask() -> int:
+    """The process umask, read without changing it where the kernel allows."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` that is renamed to ``path`` when the block ends.
+
+    The one atomic-write helper of the package: every output goes through it. If the block
+    raises (or the process is killed), ``path`` keeps its old contents; the temporary file
+    is deleted, or, after a kill, swept up by the next :func:`check_output` in that folder.
+    The finished file gets mode 0o666 minus the umask, like any new file.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        Final location; its folder is created if needed.
+
+    Yields
+    ------
+    pathlib.Path
+        The temporary file (created empty) to write.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp",
+                               dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        # mkstemp creates the file 0o600; results are meant to be shared, so they get the
+        # mode any new file would (the kernel cache, which must stay private, has its own).
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_path`)."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically (see :func:`atomic_path`)."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
 
 
 @contextlib.contextmanager
@@ -56,46 +229,217 @@ def atomic_h5(path: str | Path, schema: str, problem_text: str = "") -> Iterator
     h5py.File
         The file, with the standard root attributes already set.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs["schema"] = schema
+        for key, value in versions().items():
+            f.attrs[key] = value
+        f.attrs["created"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+        f.attrs["problem"] = problem_text
+        yield f
+
+
+# --------------------------------------------------------------------------- output paths
+
+
+def _same_file(a: Path, b: Path) -> bool:
     try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["schema"] = schema
-            f.attrs["tetherocp_version"] = __version__
-            f.attrs["casadi_version"] = ca.__version__
-            f.attrs["numpy_version"] = np.__version__
-            f.attrs["created"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
-            f.attrs["problem"] = problem_text
-            yield f
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
 
 
-def open_h5(path: str | Path, schema_prefix: str | None = None) -> h5py.File:
-    """Open a tetherocp HDF5 file for reading, checking its schema.
+def _labelled(inputs) -> list[tuple[str, Path]]:
+    out = []
+    for item in inputs or ():
+        label, p = item if isinstance(item, tuple) else ("input", item)
+        if p is not None:
+            out.append((label, Path(p)))
+    return out
+
+
+def _writable_dir(directory: Path, shown: Path) -> None:
+    if not directory.exists():
+        raise OutputPathError(f"{shown}: folder {directory} does not exist")
+    if not directory.is_dir():
+        raise OutputPathError(f"{shown}: {directory} is not a folder")
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise OutputPathError(f"{shown}: folder {directory} is not writable")
+
+
+def check_output(path: str | Path, inputs: Iterable = (), allow_existing: bool = True) -> Path:
+    """Check an output file before the work that produces it starts.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The output file.
+    inputs : iterable of path or (label, path)
+        The run's inputs (problem or scenario file, reference orbit, guess, sweep base
+        files …); the output may be none of them.
+    allow_existing : bool
+        Whether an existing regular file may be replaced.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Raises
+    ------
+    OutputPathError
+        If the folder does not exist or is not writable, the path names a folder, a device,
+        a FIFO or a socket (a rename would replace it), an existing file when
+        ``allow_existing`` is false, or one of ``inputs``.
+    """
+    p = Path(path).expanduser()
+    if p.name in ("", ".", ".."):
+        raise OutputPathError(f"{path}: not a file name")
+    _writable_dir(p.parent if str(p.parent) else Path("."), p)
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        st = None
+    except OSError as exc:
+        raise OutputPathError(f"{p}: cannot use as output ({exc.strerror})") from None
+    if st is not None:
+        if stat.S_ISDIR(st.st_mode):
+            raise OutputPathError(f"{p}: is a folder; give a file name")
+        if not stat.S_ISREG(st.st_mode):
+            raise OutputPathError(f"{p}: is not a regular file (a device, FIFO or socket); "
+                                  "refusing to replace it")
+        if not allow_existing:
+            raise OutputPathError(f"{p}: exists")
+        for label, other in _labelled(inputs):
+            if other.exists() and _same_file(p, other):
+                raise OutputPathError(f"{p}: is the {label} of this run; writing it would "
+                                      "destroy it (give another output file)")
+    remove_stale_temporaries(p.parent if str(p.parent) else Path("."))
+    return p
+
+
+def check_output_dir(path: str | Path, names: Iterable[str] = (), inputs: Iterable = ()) -> Path:
+    """Check an output folder before the work that fills it starts.
+
+    The folder may be missing (it is created later) if its parent exists and is writable;
+    an existing one must be a writable folder in which each of ``names`` is a regular file
+    or nothing, and none of them one of ``inputs``.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The output folder.
+    names : iterable of str
+        The files that will be written into it.
+    inputs : iterable of path or (label, path)
+        The run's inputs.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Raises
+    ------
+    OutputPathError
+        As :func:`check_output`, for the folder and each file in it.
+    """
+    d = Path(path).expanduser()
+    if d.exists():
+        _writable_dir(d, d)
+        for name in names:
+            check_output(d / name, inputs)
+    else:
+        parent = d.parent
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        _writable_dir(parent, d)
+    return d
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def _check_contents(f: h5py.File, path: Path) -> None:
+    """Refuse, before reading data, files that declare too much or point outside."""
+    total = 0
+    problems: list[str] = []
+
+    def visit(name, link):
+        nonlocal total
+        if problems:
+            return
+        if isinstance(link, h5py.ExternalLink):
+            problems.append(f"{name} is an external link to {link.filename}")
+            return
+        if isinstance(link, h5py.SoftLink):
+            return
+        try:
+            obj = f[name]
+        except (KeyError, OSError, ValueError) as exc:
+            problems.append(f"{name} cannot be opened ({exc})")
+            return
+        if isinstance(obj, h5py.Dataset):
+            if obj.is_virtual or obj.external:
+                problems.append(f"{name} reads data from other files")
+                return
+            shape = obj.shape or ()
+            nbytes = math.prod(shape) * max(1, obj.dtype.itemsize)
+            if nbytes > MAX_DATASET_BYTES:
+                problems.append(f"{name} declares shape {shape} ({nbytes / 1024**3:.3g} GiB)")
+            total += nbytes
+
+    try:
+        f.visititems_links(visit)
+    except (OSError, RuntimeError, ValueError) as exc:
+        problems.append(f"cannot list its contents ({exc})")
+    if problems:
+        raise FileFormatError(f"{path}: refused: {problems[0]}")
+    if total > MAX_FILE_BYTES:
+        raise FileFormatError(f"{path}: refused: declares {total / 1024**3:.3g} GiB of data")
+
+
+def check_h5(f: h5py.File, path: str | Path, schema_prefix: str | None = None) -> str:
+    """Check an open file's schema and declared contents; return its schema.
 
     Raises
     ------
     FileFormatError
-        If the file is missing, not HDF5, not a tetherocp file, or of another kind.
+        As :func:`open_h5`.
     """
     path = Path(path)
+    schema = f.attrs.get("schema")
+    if isinstance(schema, bytes):
+        schema = schema.decode("utf-8", "replace")
+    if not isinstance(schema, str) or not schema.startswith("tetherocp."):
+        raise FileFormatError(f"{path}: not a tetherocp file (no 'schema' attribute)")
+    if schema_prefix and not schema.startswith(schema_prefix):
+        raise FileFormatError(f"{path}: is a {schema!r} file; expected {schema_prefix}*")
+    _check_contents(f, path)
+    return schema
+
+
+def open_h5(path: str | Path, schema_prefix: str | None = None) -> h5py.File:
+    """Open a tetherocp HDF5 file for reading, checking its schema and declared sizes.
+
+    Raises
+    ------
+    FileFormatError
+        If the file is missing, not HDF5, not a tetherocp file, of another kind, declares
+        datasets larger than :data:`MAX_DATASET_BYTES` (or :data:`MAX_FILE_BYTES` in
+        all), or links to data in other files.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_file():
+        raise FileFormatError(f"{path}: not a regular file")
     try:
         f = h5py.File(path, "r")
     except (OSError, ValueError) as exc:
         raise FileFormatError(f"{path}: cannot open as HDF5 ({exc})") from None
-    schema = f.attrs.get("schema")
-    if not isinstance(schema, str) or not schema.startswith("tetherocp."):
+    try:
+        check_h5(f, path, schema_prefix)
+    except BaseException:
         f.close()
-        raise FileFormatError(f"{path}: not a tetherocp file (no 'schema' attribute)")
-    if schema_prefix and not schema.startswith(schema_prefix):
-        f.close()
-        raise FileFormatError(f"{path}: is a {schema!r} file; expected {schema_prefix}*")
+        raise
     return f
 
 
@@ -103,3 +447,46 @@ def file_schema(path: str | Path) -> str:
     """The ``schema`` attribute of a tetherocp file."""
     with open_h5(path) as f:
         return str(f.attrs["schema"])
+
+
+def read_array(group, name: str, path: str | Path, shape: tuple | None = None,
+               kinds: str = "fiu", finite: bool = False) -> np.ndarray:
+    """Read one dataset after checking that it exists and has the expected kind and shape.
+
+    Parameters
+    ----------
+    group : h5py.Group
+        Where the dataset lives.
+    name : str
+        Its name in ``group``.
+    path : str or pathlib.Path
+        The file (for messages).
+    shape : tuple of (int or None), optional
+        Expected shape; None entries match any length.
+    kinds : str
+        Allowed NumPy dtype kinds (``"f"`` float, ``"i"``/``"u"`` integer, ``"c"``
+        complex).
+    finite : bool
+        Also require every element to be finite.
+
+    Raises
+    ------
+    FileFormatError
+        Naming the member and what was expected.
+    """
+    where = f"{path}: {group.name.rstrip('/')}/{name}"
+    obj = group.get(name)
+    if not isinstance(obj, h5py.Dataset):
+        raise FileFormatError(f"{where}: missing dataset")
+    if obj.dtype.kind not in kinds:
+        raise FileFormatError(f"{where}: has dtype {obj.dtype}; expected numbers")
+    if shape is not None:
+        actual = obj.shape or ()
+        if len(actual) != len(shape) or any(s is not None and s != a
+                                            for s, a in zip(shape, actual, strict=True)):
+            want = "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
+            raise FileFormatError(f"{where}: has shape {actual}; expected {want}")
+    data = obj[()]
+    if finite and not np.all(np.isfinite(data)):
+        raise FileFormatError(f"{where}: holds non-finite values (NaN or inf)")
+    return data

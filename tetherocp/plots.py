@@ -12,11 +12,21 @@ import numpy as np  # noqa: E402
 
 
 def save(fig, path: str | Path) -> Path:
-    """Save ``fig`` to ``path`` (parent folders created) and close it."""
+    """Save ``fig`` to ``path`` atomically (parent folders created) and close it.
+
+    The figure goes to a temporary name first (:func:`tetherocp.io.atomic_path`), so an
+    interrupted run leaves the previous figure, never an empty or partial one. The format
+    follows the suffix of ``path`` (PNG when it has none).
+    """
+    from tetherocp.io import atomic_path
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    fmt = path.suffix.lstrip(".").lower() or "png"
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=120, bbox_inches="tight", format=fmt)
+    finally:
+        plt.close(fig)
     return path
 
 

@@ -53,12 +53,19 @@ class ProblemError(ValueError):
 _REQUIRED = object()
 
 
+# Every check also requires a finite value: TOML reads ``inf`` and ``nan`` as floats, and
+# an infinite length or mass passes "> 0" only to give a solver nonsense it calls converged.
 def _positive(v):
-    return v > 0
+    return math.isfinite(v) and v > 0
 
 
 def _nonnegative(v):
-    return v >= 0
+    return math.isfinite(v) and v >= 0
+
+
+def _within(lo, hi, lo_open=False):
+    """A check of lo <= v <= hi (lo < v with ``lo_open``); NaN fails every comparison."""
+    return lambda v: (lo < v if lo_open else lo <= v) and v <= hi
 
 
 def _finite(v):
@@ -72,16 +79,23 @@ def _inclination(v):
 _TETHER = {
     "model": (str, lambda v: v in ("dumbbell", "flexible"), "'dumbbell' or 'flexible'", _REQUIRED),
     "segments": (int, lambda v: 1 <= v <= 200, "an integer from 1 to 200", None),
-    "length_m": (float, _positive, "a length > 0 m", _REQUIRED),
-    "subsatellite_mass_kg": (float, _positive, "a mass > 0 kg", _REQUIRED),
-    "tether_mass_kg": (float, _nonnegative, "a mass >= 0 kg", _REQUIRED),
+    # Physical bounds: space tethers are at most a few hundred km long (the models assume
+    # L << R) and no end mass exceeds a space station's.
+    "length_m": (float, _within(0.0, 1e6, lo_open=True), "a length > 0 m and <= 1e6 m",
+                 _REQUIRED),
+    "subsatellite_mass_kg": (float, _within(0.0, 1e7, lo_open=True),
+                             "a mass > 0 kg and <= 1e7 kg", _REQUIRED),
+    "tether_mass_kg": (float, _within(0.0, 1e7), "a mass >= 0 kg and <= 1e7 kg", _REQUIRED),
 }
 _ORBIT = {
-    "radius_m": (float, lambda v: v > 6.4e6, "an orbit radius > 6.4e6 m (above the Earth)",
-                 _REQUIRED),
+    "radius_m": (float, _within(6.4e6, 1e9, lo_open=True),
+                 "an orbit radius > 6.4e6 m (above the Earth) and <= 1e9 m", _REQUIRED),
     "inclination_deg": (float, _inclination, "an angle in [0, 180] deg", _REQUIRED),
     "perigee_deg": (float, _finite, "a finite angle in deg", 0.0),
-    "mu_m3_s2": (float, _positive, "a gravitational parameter > 0 m^3/s^2", MU_EARTH_M3_S2),
+    # From a small moon to the Sun: below, an orbit lasts so long that a run's step count
+    # explodes; the Earth's is 3.986e14.
+    "mu_m3_s2": (float, _within(1e9, 1e21), "a gravitational parameter from 1e9 to 1e21 "
+                 "m^3/s^2", MU_EARTH_M3_S2),
     "dipole_T_m3": (float, _finite, "a finite dipole strength in T m^3", DIPOLE_T_M3),
 }
 _CURRENT = {
@@ -257,7 +271,11 @@ def parse_problem(text: str, source: str = "<string>") -> Problem:
 def _check(source: str, where: str, key: str, value, spec):
     kind, ok, allowed, _ = spec
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:
+            raise ProblemError(f"{source}: [{where}] {key} = {value!r} is out of range; "
+                               f"expected {allowed}") from None
     if not isinstance(value, kind) or isinstance(value, bool):
         raise ProblemError(
             f"{source}: [{where}] {key} = {value!r} has type {type(value).__name__}; "
@@ -326,6 +344,13 @@ def _from_data(data: dict, text: str, source: str) -> Problem:
         dipole_T_m3=orbit["dipole_T_m3"],
     )
     law = _current_law(source, kind, current, params)
+    # Derived numbers must be finite too: each key can be in range while the dimensionless
+    # current (a ratio of them) overflows.
+    for what, v in (("the orbital rate", params.omega_rad_s), ("the mean current", law.mean),
+                    ("the current amplitude", law.amplitude)):
+        if not math.isfinite(v):
+            raise ProblemError(f"{source}: {what} derived from these values is {v!r}; "
+                               "expected a finite number (check [current] and [orbit])")
     validated = {k: v for k, v in data.items() if k in _TOP}
     validated.update(tether=tether, orbit=orbit, current=current)
     return Problem(

@@ -16,7 +16,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from tetherocp.io import FileFormatError, atomic_h5, ipopt_version, open_h5
+from tetherocp.io import FileFormatError, atomic_h5, ipopt_version, open_h5, read_array
 from tetherocp.periodic.collocation import CollocationResult, PeriodicCollocation
 from tetherocp.periodic.family import family_parameters, family_rhs, structure_key
 from tetherocp.periodic.floquet import floquet_multipliers, monodromy_by_integration
@@ -338,30 +338,97 @@ def write_stability_group(g, stability: dict[str, Stability]) -> None:
         g.attrs["max_multiplier_difference"] = float(np.max(np.abs(mus[0] - mus[1])))
 
 
-def read_orbit_group(g, problem: Problem) -> PeriodicOrbit:
-    """A :class:`PeriodicOrbit` from HDF5 group ``g`` written by :func:`write_orbit_group`."""
+#: Node counts a stored orbit may have: N + 1 for the degrees the solver accepts.
+MIN_NODES, MAX_NODES = 3, 2001
+
+
+def _attr(g, name: str, path, kind, default=None):
+    """A scalar attribute of ``g`` converted to ``kind``, or ``default`` when absent."""
+    if name not in g.attrs:
+        if default is None:
+            raise FileFormatError(f"{path}: {g.name} lacks attribute {name!r}")
+        return default
+    value = g.attrs[name]
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
+    try:
+        if kind is str:
+            if not isinstance(value, str):
+                raise TypeError(type(value).__name__)
+            return value
+        if np.ndim(value) != 0:
+            raise TypeError("not a scalar")
+        return kind(value)
+    except (TypeError, ValueError) as exc:
+        raise FileFormatError(f"{path}: {g.name} attribute {name!r} = {value!r} is not a "
+                              f"{kind.__name__} ({exc})") from None
+
+
+def read_orbit_group(g, problem: Problem, path="<file>") -> PeriodicOrbit:
+    """A :class:`PeriodicOrbit` from HDF5 group ``g`` written by :func:`write_orbit_group`.
+
+    Every member is checked against ``problem`` before it is read: nodes ``nu`` and
+    ``tau`` (M,) with 3 <= M <= 2001, ``tau`` strictly increasing from -1 to 1 (the
+    interpolation divides by node differences), states ``x`` (M, 4 n) and ``current``
+    (M,), all finite.
+
+    Raises
+    ------
+    FileFormatError
+        Naming the member that is missing, of the wrong shape or not finite.
+    """
+    if not isinstance(g, h5py.Group):
+        raise FileFormatError(f"{path}: /orbit is not a group")
+    nx = 4 * problem.params.segments
+    tau_ds = g.get("tau")
+    m = tau_ds.shape[0] if isinstance(tau_ds, h5py.Dataset) and tau_ds.ndim == 1 else None
+    if m is None or not MIN_NODES <= m <= MAX_NODES:
+        raise FileFormatError(f"{path}: /orbit/tau must be 1-d with {MIN_NODES} to "
+                              f"{MAX_NODES} nodes")
+    tau = read_array(g, "tau", path, (m,), "f", finite=True)
+    if not (np.all(np.diff(tau) > 0) and abs(tau[0] + 1) < 1e-9 and abs(tau[-1] - 1) < 1e-9):
+        raise FileFormatError(f"{path}: /orbit/tau is not a set of nodes increasing from -1 "
+                              "to 1")
+    nu = read_array(g, "nu", path, (m,), "f", finite=True)
+    x = read_array(g, "x", path, (m, nx), "f", finite=True)
+    current = read_array(g, "current", path, (m,), "fiu", finite=True)
     return PeriodicOrbit(
         problem=problem,
-        nu=g["nu"][()],
-        tau=g["tau"][()],
-        x=g["x"][()],
-        current=g["current"][()],
-        status=str(g.attrs["ipopt_status"]),
-        iterations=int(g.attrs["iterations"]),
-        solve_seconds=float(g.attrs["solve_seconds"]),
-        max_residual=float(g.attrs.get("max_residual", np.nan)),
-        solver=str(g.attrs.get("solver", "ipopt")),
+        nu=np.asarray(nu, dtype=float),
+        tau=np.asarray(tau, dtype=float),
+        x=np.asarray(x, dtype=float),
+        current=np.asarray(current, dtype=float),
+        status=_attr(g, "ipopt_status", path, str),
+        iterations=_attr(g, "iterations", path, int),
+        solve_seconds=_attr(g, "solve_seconds", path, float),
+        max_residual=_attr(g, "max_residual", path, float, np.nan),
+        solver=_attr(g, "solver", path, str, "ipopt"),
     )
 
 
-def read_stability_group(g) -> dict[str, Stability]:
-    """Stability by method from HDF5 group ``g``."""
+def read_stability_group(g, nx: int | None = None, path="<file>") -> dict[str, Stability]:
+    """Stability by method from HDF5 group ``g``.
+
+    With ``nx``, each method's ``monodromy`` must be (nx, nx) and ``multipliers`` (nx,),
+    both finite; otherwise only square, matching shapes are required.
+
+    Raises
+    ------
+    FileFormatError
+        Naming the member that does not fit.
+    """
+    if not isinstance(g, h5py.Group):
+        raise FileFormatError(f"{path}: /stability is not a group")
     out = {}
     for name in g:
-        if isinstance(g[name], h5py.Group):
-            sub = g[name]
-            out[name] = Stability(str(sub.attrs["method"]), sub["monodromy"][()],
-                                  sub["multipliers"][()], float(sub.attrs.get("seconds", 0.0)))
+        sub = g.get(name)
+        if isinstance(sub, h5py.Group):
+            mono = read_array(sub, "monodromy", path, (nx, nx) if nx else None, "f", True)
+            if mono.ndim != 2 or mono.shape[0] != mono.shape[1]:
+                raise FileFormatError(f"{path}: {sub.name}/monodromy is not square")
+            mus = read_array(sub, "multipliers", path, (mono.shape[0],), "fc", True)
+            out[name] = Stability(_attr(sub, "method", path, str), mono, mus,
+                                  _attr(sub, "seconds", path, float, 0.0))
     first = str(g.attrs.get("method", ""))
     if first in out:
         out = {first: out.pop(first), **out}
@@ -374,17 +441,26 @@ def load(path: str | Path) -> PeriodicOrbit:
     Raises
     ------
     FileFormatError
-        If the file is not a tetherocp orbit file.
+        If the file is not a tetherocp orbit file, lacks a member, or holds arrays that
+        do not fit its problem (shapes, node set) or are not finite. Everything is checked
+        before the arrays are used, so a damaged orbit is never shown, plotted or tracked.
     """
     with open_h5(path, "tetherocp.orbit") as f:
         try:
-            problem = parse_problem(str(f.attrs["problem"]), source=f"{path}:problem")
-            name = str(f.attrs.get("problem_name", ""))
-            if name and not problem.name:
+            text = f.attrs.get("problem")
+            if isinstance(text, bytes):
+                text = text.decode("utf-8", "replace")
+            if not isinstance(text, str):
+                raise FileFormatError(f"{path}: no problem text (root attribute 'problem')")
+            problem = parse_problem(text, source=f"{path}:problem")
+            name = f.attrs.get("problem_name", "")
+            if isinstance(name, str) and name and not problem.name:
                 problem = replace(problem, name=name)
-            orbit = read_orbit_group(f["orbit"], problem)
+            if "orbit" not in f:
+                raise FileFormatError(f"{path}: incomplete orbit file (no /orbit group)")
+            orbit = read_orbit_group(f["orbit"], problem, path)
             if "stability" in f:
-                orbit.stability = read_stability_group(f["stability"])
+                orbit.stability = read_stability_group(f["stability"], orbit.x.shape[1], path)
         except (KeyError, ProblemError) as exc:
             raise FileFormatError(f"{path}: incomplete orbit file ({exc})") from None
     return orbit
