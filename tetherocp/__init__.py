@@ -1,7 +1,75 @@
-"""tetherocp: estimation and control of electrodynamic space tethers with CasADi."""
+"""tetherocp: estimation and control of electrodynamic space tethers with CasADi.
+
+The short API::
+
+    import tetherocp
+
+    problem = tetherocp.load_problem("flexible_n8_fig9")        # a path, or a shipped name
+    orbit = tetherocp.periodic.solve(problem, nodes=150)          # or tetherocp.periodic.load
+    result = tetherocp.run_scenario("simulate_case4_filtered", overrides={"run.orbits": 1.0})
+
+``tetherocp.periodic`` and :func:`run_scenario` import their layers on first use, so
+``import tetherocp`` stays quick.
+"""
 
 from tetherocp.problem import CurrentLaw, Problem, ProblemError, load_problem, parse_problem
+from tetherocp.scenario import Scenario, load_scenario
 
 __version__ = "0.1.0"
 
-__all__ = ["CurrentLaw", "Problem", "ProblemError", "__version__", "load_problem", "parse_problem"]
+__all__ = ["CurrentLaw", "Problem", "ProblemError", "Scenario", "__version__", "load_problem",
+           "load_scenario", "parse_problem", "periodic", "run_scenario"]
+
+
+def run_scenario(scenario, progress: bool = False, reference=None, backend: str = "auto", *,
+                 overrides: dict | None = None):
+    """Build, run and measure a scenario: what ``tetherocp estimate`` / ``simulate`` do.
+
+    Parameters
+    ----------
+    scenario : Scenario, str or pathlib.Path
+        A loaded scenario, a scenario TOML file, or the name of a shipped scenario
+        (``"simulate_case4_filtered"``; see ``tetherocp problems``).
+    progress : bool
+        Show a progress bar.
+    reference : tetherocp.periodic.PeriodicOrbit, optional
+        The reference orbit; default: the one the scenario names.
+    backend : {"auto", "vm", "c"}
+        Where the per-step kernels run: compiled C (``"auto"`` when a C compiler is found)
+        or CasADi's virtual machine; both give the same numbers.
+    overrides : dict, optional
+        ``{"table.key": value}`` settings applied on top of the scenario, like the command
+        line's ``--set`` (e.g. ``{"run.orbits": 1.0}``); validated like the file.
+
+    Returns
+    -------
+    tetherocp.simulation.RunResult
+        Truth, estimates, control and measurements, with ``metrics`` (a dict of scalars
+        in the units their keys name, e.g. ``tip_error_mean_m``).
+
+    Raises
+    ------
+    ProblemError
+        On a bad scenario file or override.
+    """
+    from tetherocp.simulation import run_scenario as _run_scenario
+
+    if not isinstance(scenario, Scenario):
+        scenario = load_scenario(scenario)
+    for key, value in (overrides or {}).items():
+        scenario = scenario.with_value(key, value)
+    return _run_scenario(scenario, progress=progress, reference=reference, backend=backend)
+
+
+def __getattr__(name: str):
+    # Subpackages load on first attribute access (``tetherocp.periodic.solve`` after a bare
+    # ``import tetherocp``); the periodic layers take half a second to import.
+    if name == "periodic":
+        import importlib
+
+        return importlib.import_module("tetherocp.periodic")
+    raise AttributeError(f"module 'tetherocp' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | {"periodic"})
