@@ -78,7 +78,13 @@ def run_demo(scenario_path: str | Path = DEFAULT_SCENARIO, out_dir: str | Path =
 
 
 def print_summary(s: dict) -> None:
-    """One screen of text about a :func:`run_demo` result."""
+    """One screen of text about a :func:`run_demo` result.
+
+    Parameters
+    ----------
+    s : dict
+        The summary :func:`run_demo` returns.
+    """
     m = s["metrics"]
     print(f"tetherocp demo — {s['model']}")
     print(f"1. periodic orbit of {s['problem']}: {s['orbit_status']} in {s['orbit_seconds']:.1f} s "

@@ -28,7 +28,20 @@ __all__ = [
 
 
 def build_model(params: TetherParameters, kind: str) -> TetherModel:
-    """Build the ``"dumbbell"`` or ``"flexible"`` model for ``params``."""
+    """Build the ``"dumbbell"`` or ``"flexible"`` model for ``params``.
+
+    Parameters
+    ----------
+    params : TetherParameters
+        Tether, orbit and field parameters (SI units).
+    kind : {"dumbbell", "flexible"}
+        The model.
+
+    Returns
+    -------
+    TetherModel
+        Its named ``casadi.Function`` objects.
+    """
     if kind == "dumbbell":
         return build_dumbbell(params)
     if kind == "flexible":
@@ -39,7 +52,24 @@ def build_model(params: TetherParameters, kind: str) -> TetherModel:
 def rhs_expression(kind: str, params: TetherParameters, x, nu, u):
     """dx/dν as an expression of the symbols ``x``, ``nu``, ``u`` (see ``build_model``).
 
-    ``params`` may carry symbolic ``inclination_deg`` / ``perigee_deg``.
+    Parameters
+    ----------
+    kind : {"dumbbell", "flexible"}
+        The model.
+    params : TetherParameters
+        Tether, orbit and field parameters (SI units); ``inclination_deg`` and
+        ``perigee_deg`` may be symbolic.
+    x : casadi.SX
+        State ``[q; q']``: angles in rad, rates in rad per unit ν.
+    nu : casadi.SX
+        True anomaly, rad.
+    u : casadi.SX
+        Current: ε̄ (dimensionless) for the dumbbell, A for the flexible tether.
+
+    Returns
+    -------
+    casadi.SX
+        dx/dν, the same length as ``x``.
     """
     if kind == "dumbbell":
         return dumbbell_expressions(params, x, nu, u)["rhs"]

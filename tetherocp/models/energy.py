@@ -33,5 +33,16 @@ def energy_rate(angles, nu, inclination_rad, perigee_rad):
 
 
 def hill_potential(r):
-    """Effective potential of Hill's equations per unit mass, −3/2 x² + 1/2 z²."""
+    """Effective potential of Hill's equations per unit mass, −3/2 x² + 1/2 z².
+
+    Parameters
+    ----------
+    r : casadi.SX
+        Position (x, y, z) in the orbital frame, nondimensional (lengths by L).
+
+    Returns
+    -------
+    casadi.SX
+        The potential, nondimensional (by ω² L²).
+    """
     return -1.5 * r[0] ** 2 + 0.5 * r[2] ** 2

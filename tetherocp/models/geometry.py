@@ -33,7 +33,20 @@ def triad(theta, phi):
 
 
 def direction_rate(theta, phi, theta_rate, phi_rate):
-    """Rate of change e' of the unit vector, d/dν of e(θ, φ)."""
+    """Rate of change e' of the unit vector, d/dν of e(θ, φ).
+
+    Parameters
+    ----------
+    theta, phi : casadi.SX
+        In-plane and out-of-plane angles, rad.
+    theta_rate, phi_rate : casadi.SX
+        Their rates θ', φ', rad per unit ν.
+
+    Returns
+    -------
+    casadi.SX
+        e', a 3-vector per unit ν.
+    """
     _, e_theta, e_phi = triad(theta, phi)
     return theta_rate * ca.cos(phi) * e_theta + phi_rate * e_phi
 
@@ -63,5 +76,17 @@ def hill_acceleration(r, v):
 
     Nondimensional (lengths by L, time by 1/ω): the linearised relative motion about a
     circular orbit, r'' = H(r, r') + f with H = (2y' + 3x, −2x', −z).
+
+    Parameters
+    ----------
+    r : casadi.SX
+        Position (x, y, z), nondimensional (by L).
+    v : casadi.SX
+        Velocity r', nondimensional (by ω L).
+
+    Returns
+    -------
+    casadi.SX
+        H(r, r'), nondimensional (by ω² L).
     """
     return ca.vertcat(2 * v[1] + 3 * r[0], -2 * v[0], -r[2])

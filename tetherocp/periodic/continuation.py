@@ -340,7 +340,20 @@ def _bisect_stability(colloc, params, a: BranchPoint, b: BranchPoint, between) -
 
 
 def save_branch(branch: Branch, path: str | Path) -> Path:
-    """Write ``branch`` atomically (schema ``tetherocp.branch/1``)."""
+    """Write ``branch`` atomically (schema ``tetherocp.branch/1``).
+
+    Parameters
+    ----------
+    branch : Branch
+        From :func:`continue_orbit`.
+    path : str or pathlib.Path
+        The HDF5 file to write.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+    """
     with atomic_h5(path, BRANCH_SCHEMA, branch.problem.text) as f:
         f.attrs["key"] = branch.key
         f.attrs["method"] = branch.method
@@ -366,7 +379,18 @@ def save_branch(branch: Branch, path: str | Path) -> Path:
 
 
 def load_branch(path: str | Path) -> Branch:
-    """Read a branch file."""
+    """Read a branch file.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        An HDF5 file written by :func:`save_branch`.
+
+    Returns
+    -------
+    Branch
+        The points, their multipliers and the located events.
+    """
     with open_h5(path, "tetherocp.branch") as f:
         problem = parse_problem(str(f.attrs["problem"]), source=f"{path}:problem")
         g = f["branch"]

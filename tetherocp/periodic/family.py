@@ -25,7 +25,19 @@ PARAMETERS = ("mean", "amplitude", "inclination_deg", "perigee_deg")
 
 
 def family_rhs(problem: Problem) -> ca.Function:
-    """``(x, nu, p) -> xdot`` for the problem's model structure (kind, n, masses, orbit)."""
+    """``(x, nu, p) -> xdot`` for the problem's model structure (kind, n, masses, orbit).
+
+    Parameters
+    ----------
+    problem : Problem
+        Its kind, masses, lengths and harmonic fix the Function; the values in
+        :data:`PARAMETERS` become the input ``p``.
+
+    Returns
+    -------
+    casadi.Function
+        ``family_rhs(x, nu, p) -> xdot``.
+    """
     x = ca.SX.sym("x", 4 * problem.params.segments)
     nu = ca.SX.sym("nu")
     p = ca.SX.sym("p", len(PARAMETERS))
@@ -36,7 +48,19 @@ def family_rhs(problem: Problem) -> ca.Function:
 
 
 def family_parameters(problem: Problem) -> np.ndarray:
-    """The problem's own p."""
+    """The problem's own p.
+
+    Parameters
+    ----------
+    problem : Problem
+        The problem.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``[mean, amplitude, inclination_deg, perigee_deg]`` (see :data:`PARAMETERS`):
+        the current in the model's control unit (ε̄ or A), the angles in degrees.
+    """
     return np.array([
         problem.current.mean,
         problem.current.amplitude,
@@ -46,7 +70,19 @@ def family_parameters(problem: Problem) -> np.ndarray:
 
 
 def structure_key(problem: Problem) -> tuple:
-    """What the family's Function depends on besides p (a cache key)."""
+    """What the family's Function depends on besides p (a cache key).
+
+    Parameters
+    ----------
+    problem : Problem
+        The problem.
+
+    Returns
+    -------
+    tuple
+        Hashable: the model kind, the parameters other than the orbit angles, and the
+        current harmonic.
+    """
     params = replace(problem.params, inclination_deg=0.0, perigee_deg=0.0)
     return (problem.kind, params, problem.current.harmonic)
 
