@@ -109,7 +109,10 @@ def cmd_sweep(args) -> int:
     if args.scheduler and args.workers is not None:
         raise ProblemError("--workers sets the size of the embedded cluster; with --scheduler "
                            "the scheduler's workers are used (start them with `dask worker`)")
+    from tetherocp.io import check_output
+
     sweep = load_sweep(args.sweep)
+    check_output(args.output, sweep.inputs)
     if args.backend:
         sweep = replace(sweep, backend=args.backend)
     try:
@@ -118,11 +121,17 @@ def cmd_sweep(args) -> int:
                             progress=not args.quiet)
     except KeyboardInterrupt:
         # Unlike the other commands, a sweep keeps what it finished: say so, and how to go on.
+        from pathlib import Path
+
         from tetherocp.sweep.store import load_results
 
+        if not Path(args.output).exists():
+            print("tetherocp sweep: interrupted before the first run finished; nothing "
+                  "written", file=sys.stderr)
+            return 130
         try:
             kept = load_results(args.output).n_done
-        except Exception:  # noqa: BLE001 - interrupted before the file existed
+        except Exception:  # noqa: BLE001 - a damaged file: report none kept
             kept = 0
         print(f"tetherocp sweep: interrupted; {kept} of {sweep.size} runs kept in "
               f"{args.output}; complete it with: tetherocp sweep {args.sweep} -o {args.output} "

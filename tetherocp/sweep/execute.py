@@ -129,6 +129,9 @@ def run_sweep(sweep: Sweep, output: str | Path, workers: int | None = None,
     """
     output = Path(output)
     start = time.perf_counter()
+    if scheduler is not None:
+        # Before the results file exists: an unreachable scheduler must leave nothing behind.
+        probe_scheduler(scheduler)
     if resume:
         if not output.exists():
             raise ProblemError(f"{output}: cannot resume: no such file (run without --resume "
@@ -140,6 +143,7 @@ def run_sweep(sweep: Sweep, output: str | Path, workers: int | None = None,
                                "to start again")
         store = SweepStore.create(output, sweep)
     summary = SweepSummary(path=output, total=sweep.size)
+    finished = False
     try:
         done = store.done()
         summary.skipped = len(done)
@@ -173,13 +177,53 @@ def run_sweep(sweep: Sweep, output: str | Path, workers: int | None = None,
                         record(value, None)
             else:
                 _run_dask(tasks, sweep, summary, record, workers, scheduler)
+            finished = True
         finally:
             if bar is not None:
                 bar.close()
     finally:
         store.close()
         summary.seconds = time.perf_counter() - start
+        if not finished and not resume and summary.executed == 0:
+            # A new file that holds no run would only block the next attempt ("exists;
+            # use --resume"): a sweep that failed before its first run leaves no file.
+            output.unlink(missing_ok=True)
     return summary
+
+
+def probe_scheduler(address: str, timeout_s: float = 5.0) -> None:
+    """Fail fast when a ``tcp://`` scheduler address does not accept connections.
+
+    Dask's client retries a refused connection until its timeout (10 s); a plain socket
+    connect says at once whether anything listens there. Other protocols are left to Dask.
+
+    Raises
+    ------
+    ProblemError
+        If the address is malformed, refuses the connection, or does not answer within
+        ``timeout_s`` seconds.
+    """
+    import socket
+    from urllib.parse import urlsplit
+
+    text = address if "://" in address else f"tcp://{address}"
+    parts = urlsplit(text)
+    if parts.scheme != "tcp":
+        return
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError:
+        host = port = None
+    if not host or port is None:
+        raise ProblemError(f"--scheduler {address}: expected tcp://HOST:PORT")
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            pass
+    except TimeoutError:
+        raise ProblemError(f"--scheduler {address}: no answer within {timeout_s:g} s") from None
+    except OSError as exc:
+        raise ProblemError(f"--scheduler {address}: cannot connect ({exc.strerror or exc})") \
+            from None
 
 
 @contextlib.contextmanager

@@ -27,6 +27,13 @@ SCENARIO_TABLES = ("run", "truth", "sensors", "filter", "control")
 #: tumbling tether's tip comes up to 2 L from the reference's).
 STABLE_FRACTION_OF_LENGTH = 0.5
 
+#: Most runs (or chart points) of one sweep, and most values of one axis. Counted from the
+#: axis specs before anything is expanded, so a tiny step or a huge grid is refused without
+#: building it.
+MAX_RUNS = 1_000_000
+#: Integers an axis or seed may hold: they are stored as int64.
+_INT64 = (-(2**63), 2**63 - 1)
+
 _TOP = {
     "name": str, "description": str, "scenario": str, "problem": str, "kind": str,
     "combine": str, "seed": int, "seed_runs": bool, "traces": bool,
@@ -123,6 +130,9 @@ class Sweep:
     nodes: int = 80
     backend: str = "vm"
     description: str = ""
+    reference_path: Path | None = None
+    reference_sha256: str = ""
+    inputs: tuple = ()
     _points: tuple = field(default=(), repr=False, compare=False)
 
     # -- expansion -----------------------------------------------------------------------
@@ -167,7 +177,10 @@ class Sweep:
     def definition(self) -> dict:
         """Everything that determines the results, as plain JSON data.
 
-        ``--resume`` refuses a file whose stored definition differs from this one.
+        ``--resume`` refuses a file whose stored definition differs from this one. It
+        holds the hash of every file the runs read: the base file, its problem and, for
+        runs, the scenario's reference orbit (replacing the reference would otherwise mix
+        two references in one table).
         """
         return {
             "name": self.name,
@@ -175,6 +188,7 @@ class Sweep:
             "base": self.base_path.name,
             "base_sha256": _sha(self.base_text),
             "problem_sha256": _sha(self.problem_text),
+            "reference_sha256": self.reference_sha256 or None,
             "combine": self.combine,
             "seed": self.seed,
             "seed_runs": self.seed_runs,
@@ -204,6 +218,8 @@ class Sweep:
             "settings": [[k, v] for k, v in settings],
             "traces": self.traces,
             "backend": self.backend,
+            "reference_path": str(self.reference_path) if self.reference_path else "",
+            "reference_sha256": self.reference_sha256,
         }
 
     def rows(self) -> list[list[int]]:
@@ -230,6 +246,24 @@ class Sweep:
 
 def _sha(text: str) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def file_sha256(path: str | Path) -> str:
+    """sha256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _int_ok(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and _INT64[0] <= v <= _INT64[1]
+
+
+def _too_many(where: str, count) -> ProblemError:
+    return ProblemError(f"{where} has {count:.4g} values; an axis (and a sweep) is limited to "
+                        f"{MAX_RUNS:,}")
 
 
 def _value_kind(values) -> str:
@@ -280,11 +314,16 @@ def expand_axis(source: str, key: str, spec) -> tuple:
             )
         if "step" in spec:
             start, stop, step = spec["start"], spec["stop"], spec["step"]
-            if not all(_number(v) for v in (start, stop, step)) or step == 0 or \
-                    (stop - start) / step < -1e-9:
+            ratio = (stop - start) / step if all(_number(v) for v in (start, stop, step)) \
+                and step != 0 else math.nan
+            if not math.isfinite(ratio) or ratio < -1e-9:
                 raise ProblemError(f"{where}: start = {start!r}, stop = {stop!r}, step = "
                                    f"{step!r} must be finite numbers with a step > 0 towards stop")
-            count = int(math.floor((stop - start) / step + 1e-9)) + 1
+            # Counted before anything is built: step = 1e-12 would otherwise expand 1e12
+            # values in memory before any limit is looked at.
+            if ratio + 1 > MAX_RUNS:
+                raise _too_many(where, ratio + 1)
+            count = int(math.floor(ratio + 1e-9)) + 1
             ints = all(isinstance(v, int) for v in (start, stop, step))
             # start + k·step, rounded to 12 significant digits so that 0.25-steps print as
             # 0.75 rather than 0.7500000000000001 (the values are labels as well as inputs).
@@ -296,6 +335,8 @@ def expand_axis(source: str, key: str, spec) -> tuple:
                     and isinstance(ls[2], int) and not isinstance(ls[2], bool) and ls[2] >= 1):
                 raise ProblemError(f"{where}: linspace = {ls!r} must be [start, stop, n] "
                                    "with numbers start, stop and an integer n >= 1")
+            if ls[2] > MAX_RUNS:
+                raise _too_many(where, ls[2])
             values = tuple(float(f"{v:.12g}") for v in np.linspace(ls[0], ls[1], ls[2]))
         else:
             rg = spec["range"]
@@ -304,6 +345,8 @@ def expand_axis(source: str, key: str, spec) -> tuple:
                     (len(rg) == 3 and rg[2] == 0):
                 raise ProblemError(f"{where}: range = {rg!r} must be [start, stop] or "
                                    "[start, stop, step] of integers (stop excluded), step != 0")
+            if len(range(*rg)) > MAX_RUNS:  # len() of a range is arithmetic
+                raise _too_many(where, len(range(*rg)))
             values = tuple(range(*rg))
     else:
         raise ProblemError(f"{where} = {spec!r}: expected a list of values or a table "
@@ -314,8 +357,14 @@ def expand_axis(source: str, key: str, spec) -> tuple:
     if kind == "mixed":
         raise ProblemError(f"{where} = {list(values)!r} mixes types; give numbers, strings or "
                            "booleans, not a mixture")
-    if kind == "float" and not all(math.isfinite(v) for v in values):
-        raise ProblemError(f"{where} has a non-finite value: {list(values)!r}")
+    if len(values) > MAX_RUNS:
+        raise _too_many(where, len(values))
+    if kind in ("int", "float"):
+        # math.isfinite(10**400) raises; integers are checked against int64 instead.
+        bad = [v for v in values if not (_int_ok(v) if isinstance(v, int) else math.isfinite(v))]
+        if bad:
+            raise ProblemError(f"{where} has a non-finite or out-of-range value: {bad[0]!r} "
+                               "(numbers must be finite, integers within 64 bits)")
     return values
 
 
@@ -394,8 +443,9 @@ def parse_sweep(text: str, path: str | Path) -> Sweep:
         raise ProblemError(f"{src}: backend = {backend!r} is not allowed; expected 'vm', 'c' "
                            "or 'auto'")
     seed = data.get("seed", 0)
-    if seed < 0:
-        raise ProblemError(f"{src}: seed = {seed!r} is not allowed; expected an integer >= 0")
+    if not 0 <= seed <= _INT64[1]:
+        raise ProblemError(f"{src}: seed = {seed!r} is not allowed; expected an integer from 0 "
+                           f"to {_INT64[1]}")
     nodes = data.get("nodes", 80)
     if not 10 <= nodes <= 400:
         raise ProblemError(f"{src}: nodes = {nodes!r} is not allowed; expected an integer "
@@ -450,13 +500,20 @@ def parse_sweep(text: str, path: str | Path) -> Sweep:
         target = _target(src, "[axes]", key, kind)
         if key in dict(overrides):
             raise ProblemError(f"{src}: [axes] {key!r} is also set in [overrides]; keep one")
-        values = expand_axis(src, key, spec)
-        for value in values:
+        axes.append(Axis(key, expand_axis(src, key, spec), target))
+    # The run count is a product of axis lengths: refuse it before validating every value
+    # (two 20,000-value axes make 4e8 runs) and before building the grid.
+    lengths = [len(a.values) for a in axes]
+    total = lengths[0] if combine == "zip" else math.prod(lengths)
+    if total > MAX_RUNS:
+        raise ProblemError(f"{src}: {total:,} runs ({' x '.join(map(str, lengths))}); a sweep "
+                           f"is limited to {MAX_RUNS:,}")
+    for a in axes:
+        for value in dict.fromkeys(a.values):
             try:
-                _apply(scenario, problem, target, key, value)
+                _apply(scenario, problem, a.target, a.key, value)
             except ProblemError as exc:
-                raise ProblemError(f"{src}: [axes] {key!r} value {value!r}: {exc}") from None
-        axes.append(Axis(key, values, target))
+                raise ProblemError(f"{src}: [axes] {a.key!r} value {value!r}: {exc}") from None
     if kind == "runs" and "run.seed" in dict(overrides) and data.get("seed_runs", True):
         raise ProblemError(f"{src}: [overrides] 'run.seed' conflicts with seed_runs = true "
                            "(which derives every run's seed); set seed_runs = false")
@@ -471,7 +528,7 @@ def parse_sweep(text: str, path: str | Path) -> Sweep:
         for a in axes:
             # A repeated value would only run the same combinations twice (a zip may repeat).
             if len(set(a.values)) != len(a.values):
-                raise ProblemError(f"{src}: [axes] {a.key!r} repeats a value: {list(a.values)!r}")
+                raise ProblemError(f"{src}: [axes] {a.key!r} repeats a value")
         points = tuple(itertools.product(*(a.values for a in axes)))
     if kind == "stability":
         if combine != "grid":
@@ -483,8 +540,16 @@ def parse_sweep(text: str, path: str | Path) -> Sweep:
                                f"{', '.join(a.key for a in axes)}")
         if any(a.kind not in ("int", "float") for a in axes):
             raise ProblemError(f"{src}: the axes of a stability chart must be numeric")
-    if len(points) > 1_000_000:
-        raise ProblemError(f"{src}: {len(points)} runs; a sweep is limited to 1,000,000")
+    reference_path, reference_sha = None, ""
+    if scenario is not None and scenario.reference_path is not None:
+        reference_path = Path(scenario.reference_path)
+        try:
+            reference_sha = file_sha256(reference_path)
+        except OSError as exc:
+            raise ProblemError(f"{src}: cannot read the reference orbit {reference_path} "
+                               f"({exc.strerror})") from None
+    inputs = (("sweep file", path), (f"base {base_key} file", base_path),
+              ("problem file", Path(problem.source)), ("reference orbit", reference_path))
 
     return Sweep(
         name=data.get("name", path.stem),
@@ -505,6 +570,9 @@ def parse_sweep(text: str, path: str | Path) -> Sweep:
         nodes=nodes,
         backend=backend,
         description=data.get("description", ""),
+        reference_path=reference_path,
+        reference_sha256=reference_sha,
+        inputs=tuple((k, v) for k, v in inputs if v is not None),
         _points=points,
     )
 

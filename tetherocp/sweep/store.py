@@ -38,7 +38,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from tetherocp.io import FileFormatError, atomic_h5, open_h5
+from tetherocp.io import FileFormatError, atomic_h5, check_h5, open_h5
 from tetherocp.problem import ProblemError
 from tetherocp.sweep.spec import Sweep
 
@@ -309,37 +309,86 @@ class SweepResults:
         return out
 
 
+def _fail(path: Path, what: str) -> FileFormatError:
+    return FileFormatError(f"{path}: incomplete or inconsistent sweep file ({what})")
+
+
+def _column_of(group, name: str, n: int | None, path: Path) -> h5py.Dataset:
+    """A 1-d dataset of ``group`` (of length ``n`` when given), checked before reading."""
+    ds = group.get(name) if isinstance(group, h5py.Group) else None
+    if not isinstance(ds, h5py.Dataset) or ds.ndim != 1:
+        raise _fail(path, f"{getattr(group, 'name', '?')}/{name} is missing or not 1-d")
+    if n is not None and ds.shape[0] != n:
+        raise _fail(path, f"{ds.name} has {ds.shape[0]} rows; the table has {n}")
+    return ds
+
+
 def load_results(path: str | Path) -> SweepResults:
     """Read a sweep results file (finished or not).
+
+    The header (kind, run count, axis keys) and the shape of every column are checked
+    before any column is read: every table column has one row per finished run, run
+    indices lie in [0, n_total) without repeats, and chart grids have the sweep's shape.
 
     Raises
     ------
     FileFormatError
-        If the file is not a tetherocp sweep file.
+        If the file is not a tetherocp sweep file, or is incomplete or inconsistent.
     """
+    from tetherocp.sweep.spec import MAX_RUNS
+
     path = Path(path)
     with _open_for_reading(path) as f:
+        attrs = dict(f.attrs)
+        kind = attrs.get("kind")
+        if kind not in ("runs", "stability"):
+            raise _fail(path, f"kind = {kind!r}")
         try:
-            attrs = dict(f.attrs)
-            t = f["table"]
-            order = np.argsort(t["index"][()], kind="stable")
+            n_total = int(attrs["n_total"])
+            axis_keys = [str(k) for k in np.atleast_1d(attrs["axis_keys"])]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise _fail(path, f"header: {exc}") from None
+        if not 0 <= n_total <= MAX_RUNS:
+            raise _fail(path, f"n_total = {n_total}")
+        t = f.get("table")
+        if not isinstance(t, h5py.Group):
+            raise _fail(path, "no /table")
+        n = _column_of(t, "index", None, path).shape[0]
+        names = ("index", "status", "error", "seed", "wall_seconds", "worker", "stable")
+        columns = {name: _column_of(t, name, n, path) for name in names}
+        if n > n_total:
+            raise _fail(path, f"{n} rows for {n_total} runs")
+        index = columns["index"][()]
+        if index.dtype.kind not in "iu" or (n and (index.min() < 0 or index.max() >= n_total)) \
+                or np.unique(index).size != n:
+            raise _fail(path, "run indices out of range or repeated")
+        order = np.argsort(index, kind="stable")
 
-            def col(ds):
-                data = ds.asstr()[()] if ds.dtype.kind == "O" else ds[()]
-                return np.asarray(data)[order]
+        def col(ds):
+            data = ds.asstr()[()] if ds.dtype.kind == "O" else ds[()]
+            return np.asarray(data)[order]
 
-            table = {name: col(t[name]) for name in t if isinstance(t[name], h5py.Dataset)}
-            values = {k: col(t["values"][k]) for k in attrs["axis_keys"]}
-            metrics = {k: col(t["metrics"][k]) for k in t["metrics"]}
-            axes = {}
-            for k in attrs["axis_keys"]:
-                ds = f["axes"][k]
-                axes[k] = np.asarray(ds.asstr()[()] if ds.dtype.kind == "O" else ds[()])
-            grid = {k: f["grid"][k][()] for k in f["grid"]} if "grid" in f else {}
-        except KeyError as exc:
-            raise FileFormatError(f"{path}: incomplete sweep file ({exc})") from None
-    return SweepResults(path=path, attrs=attrs, kind=str(attrs["kind"]), axes=axes, table=table,
-                        values=values, metrics=metrics, grid=grid, n_total=int(attrs["n_total"]))
+        table = {name: col(ds) for name, ds in columns.items()}
+        values_group, metrics_group = t.get("values"), t.get("metrics")
+        if not isinstance(values_group, h5py.Group) or not isinstance(metrics_group, h5py.Group):
+            raise _fail(path, "no /table/values or /table/metrics")
+        values = {k: col(_column_of(values_group, k, n, path)) for k in axis_keys}
+        metrics = {k: col(_column_of(metrics_group, k, n, path)) for k in metrics_group}
+        axes = {}
+        for k in axis_keys:
+            ds = _column_of(f.get("axes"), k, None, path)
+            axes[k] = np.asarray(ds.asstr()[()] if ds.dtype.kind == "O" else ds[()])
+        grid = {}
+        if "grid" in f:
+            shape = tuple(len(v) for v in axes.values())
+            shape = shape if len(shape) == 2 else (1, *shape)
+            for k in f["grid"]:
+                ds = f["grid"][k]
+                if not isinstance(ds, h5py.Dataset) or ds.shape != shape:
+                    raise _fail(path, f"/grid/{k} is not a {shape} grid")
+                grid[k] = ds[()]
+    return SweepResults(path=path, attrs=attrs, kind=str(kind), axes=axes, table=table,
+                        values=values, metrics=metrics, grid=grid, n_total=n_total)
 
 
 def _open_for_reading(path: Path) -> h5py.File:
@@ -359,7 +408,9 @@ def _open_for_reading(path: Path) -> h5py.File:
         f = h5py.File(path, "r", locking=False)
     except (OSError, ValueError) as exc:
         raise FileFormatError(f"{path}: cannot open as HDF5 ({exc})") from None
-    if not str(f.attrs.get("schema", "")).startswith("tetherocp.sweep"):
+    try:
+        check_h5(f, path, "tetherocp.sweep")
+    except BaseException:
         f.close()
-        raise FileFormatError(f"{path}: not a tetherocp sweep file")
+        raise
     return f

@@ -48,6 +48,27 @@ def _checked_text(path: str, sha256: str, what: str) -> None:
                            "defined with (changed during the sweep, or another file system)")
 
 
+_CHECKED_FILES: set[tuple[str, str]] = set()
+
+
+def checked_reference(path: str, sha256: str) -> None:
+    """Check (once per process) that the reference orbit is the one the sweep was defined
+    with: a replaced reference would mix two references in one table."""
+    from tetherocp.sweep.spec import file_sha256
+
+    if not sha256 or (path, sha256) in _CHECKED_FILES:
+        return
+    try:
+        digest = file_sha256(path)
+    except OSError as exc:
+        raise ProblemError(f"{path}: cannot read the reference orbit on this worker ({exc}); "
+                           "workers must see the same files as the client") from None
+    if digest != sha256:
+        raise ProblemError(f"{path}: the reference orbit differs from the one the sweep was "
+                           "defined with (replaced during the sweep, or another file system)")
+    _CHECKED_FILES.add((path, sha256))
+
+
 def base_scenario(path: str, sha256: str):
     """The base scenario of a sweep, loaded once per process."""
     from tetherocp.scenario import load_scenario
@@ -172,7 +193,8 @@ def run_one(spec: dict) -> dict:
     Returns
     -------
     dict
-        ``index``, ``status`` (``"ok"`` or ``"failed"``), ``error`` (exception type and
+        ``index``, ``status`` (``"ok"``, ``"diverged"`` or ``"failed"``), ``error`` (the
+        divergence, or the exception type and
         message, or ``""``), ``seed`` (the run's ``run.seed``), ``metrics`` (name to float),
         ``wall_seconds`` (build and run, s), ``worker`` and ``traces`` (name to array, or
         None). A run that raises is returned as failed rather than raising, so one diverged
@@ -186,6 +208,7 @@ def run_one(spec: dict) -> dict:
     # Outside the try: a worker that cannot read the sweep's files fails every run alike,
     # which must stop the sweep rather than fill the table with failures.
     base = base_scenario(spec["scenario_path"], spec["scenario_sha256"])
+    checked_reference(spec.get("reference_path", ""), spec.get("reference_sha256", ""))
     try:
         scenario, problem_settings = apply_settings(base, spec["settings"])
         out["seed"] = int(scenario["run"]["seed"])
@@ -194,6 +217,10 @@ def run_one(spec: dict) -> dict:
             reference = resolved_reference(scenario, problem_settings)
         result = run_scenario(scenario, reference=reference, backend=spec.get("backend", "vm"))
         out["metrics"] = {k: float(v) for k, v in result.metrics.items()}
+        if result.status != "ok":  # stopped at its first non-finite or out-of-bounds value
+            d = result.divergence
+            out["status"] = result.status
+            out["error"] = f"{d['stage']} at step {d['step']}: {d['reason']}"
         if spec.get("traces"):
             out["traces"] = trace_arrays(result)
     except Exception as exc:  # noqa: BLE001 - any failure of one run is recorded, not fatal
