@@ -57,8 +57,11 @@ def cmd_codegen(args) -> int:
     if args.onboard:
         if not args.output:
             raise ProblemError("tetherocp codegen --onboard needs -o DIR")
-        from tetherocp.codegen.onboard import export_onboard
+        from tetherocp.codegen.onboard import FILES, export_onboard
+        from tetherocp.io import check_output_dir
 
+        # Before the (long) export: a folder that cannot take the files fails at once.
+        check_output_dir(args.output, FILES, [("input file", args.file)])
         t0 = time.perf_counter()
         result = export_onboard(args.file, args.output)
         print(f"{result.scenario.name}: onboard C for a {result.nx}-state filter, "

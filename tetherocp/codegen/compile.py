@@ -30,6 +30,7 @@ POSIX only (``fcntl``, ``.so``), which is what the project targets.
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import fcntl
 import functools
@@ -498,13 +499,42 @@ def _sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def _verified(so_path: Path, sidecar: Path) -> bool:
-    """True when ``so_path`` exists and its sha256 equals the one recorded in ``sidecar``."""
+def _read_entry(path: Path) -> bytes | None:
+    """The bytes of a cache entry, or None when it is missing or not to be trusted.
+
+    An entry is trusted only if it is a regular file (not a symlink: O_NOFOLLOW), owned by
+    this user and not writable by group or others; checked on the open descriptor, so the
+    checks and the read concern the same file.
+    """
+    flags = os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK
     try:
-        recorded = sidecar.read_text().split()[0]
-        return _sha256_file(so_path) == recorded
-    except (OSError, IndexError):
-        return False
+        fd = os.open(path, flags)
+    except OSError:  # missing, or a symlink (ELOOP)
+        return None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_uid != os.getuid() or \
+                st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+            return None
+        with os.fdopen(os.dup(fd), "rb") as fh:
+            return fh.read()
+    except OSError:
+        return None
+    finally:
+        os.close(fd)
+
+
+def _verified(so_path: Path, sidecar: Path) -> bytes | None:
+    """The library's bytes when they are trusted entries and their sha256 equals the one
+    recorded in ``sidecar``; None otherwise."""
+    record = _read_entry(sidecar)
+    data = _read_entry(so_path)
+    if record is None or data is None:
+        return None
+    fields = record.decode("ascii", "replace").split()
+    if not fields or hashlib.sha256(data).hexdigest() != fields[0]:
+        return None
+    return data
 
 
 def _write_private(path: Path, data: bytes) -> None:
@@ -574,8 +604,37 @@ def _build(command: Sequence[str], flags: Sequence[str], source: str, directory:
         shutil.rmtree(work, ignore_errors=True)
 
 
-def _load(so_path: Path, names: Iterable[str]) -> dict[str, ca.Function]:
-    return {fname: ca.external(fname, str(so_path)) for fname in names}
+def _load(directory: Path, so_name: str, data: bytes, names: Iterable[str]) -> dict[str, ca.Function]:
+    """Load ``names`` from a private copy of exactly the bytes whose hash was checked.
+
+    dlopen takes a path, so loading the cache entry itself would leave a window between
+    the hash check and the load in which the file could be replaced. Instead the checked
+    bytes are written to a fresh directory only this process knows (mkdtemp: 0o700, random
+    name), loaded from there and removed; the loaded library stays mapped. The copy has
+    the entry's file name, under a unique directory, so the dynamic loader never mistakes
+    it for another library it already holds.
+    """
+    for stale in directory.glob(".load-*"):
+        # Copies of processes killed while loading (a load takes milliseconds).
+        with contextlib.suppress(OSError):
+            if time.time() - stale.lstat().st_mtime > 3600:
+                shutil.rmtree(stale, ignore_errors=True)
+    work = Path(tempfile.mkdtemp(prefix=".load-", dir=directory))
+    try:
+        copy = work / so_name
+        _write_private(copy, data)
+        return {fname: ca.external(fname, str(copy)) for fname in names}
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _drop(path: Path) -> None:
+    """Remove an untrusted or stale cache entry (a symlink itself, never its target)."""
+    try:
+        path.unlink(missing_ok=True)
+    except OSError as err:
+        raise CacheError(f"cache entry {path} is not a regular file and cannot be removed "
+                         f"({err.strerror}); remove it by hand") from None
 
 
 def compile_functions(
@@ -652,18 +711,23 @@ def compile_functions(
     so_path = directory / f"{stem}.so"
     sidecar = directory / f"{stem}.sha256"
 
-    build_seconds = 0.0
-    from_cache = _verified(so_path, sidecar)
-    if not from_cache:
+    build_seconds, from_cache = 0.0, True
+    data = _verified(so_path, sidecar)
+    if data is None:
         with _locked(directory / f"{stem}.lock"):
             # Another process may have finished the build while we waited for the lock.
-            from_cache = _verified(so_path, sidecar)
-            if not from_cache:
-                # A library that fails verification is never loaded: drop it with its
-                # sidecar so a failed rebuild cannot leave it looking current.
+            data = _verified(so_path, sidecar)
+            if data is None:
+                # A library that fails verification (or is a symlink, or not ours) is never
+                # loaded: drop it with its sidecar so a failed rebuild cannot leave it
+                # looking current.
                 for stale in (sidecar, so_path):
-                    stale.unlink(missing_ok=True)
+                    _drop(stale)
                 build_seconds = _build(command, flags, source, directory, stem)
+                from_cache = False
+                data = _verified(so_path, sidecar)
+                if data is None:
+                    raise CacheError(f"cache entry {so_path} changed right after it was built")
     return CompiledLibrary(
         name=name,
         path=so_path,
@@ -671,7 +735,7 @@ def compile_functions(
         key=key,
         build_seconds=build_seconds,
         from_cache=from_cache,
-        functions=_load(so_path, names),
+        functions=_load(directory, so_path.name, data, names),
     )
 
 

@@ -564,11 +564,16 @@ clean:
 """
 
 
+#: The files an export writes into its folder (checked before the export starts).
+FILES = (f"{_KERNELS}.c", f"{_KERNELS}.h", "onboard.h", "onboard.c", "onboard_data.h",
+         "onboard_data.c", "main.c", "Makefile")
+
+
 def _write(path: Path, text: str, files: list[Path]) -> None:
-    """Write atomically (temporary file, then rename)."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    """Write atomically with the package's one helper (temporary file, then rename)."""
+    from tetherocp.io import atomic_write_text
+
+    atomic_write_text(path, text)
     files.append(path)
 
 
