@@ -297,7 +297,7 @@ def _metric_window(scenario, metrics) -> str:
     window = scenario["run"]["metric_orbits"]
     ran = float(metrics.get("orbits", scenario["run"]["orbits"]))
     if window >= ran - 1e-9:
-        return f"over the whole run ({ran:.3g} orbit{'s' if ran != 1 else ''})"
+        return f"over the whole run ({ran:.2f} orbits)"
     return f"over the final {window:g} orbit{'s' if window != 1 else ''}"
 
 

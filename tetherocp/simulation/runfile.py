@@ -96,10 +96,61 @@ class RunFile:
         return key in self.data
 
 
+#: Members every run file has: (path, trailing shape); "x" stands for the state width of
+#: truth_n or filter_n (4 n), None for any width. All share the first dimension.
+_RUN_MEMBERS = (("time/nu", ()), ("time/t_s", ()), ("truth/x", ("truth",)),
+                ("truth/tip_m", (3,)), ("truth/midpoint_m", (3,)), ("estimate/x", ("filter",)),
+                ("estimate/p_diag", ("filter",)), ("estimate/tip_m", (3,)),
+                ("estimate/midpoint_m", (3,)), ("control/u", ()), ("control/u_ref", ()))
+_RUN_OPTIONAL = (("estimate/state_error", ("filter",)), ("measurements/y", (None,)),
+                 ("reference/x", (None,)), ("reference/tip_m", (3,)),
+                 ("reference/midpoint_m", (3,)))
+
+
+def check_run_members(f, path) -> None:
+    """Check a run file's attributes and every member's shape before anything is read.
+
+    Raises
+    ------
+    FileFormatError
+        Naming the attribute or member that is missing or does not fit.
+    """
+    from tetherocp.io import FileFormatError
+
+    widths = {}
+    for side in ("truth", "filter"):
+        n = f.attrs.get(f"{side}_n")
+        if not isinstance(n, int | np.integer) or not 1 <= int(n) <= 200:
+            raise FileFormatError(f"{path}: attribute {side}_n = {n!r}; expected 1 to 200")
+        widths[side] = 4 * int(n)
+    for name in ("scenario_name", "mode"):
+        if not isinstance(f.attrs.get(name), str):
+            raise FileFormatError(f"{path}: missing attribute {name!r}")
+    nu = f.get("time/nu")
+    if nu is None or not hasattr(nu, "shape") or len(nu.shape) != 1:
+        raise FileFormatError(f"{path}: missing dataset /time/nu")
+    k = nu.shape[0]
+    for members, required in ((_RUN_MEMBERS, True), (_RUN_OPTIONAL, False)):
+        for name, tail in members:
+            ds = f.get(name)
+            if ds is None and not required:
+                continue
+            want = (k, *(widths.get(t, t) for t in tail))
+            shape = getattr(ds, "shape", None)
+            if shape is None or len(shape) != len(want) or any(
+                    w is not None and w != s for w, s in zip(want, shape, strict=True)) \
+                    or ds.dtype.kind not in "fiu":
+                raise FileFormatError(f"{path}: /{name} is missing or has shape {shape}; "
+                                      f"expected {want} numbers")
+    if not np.all(np.isfinite(nu[()])):
+        raise FileFormatError(f"{path}: /time/nu holds non-finite values")
+
+
 def load_run(path: str | Path) -> RunFile:
-    """Read every dataset of a run file into memory."""
+    """Read every dataset of a run file into memory (after :func:`check_run_members`)."""
     data: dict[str, np.ndarray] = {}
     with open_h5(path, "tetherocp.run") as f:
+        check_run_members(f, path)
         attrs = dict(f.attrs)
         metrics = dict(f["metrics"].attrs) if "metrics" in f else {}
 
