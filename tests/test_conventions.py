@@ -1,0 +1,266 @@
+"""The package's own conventions: documented parameters, resolvable ``__all__``, no mutable
+defaults, a ``--help`` and a README entry for every sub-command, loadable shipped files, a
+wheel that carries every package, and a README example that runs.
+
+Scope of "public function" (the docstring check): a module-level function named in its
+module's ``__all__``; in a module without ``__all__``, a module-level function defined there
+whose name does not start with an underscore. Methods and classes are not checked. A
+parameter is documented when it has an entry in the numpydoc ``Parameters`` section
+(``name : type`` or ``a, b : type``).
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import inspect
+import pkgutil
+import re
+import tomllib
+from pathlib import Path
+
+import pytest
+
+import tetherocp
+from tests.conftest import PROBLEMS, README, ROOT
+from tetherocp import data
+from tetherocp.cli import build_parser, main
+
+PACKAGE = ROOT / "tetherocp"
+
+# Modules whose public functions do not yet all document their parameters. The check
+# skips them; it fails when a listed module has become fully documented (delete its line
+# then), so the list only shrinks. A listed module that no longer exists is skipped, since
+# modules move.
+UNDOCUMENTED_MODULES = {
+    "tetherocp.cli",
+    "tetherocp.codegen.cli",
+    "tetherocp.control",
+    "tetherocp.estimation.cholesky",
+    "tetherocp.io",
+    "tetherocp.models.base",
+    "tetherocp.models.dumbbell",
+    "tetherocp.models.flexible",
+    "tetherocp.periodic.orbit",
+    "tetherocp.plots",
+    "tetherocp.problem",
+    "tetherocp.report",
+    "tetherocp.simulation",
+    "tetherocp.simulation.angles",
+    "tetherocp.simulation.experiment",
+    "tetherocp.simulation.initial",
+    "tetherocp.simulation.metrics",
+    "tetherocp.simulation.noise",
+    "tetherocp.simulation.runfile",
+    "tetherocp.sweep.cli",
+    "tetherocp.sweep.execute",
+    "tetherocp.sweep.report",
+    "tetherocp.sweep.spec",
+    "tetherocp.sweep.store",
+    "tetherocp.sweep.tasks",
+}
+
+
+def _modules():
+    names = ["tetherocp"] + [m.name for m in pkgutil.walk_packages(tetherocp.__path__, "tetherocp.")]
+    return [importlib.import_module(n) for n in sorted(names)]
+
+
+MODULES = _modules()
+
+
+def _public_functions(module):
+    names = getattr(module, "__all__", None)
+    if names is None:
+        names = [n for n, obj in vars(module).items() if not n.startswith("_")
+                 and inspect.isfunction(obj) and obj.__module__ == module.__name__]
+    for name in names:
+        obj = getattr(module, name, None)
+        if inspect.isfunction(obj) and obj.__module__ == module.__name__:
+            yield name, obj
+
+
+_SECTION = re.compile(r"^Parameters\n-{3,}\n", re.M)
+_ENTRY = re.compile(r"^(\*{0,2}\w+(?:\s*,\s*\*{0,2}\w+)*)\s*(?::|$)")
+
+
+def _documented_parameters(doc: str) -> set[str]:
+    match = _SECTION.search(doc)
+    if not match:
+        return set()
+    names: set[str] = set()
+    lines = doc[match.end():].splitlines()
+    for line, after in zip(lines, lines[1:] + [""], strict=True):
+        if re.fullmatch(r"-{3,}", after.strip()):
+            break  # the next section's title
+        entry = _ENTRY.match(line)  # entries start in column 0 of the cleaned docstring
+        if entry:
+            names.update(n.strip().lstrip("*") for n in entry.group(1).split(","))
+    return names
+
+
+def _undocumented(module) -> list[str]:
+    missing = []
+    for name, fn in _public_functions(module):
+        documented = _documented_parameters(inspect.getdoc(fn) or "")
+        lacking = [p for p in inspect.signature(fn).parameters
+                   if p not in ("self", "cls") and not p.startswith("_") and p not in documented]
+        if lacking:
+            missing.append(f"{module.__name__}.{name}({', '.join(lacking)})")
+    return missing
+
+
+def test_docstring_parser_reads_numpydoc_entries():
+    doc = inspect.cleandoc("""Summary.
+
+        Parameters
+        ----------
+        a, b : float
+            Two.
+        *args
+            More.
+        c : int
+
+        Returns
+        -------
+        x : float
+            Not a parameter.
+        """)
+    assert _documented_parameters(doc) == {"a", "b", "args", "c"}
+
+
+@pytest.mark.parametrize("module", MODULES, ids=lambda m: m.__name__)
+def test_public_functions_document_every_parameter(module):
+    missing = _undocumented(module)
+    if module.__name__ in UNDOCUMENTED_MODULES:
+        assert missing, (f"{module.__name__} documents every parameter now: remove it from "
+                         "UNDOCUMENTED_MODULES")
+        return
+    assert not missing, "parameters missing from the numpydoc Parameters section: " + \
+        "; ".join(missing)
+
+
+@pytest.mark.parametrize("module", [m for m in MODULES if hasattr(m, "__all__")],
+                         ids=lambda m: m.__name__)
+def test_all_resolves(module):
+    names = list(module.__all__)
+    assert len(names) == len(set(names)), f"duplicates in {module.__name__}.__all__"
+    unresolved = [n for n in names if not hasattr(module, n)]
+    assert not unresolved, f"{module.__name__}.__all__ names what it lacks: {unresolved}"
+
+
+_MUTABLE_CALLS = {"list", "dict", "set", "bytearray", "defaultdict", "OrderedDict", "deque"}
+
+
+def _is_mutable(node: ast.expr) -> bool:
+    if isinstance(node, ast.List | ast.Dict | ast.Set | ast.ListComp | ast.DictComp | ast.SetComp):
+        return True
+    if isinstance(node, ast.Call):
+        func = node.func
+        name = func.id if isinstance(func, ast.Name) else getattr(func, "attr", "")
+        return name in _MUTABLE_CALLS or name in ("array", "zeros", "ones", "empty")
+    return False
+
+
+def test_no_mutable_default_arguments():
+    found = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.Lambda):
+                defaults = node.args.defaults + [d for d in node.args.kw_defaults if d is not None]
+                found += [f"{path.relative_to(ROOT)}:{d.lineno}" for d in defaults if _is_mutable(d)]
+    assert not found, f"mutable default arguments (shared between calls): {found}"
+
+
+def _subcommands() -> list[str]:
+    import argparse
+
+    parser = build_parser()
+    actions = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return sorted(actions[0].choices)
+
+
+SUBCOMMANDS = _subcommands()
+
+
+def test_the_command_line_has_the_expected_subcommands():
+    assert {"demo", "periodic", "continue", "estimate", "simulate", "show", "plot", "problems",
+            "sweep", "codegen"} <= set(SUBCOMMANDS)
+
+
+@pytest.mark.parametrize("command", SUBCOMMANDS)
+def test_every_subcommand_has_help_and_a_readme_entry(command, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main([command, "--help"])
+    assert exit_info.value.code == 0
+    assert f"tetherocp {command}" in capsys.readouterr().out
+    assert re.search(rf"\btetherocp {re.escape(command)}\b", README.read_text(encoding="utf-8")), \
+        f"'tetherocp {command}' does not appear in README.md"
+
+
+def _toml_files():
+    return sorted(PROBLEMS.glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", _toml_files(), ids=lambda p: p.name)
+def test_every_shipped_file_loads(path):
+    kind = data._toml_kind(tomllib.loads(path.read_text(encoding="utf-8")))
+    if kind == "problem":
+        problem = tetherocp.load_problem(path)
+        assert problem.name
+    elif kind == "scenario":
+        scenario = tetherocp.load_scenario(path)
+        assert scenario.reference_path is None or scenario.reference_path.is_file()
+    elif kind == "sweep":
+        from tetherocp.sweep import load_sweep
+
+        load_sweep(path)
+    else:
+        pytest.fail(f"{path.name} is neither a problem, a scenario nor a sweep file")
+
+
+def test_shipped_names_resolve_to_the_shipped_files(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # no local file of the same name
+    files = data.shipped_files()
+    assert {f.kind for f in files} == {"problem", "scenario", "sweep", "orbit"}
+    for f in files:
+        kind = "orbit" if f.kind == "orbit" else "toml"
+        assert data.resolve(f.name, kind) == f.path
+        assert data.resolve(f.path.name, kind) == f.path
+        assert f.description, f"{f.path.name} has no description"
+    assert tetherocp.load_problem("flexible_n8_fig9").name == "flexible_n8_fig9"
+    assert data.resolve("no_such_problem") == Path("no_such_problem")
+    # A path that exists wins over the shipped name.
+    (tmp_path / "flexible_n8_fig9").write_text("local")
+    assert data.resolve("flexible_n8_fig9") == Path("flexible_n8_fig9")
+
+
+def test_the_wheel_lists_every_package():
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"]["setuptools"]
+    listed = set(config["packages"])
+    found = {".".join(p.parent.relative_to(ROOT).parts) for p in PACKAGE.rglob("__init__.py")}
+    assert found - listed == set(), "packages missing from pyproject.toml [tool.setuptools] packages"
+    assert {"tetherocp.problems", "tetherocp.solutions"} <= listed
+    assert listed - found <= set(config["package-dir"]), "pyproject lists packages that do not exist"
+
+
+def _readme_python_example() -> str:
+    text = README.read_text(encoding="utf-8")
+    section = text.split("\n## Python\n", 1)[1]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+def test_readme_python_example_needs_at_most_two_imports():
+    imports = [line for line in _readme_python_example().splitlines()
+               if re.match(r"\s*(import|from)\s", line)]
+    assert len(imports) <= 2, imports
+
+
+@pytest.mark.slow
+def test_readme_python_example_runs(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the example writes fig9.h5 where it runs
+    namespace = {"__name__": "readme_example"}
+    exec(compile(_readme_python_example(), str(README), "exec"), namespace)
+    assert (tmp_path / "fig9.h5").is_file()
+    assert namespace["stored"].max_multiplier == pytest.approx(namespace["orbit"].max_multiplier)
+    assert namespace["result"].metrics["orbits"] == pytest.approx(1.0, rel=1e-3)  # whole 1 s steps
