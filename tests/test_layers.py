@@ -1,0 +1,149 @@
+"""Layers read downward: no module of tetherocp imports from a layer above its own.
+
+The order is that of the design notes, from the bottom: constants, io, fourier, plots →
+models → problem/scenario settings → codegen back end → control, estimation, periodic
+core → tether orbits → simulation → onboard step and C export → sweeps, report, demo →
+cli. The import graph is read with :mod:`ast` from the sources, function-level imports
+included (they defer loading, they do not remove the dependency); imports under
+``if TYPE_CHECKING:`` are skipped. The root package ``tetherocp`` (the public facade, whose
+names load on first use) belongs to no layer: every submodule import runs it first anyway.
+"""
+
+from __future__ import annotations
+
+import ast
+from fnmatch import fnmatchcase
+
+from tests.conftest import ROOT
+
+PACKAGE = ROOT / "tetherocp"
+
+# From the bottom up; a module belongs to the first layer with a matching pattern. A folder
+# holds one layer, so the patterns name folders and top-level modules. Two folders still
+# hold two layers each: codegen/ also holds the onboard step and the C export (and their
+# command), and periodic/ also holds the tether orbits (orbit, continuation, family); their
+# layers have no folder of their own yet.
+LAYERS = [
+    ("base", ["tetherocp.constants", "tetherocp.io", "tetherocp.provenance", "tetherocp.data",
+              "tetherocp.fourier", "tetherocp.plots", "tetherocp.problems", "tetherocp.solutions"]),
+    ("models", ["tetherocp.models", "tetherocp.models.*"]),
+    ("settings", ["tetherocp.problem", "tetherocp.scenario"]),
+    ("codegen back end", ["tetherocp.codegen", "tetherocp.codegen.*", "tetherocp.kernel"]),
+    ("control, estimation, periodic core", ["tetherocp.control", "tetherocp.estimation",
+                                            "tetherocp.estimation.*", "tetherocp.periodic",
+                                            "tetherocp.periodic.*"]),
+    ("tether orbits", []),
+    ("simulation", ["tetherocp.simulation", "tetherocp.simulation.*"]),
+    ("onboard step and C export", []),
+    ("sweeps, report, demo", ["tetherocp.sweep", "tetherocp.sweep.*", "tetherocp.report",
+                              "tetherocp.demo"]),
+    ("cli", ["tetherocp.cli"]),
+]
+
+# Imports that run up the layers today (importer, imported): the onboard step, the C export
+# and the codegen command need a built experiment, but live in the codegen back end's
+# folder. Each is to be removed by moving code, not by editing this list; the test fails
+# when one has gone, so that its entry is deleted and cannot come back unnoticed.
+KNOWN_UPWARD = {
+    ("tetherocp.codegen.cli", "tetherocp.simulation"),
+    ("tetherocp.codegen.closed_loop", "tetherocp.estimation"),
+    ("tetherocp.codegen.onboard", "tetherocp.simulation"),
+}
+
+
+def _module_name(path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _layer(module: str) -> int | None:
+    for index, (_, patterns) in enumerate(LAYERS):
+        if any(fnmatchcase(module, p) for p in patterns):
+            return index
+    return None
+
+
+def _is_type_checking(node: ast.If) -> bool:
+    test = node.test
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or \
+        (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+
+
+def _imports(path, module: str, known: set[str]):
+    """The tetherocp modules that ``module`` (source ``path``) imports, with line numbers."""
+    is_package = path.name == "__init__.py"
+    package = module if is_package else module.rpartition(".")[0]
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    skip = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If) and _is_type_checking(node)
+            for child in node.body for n in ast.walk(child)}
+    for node in ast.walk(tree):
+        if id(node) in skip:
+            continue
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield alias.name, node.lineno
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - node.level + 1]
+                source = ".".join(base + ([node.module] if node.module else []))
+            else:
+                source = node.module or ""
+            for alias in node.names:
+                # ``from pkg import sub`` imports the submodule when there is one.
+                candidate = f"{source}.{alias.name}"
+                yield (candidate if candidate in known else source), node.lineno
+
+
+def _graph():
+    sources = {_module_name(p): p for p in PACKAGE.rglob("*.py")}
+    known = set(sources) | {"tetherocp.problems", "tetherocp.solutions"}
+    edges = {}
+    for module, path in sources.items():
+        for target, line in _imports(path, module, known):
+            if target.startswith("tetherocp.") and target != module:
+                edges.setdefault((module, target), f"{path.relative_to(ROOT)}:{line}")
+    return sources, edges
+
+
+def test_every_module_has_a_layer():
+    sources, _ = _graph()
+    lost = sorted(m for m in sources if m != "tetherocp" and _layer(m) is None)
+    assert not lost, f"modules without a layer (add them to LAYERS): {lost}"
+
+
+def test_no_new_import_runs_up_the_layers():
+    _, edges = _graph()
+    upward = {}
+    for (module, target), where in edges.items():
+        if module == "tetherocp":
+            continue
+        low, high = _layer(module), _layer(target)
+        if low is not None and high is not None and high > low:
+            upward[(module, target)] = f"{where} ({LAYERS[low][0]} imports {LAYERS[high][0]})"
+    new = {k: v for k, v in upward.items() if k not in KNOWN_UPWARD}
+    assert not new, "imports from a higher layer: " + "; ".join(
+        f"{m} -> {t} at {w}" for (m, t), w in sorted(new.items()))
+    gone = KNOWN_UPWARD - set(upward)
+    assert not gone, f"no longer upward, delete from KNOWN_UPWARD: {sorted(gone)}"
+
+
+def test_the_layer_reader_sees_relative_and_function_level_imports(tmp_path):
+    pkg = tmp_path / "tetherocp" / "sub"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "mod.py").write_text(
+        "from typing import TYPE_CHECKING\n"
+        "from . import other\n"
+        "from ..io import open_h5\n"
+        "def f():\n"
+        "    from tetherocp.cli import main\n"
+        "if TYPE_CHECKING:\n"
+        "    from tetherocp.report import x\n"
+    )
+    known = {"tetherocp.sub", "tetherocp.sub.mod", "tetherocp.sub.other", "tetherocp.io",
+             "tetherocp.cli", "tetherocp.report"}
+    found = {t for t, _ in _imports(pkg / "mod.py", "tetherocp.sub.mod", known)}
+    assert found == {"typing", "tetherocp.sub.other", "tetherocp.io", "tetherocp.cli"}
