@@ -182,13 +182,12 @@ class Sweep:
         runs, the scenario's reference orbit (replacing the reference would otherwise mix
         two references in one table).
         """
-        return {
+        out = {
             "name": self.name,
             "kind": self.kind,
             "base": self.base_path.name,
             "base_sha256": _sha(self.base_text),
             "problem_sha256": _sha(self.problem_text),
-            "reference_sha256": self.reference_sha256 or None,
             "combine": self.combine,
             "seed": self.seed,
             "seed_runs": self.seed_runs,
@@ -198,6 +197,10 @@ class Sweep:
             "stable_threshold_m": self.stable_threshold_m,
             "nodes": self.nodes if self.kind == "stability" else None,
         }
+        if self.reference_sha256:
+            # Only when there is a reference, so files of sweeps without one still resume.
+            out["reference_sha256"] = self.reference_sha256
+        return out
 
     def definition_json(self) -> str:
         """:meth:`definition` as canonical JSON text."""
