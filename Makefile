@@ -12,7 +12,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 SOLUTIONS = dumbbell_i45_eps1.5 dumbbell_i25_eps1.2_var flexible_n8_fig9 flexible_n8_case4 \
             flexible_n8_case1
 
-.PHONY: install test lint demo solutions reproduce reproduce-quick bench clean
+.PHONY: install test test-fast lint demo solutions reproduce reproduce-quick bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,10 @@ lint: $(STAMP)
 ## test: lint, then the whole test suite
 test: lint
 	$(PY) -m pytest -q
+
+## test-fast: lint, then every test not marked slow (under a minute)
+test-fast: lint
+	$(PY) -m pytest -q -m "not slow"
 
 ## demo: the main job on the built-in default problem; results under out/
 demo: $(STAMP)

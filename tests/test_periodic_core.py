@@ -303,6 +303,7 @@ def _set_distance(a, b):
     return max(np.max(np.min(d, axis=1)), np.max(np.min(d, axis=0)))
 
 
+@pytest.mark.slow
 def test_flexible_fig9_multipliers_at_every_node_count(fig9_orbit):
     # The case that failed: with the global scheme max |mu| was 1.0011651 at N = 140 but
     # 1.10, 1.47, 1.026, 3.8 at N = 145, 150, 155, 160 (lateral modes up to |eig A| = 65,
