@@ -24,6 +24,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from tests.conftest import PROBLEMS, SOLUTIONS
 from tetherocp.cli import _metric_window, main
 from tetherocp.io import (
     FileFormatError,
@@ -39,9 +40,6 @@ from tetherocp.simulation.runfile import load_run
 from tetherocp.sweep.spec import MAX_RUNS, load_sweep
 from tetherocp.sweep.store import SweepStore, load_results
 
-ROOT = Path(__file__).resolve().parent.parent
-PROBLEMS = ROOT / "problems"
-SOLUTIONS = ROOT / "solutions"
 EXE = Path(sys.executable).with_name("tetherocp")
 
 GOOD = """
