@@ -35,7 +35,6 @@ PACKAGE = ROOT / "tetherocp"
 UNDOCUMENTED_MODULES = {
     "tetherocp.cli",
     "tetherocp.codegen.cli",
-    "tetherocp.control",
     "tetherocp.estimation.cholesky",
     "tetherocp.io",
     "tetherocp.models.base",
