@@ -32,7 +32,15 @@ def _folder(package: str) -> Path:
     # Both folders are regular packages (an __init__.py each: the editable install's
     # finder maps only those to the checkout) installed as plain directories, so the
     # resource is a real path; the relative references between shipped files need one.
-    root = resources.files(f"tetherocp.{package}")
+    try:
+        root = resources.files(f"tetherocp.{package}")
+    except ModuleNotFoundError:
+        # Sources used without installing them (PYTHONPATH pointing at a checkout), or an
+        # editable install made before the data was mapped: the checkout's own folder.
+        checkout = Path(__file__).resolve().parent.parent / package
+        if (checkout / "__init__.py").is_file():
+            return checkout
+        raise
     path = Path(str(root))
     if not path.is_dir():
         raise FileNotFoundError(f"tetherocp.{package}: the shipped data is not a folder on disk "
