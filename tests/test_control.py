@@ -78,17 +78,32 @@ def test_lateral_term_matches_eq_15_with_the_libration_sign():
     nu_grid = 2 * np.pi * np.arange(m) / m
     x[:, :4] = 0.1 * np.sin(nu_grid)[:, None]
     x[:, 8:12] = 0.1 * np.cos(nu_grid)[:, None]
-    ref = ReferenceEnergy.from_states(model, x)
+    ref = ReferenceEnergy.from_states(model, x, lateral_reference="tangent")
     law = CurrentLaw(4.0, 0.5, 2, "A")
-    ctrl = EnergyRateController(model, law, ref, limits=(0.0, 4.6))
+    ctrl = EnergyRateController(model, law, ref, limits=(0.0, 4.6), lateral_reference="tangent")
     rng = np.random.default_rng(5)
     xs = rng.normal(scale=0.2, size=model.nx)
     nu = 0.7
     i_ref = 4.0 + 0.5 * np.sin(1.4)
     d_lib = -2.0 * i_ref * (float(model.energy_rate(xs, nu)) - ref.libration(nu))
-    # Eq. (15) with the sign of Eq. (14): see tetherocp.control's notes on LATERAL_SIGN.
+    # The tangent reading takes Eq. (15) with the sign of Eq. (14) (tetherocp.control).
     d_lat = -1.0 * i_ref * (float(model.tangent_energy_rate(xs, nu)) - ref.tangent(nu))
     unclipped = i_ref + d_lib + d_lat
     assert ctrl(xs, nu, 2.0, 1.0) == pytest.approx(np.clip(unclipped, 0.0, 4.6), rel=1e-12)
+    # The first-mass reading keeps the printed +k2, on Eq. (12) of the line from mass n to
+    # the tip, computed here from the mass positions.
+    ref_fm = ReferenceEnergy.from_states(model, x, lateral_reference="first_mass")
+    ctrl_fm = EnergyRateController(model, law, ref_fm, lateral_reference="first_mass")
+    r = np.asarray(model.positions(xs)) / model.params.length_m
+    v = np.asarray(model.velocities(xs)) / model.params.length_m
+    d, dv = r[:, 0] - r[:, model.n - 1], v[:, 0] - v[:, model.n - 1]
+    th, ph = np.arctan2(d[1], d[0]), np.arctan2(d[2], np.hypot(d[0], d[1]))
+    e = np.array([np.cos(th) * np.cos(ph), np.sin(th) * np.cos(ph), np.sin(ph)])
+    e_rate = (dv - e * (e @ dv)) / np.linalg.norm(d)
+    i_rad = np.radians(model.params.inclination_deg)
+    b = np.array([-2 * np.sin(nu) * np.sin(i_rad), np.cos(nu) * np.sin(i_rad), np.cos(i_rad)])
+    e_first = np.cross(e, b) @ e_rate
+    d_lat_fm = +1.0 * i_ref * (e_first - ref_fm.tangent(nu))
+    assert ctrl_fm(xs, nu, 2.0, 1.0) == pytest.approx(i_ref + d_lib + d_lat_fm, rel=1e-10)
     with pytest.raises(ValueError, match="min < max"):
         EnergyRateController(model, law, ref, limits=(1.0, 1.0))

@@ -62,6 +62,10 @@ class TetherModel:
         ``(x, nu) -> E``: energy-rate function of Eq. (12) on the libration state.
     tangent_energy_rate : casadi.Function
         ``(x, nu) -> ℰ``: the same function on the tangent at the main satellite.
+    first_mass_energy_rate : casadi.Function
+        ``(x, nu) -> ℰ``: the same function on the line from the first discretized mass
+        (mass n, next to the main satellite) to the tip; for n = 1 and the dumbbell, the
+        tether line.
     jacobi : casadi.Function
         ``(x) -> J``: Jacobi integral Σ m_k [½|r_k'|² − 3/2 x_k² + ½ z_k²] (nondimensional
         lengths, masses in kg); conserved at zero current.
@@ -84,6 +88,7 @@ class TetherModel:
     tangent: ca.Function
     energy_rate: ca.Function
     tangent_energy_rate: ca.Function
+    first_mass_energy_rate: ca.Function
     jacobi: ca.Function
 
     @property

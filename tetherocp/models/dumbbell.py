@@ -133,5 +133,8 @@ def build_dumbbell(params: TetherParameters) -> TetherModel:
         tangent_energy_rate=ca.Function(
             "dumbbell_Etan", [x, nu], [ex["energy"]], ["x", "nu"], ["E"]
         ),
+        first_mass_energy_rate=ca.Function(
+            "dumbbell_Efirst", [x, nu], [ex["energy"]], ["x", "nu"], ["E"]
+        ),
         jacobi=ca.Function("dumbbell_jacobi", [x], [ex["jacobi"]], ["x"], ["J"]),
     )

@@ -160,6 +160,11 @@ def flexible_expressions(params: TetherParameters, x, nu, current) -> dict:
 
     libration = line_angles(r[0], r_rate[0])
     tangent = ca.vertcat(theta[n - 1], phi[n - 1], theta_rate[n - 1], phi_rate[n - 1])
+    # Eq. (12) with its point of reference moved from the main satellite to the first
+    # discretized mass (mass n): the line from that mass to the tip. With one segment
+    # there is no such mass and the line is the tether itself.
+    first_mass_line = libration if n == 1 else line_angles(r[0] - r[n - 1],
+                                                           r_rate[0] - r_rate[n - 1])
     jacobi = sum(
         masses[k] * (0.5 * ca.sumsqr(r_rate[k]) + hill_potential(r[k])) for k in range(n)
     )
@@ -176,6 +181,7 @@ def flexible_expressions(params: TetherParameters, x, nu, current) -> dict:
         "tangent": tangent,
         "energy": energy_rate(libration, nu, i_rad, w_rad),
         "tangent_energy": energy_rate(tangent, nu, i_rad, w_rad),
+        "first_mass_energy": energy_rate(first_mass_line, nu, i_rad, w_rad),
         "jacobi": jacobi,
         "masses": masses,
     }
@@ -224,6 +230,8 @@ def build_flexible(params: TetherParameters) -> TetherModel:
         tangent=fn("tangent", [x], ["x"], [ex["tangent"]], ["angles"]),
         energy_rate=fn("E", [x, nu], ["x", "nu"], [ex["energy"]], ["E"]),
         tangent_energy_rate=fn("Etan", [x, nu], ["x", "nu"], [ex["tangent_energy"]], ["E"]),
+        first_mass_energy_rate=fn("Efirst", [x, nu], ["x", "nu"], [ex["first_mass_energy"]],
+                                  ["E"]),
         jacobi=fn("jacobi", [x], ["x"], [ex["jacobi"]], ["J"]),
     )
 
