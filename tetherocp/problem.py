@@ -106,6 +106,12 @@ _CURRENT = {
     "amplitude_eps": (float, _finite, "a finite dimensionless amplitude", None),
     "harmonic": (int, lambda v: 0 <= v <= 100, "an integer from 0 to 100", 2),
     "current_factor": (float, lambda v: 0 < v <= 1, "a factor in (0, 1]", F_E_UNIFORM),
+    # The tether's own limits: a bare tether cannot reverse its current (min 0 by default)
+    # and collects only so much. Applied when a scenario sets control.saturate = true.
+    "min_A": (float, _finite, "a finite current in A", None),
+    "max_A": (float, _finite, "a finite current in A", None),
+    "min_eps": (float, _finite, "a finite dimensionless current", None),
+    "max_eps": (float, _finite, "a finite dimensionless current", None),
 }
 _TOP = {"name": str, "description": str}
 _TABLES = {"tether": _TETHER, "orbit": _ORBIT, "current": _CURRENT}
@@ -124,12 +130,17 @@ class CurrentLaw:
         k, the number of current cycles per orbit.
     unit : str
         ``"eps"`` or ``"A"``.
+    limits : tuple of float
+        (u_min, u_max) the tether can carry, in the same unit: by default (0, ∞), since a
+        bare tether cannot reverse its current. Not part of the law's identity (a stored
+        orbit solved without limits still fits a problem that states them).
     """
 
     mean: float
     amplitude: float
     harmonic: int
     unit: str
+    limits: tuple[float, float] = field(default=(0.0, math.inf), compare=False)
 
     def expression(self, nu):
         """The law as a CasADi expression (or float) of ν."""
@@ -390,6 +401,14 @@ def _current_law(source: str, kind: str, current: dict, params: TetherParameters
     if current["law"] == "harmonic" and amp_key not in current:
         raise ProblemError(f"{source}: missing key [current] {amp_key} (law = 'harmonic')")
     mean, amplitude = current[mean_key], current.get(amp_key, 0.0)
+    limit_keys = [k for k in ("min_A", "max_A", "min_eps", "max_eps") if k in current]
+    if any(not k.endswith(unit) for k in limit_keys):
+        raise ProblemError(f"{source}: [current] limits must be given in the unit of the law "
+                           f"({unit}); got {', '.join(limit_keys)}")
+    limits = (current.get(f"min_{unit}", 0.0), current.get(f"max_{unit}", math.inf))
+    if not limits[0] < limits[1]:
+        raise ProblemError(f"{source}: [current] min_{unit} = {limits[0]!r} must be below "
+                           f"max_{unit} = {limits[1]!r}")
     if kind == "dumbbell" and unit == "A":
         # ε̄ = f_e I μ_m / (μ (m_s + m_t/3)): the rod's inertia, not the tension mass.
         scale = (
@@ -397,5 +416,6 @@ def _current_law(source: str, kind: str, current: dict, params: TetherParameters
             * params.dipole_T_m3
             / (params.mu_m3_s2 * (params.subsatellite_mass_kg + params.tether_mass_kg / 3))
         )
-        return CurrentLaw(mean * scale, amplitude * scale, current["harmonic"], "eps")
-    return CurrentLaw(mean, amplitude, current["harmonic"], unit)
+        return CurrentLaw(mean * scale, amplitude * scale, current["harmonic"], "eps",
+                          (limits[0] * scale, limits[1] * scale))
+    return CurrentLaw(mean, amplitude, current["harmonic"], unit, limits)

@@ -27,6 +27,12 @@ L_M = 10_000.0  # tether length of every paper configuration, m
 SIGMAS = np.round(np.arange(0.25, 5.0001, 0.25), 2)
 
 
+def _cell(v) -> str:
+    if isinstance(v, float):
+        return "" if np.isnan(v) else f"{v:.4g}"
+    return str(v)
+
+
 class Report:
     """Collects table rows and figures while the experiments run."""
 
@@ -40,6 +46,14 @@ class Report:
         self.rows: list[tuple] = []
         self.figures: list[tuple[str, str]] = []
         self.notes: list[str] = []
+        self.tables: list[tuple[str, list[str]]] = []
+
+    def table(self, title: str, header: list[str], rows: list[list]) -> None:
+        """A further markdown table under ``title``."""
+        lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+        for row in rows:
+            lines.append("| " + " | ".join(_cell(v) for v in row) + " |")
+        self.tables.append((title, lines))
 
     def row(self, quantity: str, paper, ours: float, command: str, unit: str = "") -> None:
         ratio = (ours / paper) if isinstance(paper, int | float) and paper else float("nan")
@@ -87,6 +101,8 @@ class Report:
             p = f"{paper:g} {unit}".strip() if isinstance(paper, int | float) else str(paper)
             lines.append(f"| {quantity} | {p} | {ours:.6g} {unit} | "
                          f"{'' if np.isnan(ratio) else f'{ratio:.2f}'} | `{command}` |")
+        for title, table in self.tables:
+            lines += ["", f"## {title}", ""] + table
         if self.notes:
             lines += ["", "## Notes", ""] + [f"- {n}" for n in self.notes]
         lines += ["", "## Figures", ""]
@@ -156,9 +172,13 @@ def flexible_estimation(rep: Report) -> None:
         result, path = rep.run(name)
         m = result.metrics
         cmd = f"tetherocp estimate problems/{name}.toml -o {name}.h5"
-        rep.row(f"case {case}: subsatellite mean position error, final 4 orbits", tip,
+        rep.row(f"case {case}: subsatellite mean absolute position error, final 4 orbits", tip,
+                m["tip_error_abs_mean_m"], cmd, "m")
+        rep.row(f"case {case}: midpoint mean absolute position error, final 4 orbits", mid,
+                m["midpoint_error_abs_mean_m"], cmd, "m")
+        rep.row(f"case {case}: subsatellite mean error norm (other reading)", tip,
                 m["tip_error_mean_m"], cmd, "m")
-        rep.row(f"case {case}: midpoint mean position error, final 4 orbits", mid,
+        rep.row(f"case {case}: midpoint mean error norm (other reading)", mid,
                 m["midpoint_error_mean_m"], cmd, "m")
         png = rep.out / f"{name}.png"
         plot_run(load_run(path), png)
@@ -240,12 +260,139 @@ def case4(rep: Report) -> None:
         rep.row(f"case 4 ({mode}): orbits until the current stays within 5 % of the reference",
                 3.0 if mode == "exact" else 6.0, conv[mode], cmd, "orbits")
         if mode == "filtered":
-            rep.row("case 4: subsatellite mean position error", 1.32, m["tip_error_mean_m"], cmd, "m")
-            rep.row("case 4: midpoint mean position error", 6.53, m["midpoint_error_mean_m"], cmd,
-                    "m")
+            rep.row("case 4: subsatellite mean absolute position error", 1.32,
+                    m["tip_error_abs_mean_m"], cmd, "m")
+            rep.row("case 4: midpoint mean absolute position error", 6.53,
+                    m["midpoint_error_abs_mean_m"], cmd, "m")
+            rep.row("case 4: subsatellite mean error norm (other reading)", 1.32,
+                    m["tip_error_mean_m"], cmd, "m")
+            rep.row("case 4: midpoint mean error norm (other reading)", 6.53,
+                    m["midpoint_error_mean_m"], cmd, "m")
         png = rep.out / f"{name}.png"
         plot_run(load_run(path), png)
         rep.figure(png, f"Case 4 with {mode} feedback (Figs. 22-25)")
+
+
+#: Headline numbers of the paper shown under every process-noise reading: (label, scenario,
+#: metric, paper value); the estimation errors in the component reading of the metric.
+HEADLINES = (
+    ("Fig. 6 tip x error std, σ = 0.25 N", "estimate_dumbbell_fig6", "tip_x_error_std", None),
+    ("Fig. 7 in-plane angle, deg", "simulate_dumbbell_fig8", "theta_error_mean_deg", 0.32),
+    ("Fig. 7 out-of-plane angle, deg", "simulate_dumbbell_fig8", "phi_error_mean_deg", 0.34),
+    ("case 1 subsatellite, m", "estimate_case1", "tip_error_abs_mean_m", 1.34),
+    ("case 1 midpoint, m", "estimate_case1", "midpoint_error_abs_mean_m", 5.00),
+    ("case 2 subsatellite, m", "estimate_case2", "tip_error_abs_mean_m", 2.66),
+    ("case 2 midpoint, m", "estimate_case2", "midpoint_error_abs_mean_m", 34.54),
+    ("case 3 subsatellite, m", "estimate_case3", "tip_error_abs_mean_m", 1.50),
+    ("case 3 midpoint, m", "estimate_case3", "midpoint_error_abs_mean_m", 8.53),
+    ("case 4 subsatellite, m", "simulate_case4_filtered", "tip_error_abs_mean_m", 1.32),
+    ("case 4 midpoint, m", "simulate_case4_filtered", "midpoint_error_abs_mean_m", 6.53),
+)
+
+
+def noise_readings(rep: Report) -> None:
+    """Every headline number under each process-noise reading, with filter consistency."""
+    from tetherocp.scenario import NOISE_MODELS
+
+    print("process-noise readings", flush=True)
+    results: dict[tuple[str, str], dict] = {}
+    for noise in NOISE_MODELS:
+        for name in dict.fromkeys(h[1] for h in HEADLINES):
+            tag = f"noise_{noise}_{name}"
+            result, path = rep.run(name, tag=tag, filter__process_noise=noise)
+            m = dict(result.metrics)
+            m["status"] = load_run(path).attrs.get("status", "ok")
+            results[(noise, name)] = m
+    header = ["quantity", "paper"] + [f"`{n}`" for n in NOISE_MODELS]
+    rows = []
+    for label, name, key, paper in HEADLINES:
+        row = [label, "figure only" if paper is None else paper]
+        for noise in NOISE_MODELS:
+            m = results[(noise, name)]
+            value = m.get(key, float("nan"))
+            text = _cell(float(value))
+            if paper:
+                text += f" ({value / paper:.2f}×)"
+            if m["status"] != "ok":
+                text += " diverged"
+            row.append(text)
+        rows.append(row)
+    for name in dict.fromkeys(h[1] for h in HEADLINES):
+        if name == "estimate_case2" or name == "estimate_case3":
+            continue  # different n in truth and filter: no NEES
+        rows.append([f"{name}: mean NEES / nx", "1"] + [
+            _cell(results[(n, name)].get("nees_mean", float("nan"))
+                  / results[(n, name)].get("nx", float("nan"))) for n in NOISE_MODELS])
+        rows.append([f"{name}: errors within 99 % bounds", "0.99"] + [
+            _cell(results[(n, name)].get("within_99_bounds", float("nan")))
+            for n in NOISE_MODELS])
+    rep.table("Process-noise readings side by side (default `held`)", header, rows)
+
+
+#: Scenarios of the divergence sweeps: the default start and the paper's literal start.
+DIVERGENCE = ("estimate_case1", "simulate_case4_filtered", "simulate_dumbbell_fig8")
+
+
+def divergence_rates(rep: Report) -> None:
+    """Start-up divergences over 100 seeds (``tetherocp sweep``), literal and default start."""
+    from tetherocp.cli import main as cli_main
+    from tetherocp.sweep import load_results
+
+    print("divergence sweeps", flush=True)
+    rows = []
+    for name in DIVERGENCE:
+        row = [name]
+        for variant in ("", "_literal"):
+            sweep = f"sweep_divergence_{name}{variant}"
+            out = rep.runs / f"{sweep}.h5"
+            if not (rep.reuse and out.exists()):
+                args = ["sweep", str(PROBLEMS / f"{sweep}.toml"), "-o", str(out), "-q",
+                        "--backend", rep.backend, "--overwrite"]
+                cli_main(args)
+            status = [s.decode() if isinstance(s, bytes) else str(s)
+                      for s in load_results(out).table["status"]]
+            row.append(f"{sum(s == 'diverged' for s in status)} / {len(status)}")
+        row.append(f"`tetherocp sweep problems/sweep_divergence_{name}.toml -o d.h5`")
+        rows.append(row)
+    rep.table("Filter start-up divergences (100 seeds, 120 s runs)",
+              ["scenario", "default start", "paper's literal start (`*_literal.toml`)",
+               "command"], rows)
+
+
+def _per_orbit(run, key: str) -> np.ndarray:
+    nu = run["time/nu"]
+    orbit = np.floor(nu / (2 * np.pi) + 1e-9).astype(int)
+    if key == "bow":  # the midpoint's offset from the chord, against the reference's
+        d = (run["truth/midpoint_m"] - 0.5 * run["truth/tip_m"]) - (
+            run["reference/midpoint_m"] - 0.5 * run["reference/tip_m"])
+    else:
+        d = run[f"truth/{key}_m"] - run[f"reference/{key}_m"]
+    dev = np.linalg.norm(d, axis=1)
+    return np.array([dev[orbit == k].max() for k in range(int(orbit[-1]))])
+
+
+def lateral_readings(rep: Report) -> None:
+    """Figs. 11-17 and case 4 under each reading of ℰ (and the sign it needs)."""
+    print("readings of the lateral energy", flush=True)
+    rows = []
+    for name in ("simulate_fig9_exact", "simulate_fig9_shape", "simulate_case4_exact",
+                 "simulate_case4_filtered"):
+        for reading in ("first_mass", "tangent"):
+            result, path = rep.run(name, tag=f"lateral_{reading}_{name}",
+                                   control__lateral_reference=reading)
+            run = load_run(path)
+            if run.attrs.get("status", "ok") != "ok":
+                rows.append([name, f"`{reading}`", "diverged", "", "", ""])
+                continue
+            tip, mid, bow = (_per_orbit(run, k) for k in ("tip", "midpoint", "bow"))
+            pick = [0, 2, 4, len(tip) - 1]
+            rows.append([name, f"`{reading}`",
+                         " / ".join(f"{tip[k]:.0f}" for k in pick),
+                         " / ".join(f"{mid[k]:.0f}" for k in pick),
+                         " / ".join(f"{bow[k]:.1f}" for k in pick),
+                         f"{np.max(np.abs(run['control/u'])):.3g}"])
+    rep.table("Readings of ℰ (Eq. 15): deviation from the reference in orbits 1 / 3 / 5 / last",
+              ["scenario", "ℰ reading", "tip, m", "midpoint, m", "bow, m", "peak |u|"], rows)
 
 
 SECTIONS = {
@@ -255,6 +402,9 @@ SECTIONS = {
     "dumbbell-closed-loop": dumbbell_closed_loop,
     "flexible-feedback": flexible_feedback,
     "case4": case4,
+    "noise-readings": noise_readings,
+    "divergence": divergence_rates,
+    "lateral-readings": lateral_readings,
 }
 
 

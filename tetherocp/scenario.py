@@ -28,16 +28,23 @@ experiment tracks or repeats a periodic orbit, the stored reference orbit::
     segments = 8
     step_s = 1.0
     measurement_interval_s = 10.0
-    process_noise_angle = 1e-5  # angle states
-    process_noise_rate = 1e-1   # rate states
-    process_noise_units = "per_unit_nu"  # Q·Δν added per step, or "per_step": Q itself
+    process_noise_angle = 1e-5  # Q on the kinematic (angle) equations
+    process_noise_rate = 1e-1   # Q on the rate equations
+    process_noise = "held"      # how Q enters: "held", "held_closed_form", "density",
+                                # "per_step" (tetherocp.simulation.noise)
     initial_covariance_scale = 100.0   # P0 = scale · Q, or initial_std = …
     initial_error_std = 0.1            # estimate error N(0, σ), same units as the state
+    initial_error = "independent"      # or "rigid": one draw for the whole chain
+    initial_covariance = "as_given"    # or "with_error": P0 + the error draw's covariance
 
     [control]
     mode = "open"               # "open", "exact" or "filtered"
     k1 = 2.0
     k2 = 1.0
+    start_s = 0.0               # feedback on from this time; before it u = u_ref
+    saturate = false            # clip u to the tether's limits ([current] min/max)
+    lateral_reference = "first_mass"   # ℰ of Eq. (15): "first_mass" or "tangent"
+    lateral_sign = "auto"       # "auto", "printed" (+k2) or "flipped" (−k2)
 
 Like problem files, every key is validated and an error names the key, value and what is
 allowed (:class:`~tetherocp.problem.ProblemError`).
@@ -51,12 +58,20 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from tetherocp.data import resolve, resolve_reference
-from tetherocp.problem import Problem, ProblemError, load_problem
+from tetherocp.problem import Problem, ProblemError, load_problem, to_toml
+
+
+def _noise_model(value: str) -> str:
+    """The process-noise model named by either key (``per_unit_nu`` is ``density``)."""
+    return "density" if value == "per_unit_nu" else value
 
 
 def _num(v) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
+
+#: How the filter's Q enters (see :mod:`tetherocp.simulation.noise`).
+NOISE_MODELS = ("held", "held_closed_form", "density", "per_step")
 
 _SPEC = {
     "run": {
@@ -90,11 +105,18 @@ _SPEC = {
                                    "an interval in (0, 6000] s", 10.0),
         "process_noise_angle": (lambda v: _num(v) and v >= 0, "a variance >= 0 (rad^2)", 1e-5),
         "process_noise_rate": (lambda v: _num(v) and v >= 0, "a variance >= 0", 1e-1),
+        "process_noise": (lambda v: v in NOISE_MODELS,
+                          "one of " + ", ".join(map(repr, NOISE_MODELS)), "held"),
+        # Older name of the same choice: "per_unit_nu" is "density".
         "process_noise_units": (lambda v: v in ("per_unit_nu", "per_step"),
-                                "'per_unit_nu' (spectral density) or 'per_step'", "per_unit_nu"),
+                                "'per_unit_nu' (spectral density) or 'per_step'", None),
         "initial_covariance_scale": (lambda v: _num(v) and v > 0, "a factor > 0", None),
         "initial_std": (lambda v: _num(v) and v > 0, "a standard deviation > 0", None),
         "initial_error_std": (lambda v: _num(v) and v >= 0, "a standard deviation >= 0", 0.1),
+        "initial_error": (lambda v: v in ("independent", "rigid"), "'independent' or 'rigid'",
+                          "independent"),
+        "initial_covariance": (lambda v: v in ("as_given", "with_error"),
+                               "'as_given' or 'with_error'", "as_given"),
         "alpha": (lambda v: _num(v) and 0 < v <= 1, "a number in (0, 1]", 0.5),
         "beta": (lambda v: _num(v) and v >= 0, "a number >= 0", 2.0),
         "kappa": (_num, "a finite number (default 3 - L)", None),
@@ -105,8 +127,12 @@ _SPEC = {
         "k1": (_num, "a finite gain", 0.0),
         "k2": (_num, "a finite gain", 0.0),
         "control_step_s": (lambda v: _num(v) and 0 < v <= 600, "a step in (0, 600] s", 1.0),
-        "current_min": (_num, "a finite bound in the control's unit", None),
-        "current_max": (_num, "a finite bound in the control's unit", None),
+        "start_s": (lambda v: _num(v) and v >= 0, "a time >= 0 s", 0.0),
+        "saturate": (lambda v: isinstance(v, bool), "true or false", False),
+        "lateral_reference": (lambda v: v in ("first_mass", "tangent"),
+                              "'first_mass' or 'tangent'", "first_mass"),
+        "lateral_sign": (lambda v: v in ("auto", "printed", "flipped"),
+                         "'auto', 'printed' or 'flipped'", "auto"),
     },
 }
 _TOP = ("name", "description", "problem", "reference")
@@ -128,9 +154,12 @@ class Scenario:
         Validated tables ``run``, ``truth``, ``sensors``, ``filter``, ``control`` with
         defaults filled in.
     text : str
-        The scenario's TOML text.
+        The scenario's TOML text: the file's, or regenerated with every override of
+        :meth:`with_value` applied, so a run file records the settings actually used.
     source : str
         Where it came from.
+    overrides : tuple of str
+        ``"table.key=value"`` for every :meth:`with_value` applied, in order.
     """
 
     name: str
@@ -140,6 +169,7 @@ class Scenario:
     text: str
     source: str
     description: str = ""
+    overrides: tuple[str, ...] = ()
 
     def __getitem__(self, table: str) -> dict:
         return self.settings[table]
@@ -155,8 +185,18 @@ class Scenario:
             raise ProblemError(f"{self.source}: [{table}] {name} = {value!r} is not allowed; "
                                f"expected {allowed}")
         settings = {t: dict(v) for t, v in self.settings.items()}
-        settings[table][name] = float(value) if isinstance(default, float) else value
-        return replace(self, settings=settings)
+        value = float(value) if isinstance(default, float) else value
+        settings[table][name] = value
+        if table == "filter" and name in ("process_noise", "process_noise_units"):
+            settings["filter"].pop("process_noise_units", None)
+            settings["filter"]["process_noise"] = _noise_model(value)
+        data = tomllib.loads(self.text)
+        data.setdefault(table, {})[name] = value
+        if table == "filter" and name in ("process_noise", "process_noise_units"):
+            data["filter"].pop("process_noise_units", None)
+            data["filter"]["process_noise"] = _noise_model(value)
+        return replace(self, settings=settings, text=to_toml(data),
+                       overrides=(*self.overrides, f"{key}={value!r}"))
 
     def truth_problem(self) -> Problem:
         """The truth model's problem (``truth.segments`` applied)."""
@@ -231,6 +271,12 @@ def load_scenario(path: str | Path) -> Scenario:
             elif default is not None:
                 out[key] = default
         settings[table] = out
+    filt = settings["filter"]
+    if "process_noise_units" in filt:
+        if "process_noise" in data.get("filter", {}):
+            raise ProblemError(f"{path}: [filter] gives both process_noise and its older name "
+                               "process_noise_units; keep process_noise")
+        filt["process_noise"] = _noise_model(filt.pop("process_noise_units"))
     if problem.kind == "dumbbell":
         for table in ("truth", "filter"):
             if settings[table].get("segments", 1) != 1:

@@ -4,15 +4,19 @@ Conventions (choices the paper leaves open, stated once here):
 
 * The filter predicts every ``filter.step_s`` seconds (h = ω·step in true anomaly) with an
   RK4 step of the filter model; measurements arrive every ``measurement_interval_s``.
-* Process noise: with ``process_noise_units = "per_unit_nu"`` (default) the paper's Q
-  values are spectral densities in the nondimensional state units per unit true anomaly,
-  and Q·h is added at each step; with ``"per_step"`` Q itself is added at each step.
+* Process noise: ``filter.process_noise`` names how the paper's Q enters the filter
+  (``"held"`` by default: a perturbation of the state equations held over the step and
+  carried through the augmented sigma points); the readings are derived in
+  :mod:`tetherocp.simulation.noise`.
 * The control is held over each filter step (zero-order hold) in the truth model and in the
   filter's process model; a measurement at step k sees the control applied just before k.
 * Initial states: the truth starts at the equilibrium or at the reference orbit's state at
   ν = 0, rotated by the offsets and perturbed by N(0, σ) on every component; the filter
   starts at the truth state resampled to its own n, plus N(0, initial_error_std) on every
-  component. One generator seeded by ``run.seed`` draws, in order: the truth perturbation,
+  component (``filter.initial_error = "independent"``, the paper's) or one draw each for
+  the angles θ, φ and the rates θ', φ' applied to every segment (``"rigid"``: the chain
+  stays as straight as the truth's, a shape-consistent error). One generator seeded by
+  ``run.seed`` draws, in order: the truth perturbation,
   the filter's initial error, then the measurement noise, so runs that differ only in a
   noise level see the same standard-normal draws.
 """
@@ -23,15 +27,19 @@ import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 
 from tetherocp.control import EnergyRateController, ReferenceEnergy
 from tetherocp.estimation import SigmaPoints, SquareRootUKF
-from tetherocp.models import TetherModel, rk4_step
+from tetherocp.models import TetherModel
 from tetherocp.problem import ProblemError
 from tetherocp.scenario import Scenario
 from tetherocp.simulation.initial import bow_state, offset_state, resample_state
+from tetherocp.simulation.noise import (
+    filter_functions,
+    process_noise_root,
+    process_noise_variances,
+)
 from tetherocp.simulation.truth import TruthStepper
 
 #: Uniform samples of the reference orbit used to fit the controller's Fourier series.
@@ -66,6 +74,9 @@ class Experiment:
         Initial truth, initial estimate and the initial covariance factor.
     controller : EnergyRateController or None
         None in open loop.
+    feedback_step : int
+        First filter step at which the feedback acts (``control.start_s``); before it the
+        reference control is applied while the filter settles.
     gains : numpy.ndarray
         [k1, k2].
     truth : TruthStepper or None
@@ -89,6 +100,7 @@ class Experiment:
     x_est0: np.ndarray
     s0: np.ndarray
     controller: EnergyRateController | None
+    feedback_step: int
     gains: np.ndarray
     truth: TruthStepper | None
     rng: np.random.Generator
@@ -103,40 +115,55 @@ class Experiment:
         return self.scenario.problem.current.expression(nu)
 
 
-def _filter_functions(model: TetherModel, h: float) -> tuple[ca.Function, ca.Function]:
-    """Process f(x, p = [ν, u]) over one step h and measurement h(x, p = [ν, u])."""
-    step = rk4_step(model.rhs, substeps=1)
-    x = ca.SX.sym("x", model.nx)
-    p = ca.SX.sym("p", 2)
-    f = ca.Function("process", [x, p], [step(x, p[0], p[1], h)], ["x", "p"], ["x_next"])
-    hy = ca.Function("sensors", [x, p], [model.measure(x, p[0], p[1])], ["x", "p"], ["y"])
-    return f, hy
-
-
 def noise_roots(scenario: Scenario, model: TetherModel, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """Process and measurement noise roots (diagonal) for the filter model."""
+    """Process-noise root of the scenario's reading, and the measurement-noise root."""
     cfg, sensors = scenario["filter"], scenario["sensors"]
-    n = model.n
-    q = np.concatenate([np.full(2 * n, cfg["process_noise_angle"]),
-                        np.full(2 * n, cfg["process_noise_rate"])])
-    if cfg["process_noise_units"] == "per_unit_nu":
-        q = q * h
+    sqrt_q = process_noise_root(model, cfg["process_noise_angle"], cfg["process_noise_rate"], h,
+                                cfg["process_noise"])
     r = np.full(3, sensors["tension_std_N"] ** 2)
     if model.kind == "flexible":
         r = np.concatenate([r, np.full(3, sensors["gps_std_m"] ** 2)])
-    return np.diag(np.sqrt(q)), np.diag(np.sqrt(r))
+    return sqrt_q, np.diag(np.sqrt(r))
 
 
 def _initial_factor(scenario: Scenario, model: TetherModel) -> np.ndarray:
+    """Root of P0: ``initial_std`` σ I, or scale · Q (the paper's "P0 = 100 Q"), plus the
+    covariance of the initial error draw when ``initial_covariance = "with_error"``."""
     cfg = scenario["filter"]
-    n = model.n
     if "initial_std" in cfg:
-        return np.eye(model.nx) * cfg["initial_std"]
-    scale = cfg.get("initial_covariance_scale", 100.0)
-    q = np.concatenate([np.full(2 * n, cfg["process_noise_angle"]),
-                        np.full(2 * n, cfg["process_noise_rate"])])
-    # "P0 = 100 Q" (paper, flexible cases): the scale multiplies the Q values as given.
-    return np.diag(np.sqrt(scale * q))
+        p0 = np.eye(model.nx) * cfg["initial_std"] ** 2
+    else:
+        scale = cfg.get("initial_covariance_scale", 100.0)
+        q = process_noise_variances(model, cfg["process_noise_angle"], cfg["process_noise_rate"])
+        # The scale multiplies the Q values as given, whatever the noise reading.
+        p0 = np.diag(scale * q)
+    if cfg["initial_covariance"] == "with_error":
+        p0 = p0 + initial_error_covariance(model, cfg["initial_error_std"], cfg["initial_error"])
+    return np.linalg.cholesky(p0)
+
+
+def initial_error_covariance(model: TetherModel, std: float, kind: str) -> np.ndarray:
+    """Covariance of :func:`initial_error`: σ² I, or σ² on every pair of segments within
+    each of the four blocks (θ, φ, θ', φ') for the rigid draw."""
+    if kind == "independent":
+        return np.eye(model.nx) * std**2
+    return np.kron(np.eye(4), np.ones((model.n, model.n))) * std**2
+
+
+def initial_error(model: TetherModel, std: float, kind: str,
+                  rng: np.random.Generator) -> np.ndarray:
+    """The filter's initial error: N(0, std) on every state, or one draw per block.
+
+    ``"rigid"`` draws four numbers (θ, φ, θ', φ') and gives them to every segment, so the
+    estimated chain is the truth's turned and spun as a whole: no kinks between segments.
+    The draws come first from the generator in both cases.
+    """
+    n = model.n
+    if kind == "independent":
+        return rng.normal(0.0, 1.0, model.nx) * std
+    if kind == "rigid":
+        return np.repeat(rng.normal(0.0, 1.0, 4), n) * std
+    raise ValueError(f"unknown initial error {kind!r}; expected 'independent' or 'rigid'")
 
 
 def build_experiment(scenario: Scenario, reference=None) -> Experiment:
@@ -201,24 +228,27 @@ def build_experiment(scenario: Scenario, reference=None) -> Experiment:
     x_true0 = bow_state(truth_model, x_true0, truth_cfg["shape_disturbance_m"])
     x_true0 = x_true0 + rng.normal(0.0, 1.0, truth_model.nx) * truth_cfg["perturbation_std_rad"]
     x_est0 = resample_state(truth_model, x_true0, filter_model)
-    x_est0 = x_est0 + rng.normal(0.0, 1.0, filter_model.nx) * filt["initial_error_std"]
+    x_est0 = x_est0 + initial_error(filter_model, filt["initial_error_std"],
+                                    filt["initial_error"], rng)
 
-    f, hy = _filter_functions(filter_model, h)
+    f, hy, augmented = filter_functions(filter_model, h, filt["process_noise"])
     sigma = SigmaPoints(alpha=filt["alpha"], beta=filt["beta"], kappa=filt.get("kappa"))
-    ukf = SquareRootUKF(f, hy, sigma=sigma, name=f"{filter_model.kind}{filter_model.n}")
+    ukf = SquareRootUKF(f, hy, sigma=sigma, augmented=augmented,
+                        name=f"{filter_model.kind}{filter_model.n}")
     sqrt_q, sqrt_r = noise_roots(scenario, filter_model, h)
 
     controller = None
     if ctrl["mode"] != "open":
         uniform = 2 * np.pi * np.arange(REFERENCE_SAMPLES) / REFERENCE_SAMPLES
         ref_energy = ReferenceEnergy.from_states(reference.problem.model,
-                                                 reference.interpolate(uniform))
-        limits = None
-        if "current_min" in ctrl or "current_max" in ctrl:
-            limits = (ctrl.get("current_min", -np.inf), ctrl.get("current_max", np.inf))
+                                                 reference.interpolate(uniform),
+                                                 ctrl["lateral_reference"])
+        # The limits are the tether's (its problem file), switched on by the scenario.
+        limits = scenario.problem.current.limits if ctrl["saturate"] else None
         feedback_model = filter_model if ctrl["mode"] == "filtered" else truth_model
         controller = EnergyRateController(feedback_model, scenario.problem.current, ref_energy,
-                                          limits)
+                                          limits, lateral_reference=ctrl["lateral_reference"],
+                                          lateral_sign=ctrl["lateral_sign"])
     truth = None
     if initial != "repeat_reference":
         truth = TruthStepper(truth_model.rhs, h, rtol=truth_cfg["rtol"], atol=truth_cfg["rtol"])
@@ -227,5 +257,6 @@ def build_experiment(scenario: Scenario, reference=None) -> Experiment:
         reference=reference, h=h, steps=steps, measure_every=measure_every,
         record_every=record_every, ukf=ukf, sqrt_q=sqrt_q, sqrt_r=sqrt_r,
         x_true0=x_true0, x_est0=x_est0, s0=_initial_factor(scenario, filter_model),
-        controller=controller, gains=np.array([ctrl["k1"], ctrl["k2"]]), truth=truth, rng=rng,
+        controller=controller, feedback_step=int(math.ceil(ctrl["start_s"] / filt["step_s"] - 1e-9)),
+        gains=np.array([ctrl["k1"], ctrl["k2"]]), truth=truth, rng=rng,
     )

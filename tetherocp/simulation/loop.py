@@ -8,6 +8,13 @@ At each filter step k (true anomaly ν_k = k h):
    estimate (``filtered``: the estimate is the model's prediction forward from the last
    fused measurement — the paper's option 3), or u_k = u_ref(ν_k) (``open``);
 3. the truth and the filter's process model advance to ν_{k+1} with u_k held.
+
+Before ``exp.feedback_step`` the reference control is applied (the filter's warm-up).
+
+A run that diverges is stopped at the first non-finite value or the first estimate out of
+physical bounds (a rate above :data:`RATE_BOUND`), before the truth is driven by absurd
+currents: the result keeps every sample up to there, with ``status = "diverged"`` and the
+step, stage and reason in ``divergence``.
 """
 
 from __future__ import annotations
@@ -16,10 +23,39 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
-from tetherocp.estimation import FilterStepper
+from tetherocp.codegen import Backend
+from tetherocp.estimation import FilterStepper, NonFiniteFilterError
 from tetherocp.kernel import kernel_for
+from tetherocp.simulation.angles import align_aliases
 from tetherocp.simulation.experiment import Experiment
+
+#: Largest |angle rate| of an estimate that is still a tether, per unit ν (50 ω: a segment
+#: turning once in about two minutes at 1.1e-3 rad/s orbit rate). The lateral modes of the
+#: paper's tethers ring at 65-125 ω with amplitudes of milliradians, far below it.
+RATE_BOUND = 50.0
+
+
+class Divergence(Exception):
+    """Raised inside the loop to stop a diverged run (step, stage, reason)."""
+
+    def __init__(self, step: int, stage: str, reason: str) -> None:
+        super().__init__(reason)
+        self.step, self.stage, self.reason = int(step), stage, reason
+
+
+def _nees(x_est: np.ndarray, S: np.ndarray, x_true: np.ndarray, n: int) -> float:
+    err = align_aliases(x_est[None, :], x_true[None, :], n)[0] - x_true
+    z = solve_triangular(S, err, lower=True, check_finite=False)
+    return float(z @ z)
+
+
+def _check_estimate(k: int, x: np.ndarray, n: int) -> None:
+    rates = np.abs(x[2 * n:])
+    if rates.size and float(rates.max()) > RATE_BOUND:
+        raise Divergence(k, "estimate", f"estimated rate {float(rates.max()):.3g} per unit nu "
+                         f"exceeds the bound {RATE_BOUND:g}")
 
 
 @dataclass
@@ -42,10 +78,20 @@ class RunResult:
         Applied and reference control (ε̄ or A) over the step starting at the sample.
     y : numpy.ndarray
         Measurement fused at the sample (NaN rows where none).
+    nees : numpy.ndarray
+        Normalised estimation error squared eᵀ P⁻¹ e at each sample (e on the angle
+        branch nearest the truth); NaN when the truth and filter models differ in n.
     fallback_count, update_count : int
         Filter factorisation fallbacks, and measurements fused.
     wall_seconds : float
         Wall time of the loop, s.
+    backend : str
+        The back end the per-step Functions ran on (``"c"`` or ``"vm"``).
+    status : str
+        ``"ok"`` or ``"diverged"``.
+    divergence : dict
+        For a diverged run: ``step`` (filter step), ``stage`` (``"predict"``,
+        ``"update"``, ``"estimate"``, ``"control"`` or ``"truth"``) and ``reason``.
     """
 
     experiment: Experiment
@@ -57,10 +103,14 @@ class RunResult:
     u: np.ndarray
     u_ref: np.ndarray
     y: np.ndarray
+    nees: np.ndarray
     fallback_count: int = 0
     update_count: int = 0
     wall_seconds: float = 0.0
     metrics: dict = field(default_factory=dict)
+    backend: str = ""
+    status: str = "ok"
+    divergence: dict = field(default_factory=dict)
 
     @property
     def t_s(self) -> np.ndarray:
@@ -81,14 +131,14 @@ def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunRe
         ``"vm"``, ``"c"`` or ``"auto"`` (C when a compiler is found): where the per-step
         Functions (filter predict and update, sensors, controller, truth step) run.
 
-    Raises
-    ------
-    tetherocp.estimation.NonFiniteFilterError
-        If the filter's state or factor becomes non-finite (the message names the step).
-    FloatingPointError
-        If the truth state becomes non-finite (the message names the step and time).
+    Returns
+    -------
+    RunResult
+        With ``status = "diverged"`` and the samples up to the divergence when the
+        filter, the control or the truth left its bounds (see the module notes).
     """
     truth_model, filter_model = exp.truth_model, exp.filter_model
+    backend = Backend.resolve(backend)
     measure = kernel_for(truth_model.measure, backend)
     h, steps = exp.h, exp.steps
     law = exp.scenario.problem.current
@@ -112,7 +162,9 @@ def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunRe
         "u": np.empty(n_rec),
         "u_ref": np.empty(n_rec),
         "y": np.full((n_rec, exp.ukf.ny), np.nan),
+        "nees": np.full(n_rec, np.nan),
     }
+    same_n = truth_model.n == filter_model.n
     slot = 0
     x_true = exp.x_true0.copy()
     # A repeated reference is known in advance: interpolate it once for every step.
@@ -125,6 +177,9 @@ def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunRe
 
         bar = tqdm(total=steps, desc=exp.scenario.name, unit="step", mininterval=0.5)
     start = time.perf_counter()
+    status, divergence = "ok", {}
+    step_s = exp.scenario["filter"]["step_s"]
+    n_f = filter_model.n
     try:
         for k in range(steps + 1):
             nu = k * h
@@ -136,12 +191,15 @@ def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunRe
                 y = clean + noise_std * exp.rng.standard_normal(clean.size)
                 if stepper is not None:
                     stepper.update(k, y, [nu, u_prev], exp.sqrt_r)
+                    _check_estimate(k, stepper.x, n_f)
             u_ref = float(law.expression(nu))
-            if controller is None:
+            if controller is None or k < exp.feedback_step:
                 u = u_ref
             else:
                 x_fb = x_true if exp.mode == "exact" else stepper.x
                 u = float(controller(x_fb, nu, exp.gains)[0])
+                if not np.isfinite(u):
+                    raise Divergence(k, "control", f"the feedback current is {u}")
             if slot < n_rec and samples[slot] == k:
                 rec["x_true"][slot] = x_true
                 rec["x_est"][slot] = stepper.x if stepper is not None else np.nan
@@ -149,6 +207,8 @@ def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunRe
                 rec["u"][slot], rec["u_ref"][slot] = u, u_ref
                 if y is not None:
                     rec["y"][slot] = y
+                if stepper is not None and same_n:
+                    rec["nees"][slot] = _nees(stepper.x, stepper.S, x_true, n_f)
                 slot += 1
             if k == steps:
                 break
@@ -158,29 +218,34 @@ def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunRe
                 except RuntimeError as exc:  # CVODES gives up on a runaway state
                     if "KeyboardInterrupt" in str(exc):  # Ctrl-C inside the integrator
                         raise KeyboardInterrupt from None
-                    raise FloatingPointError(
-                        f"truth integrator failed at step {k + 1} (t = "
-                        f"{(k + 1) * exp.scenario['filter']['step_s']:.0f} s, u = {u:.4g}); the "
-                        f"tether has diverged ({str(exc).splitlines()[-1][:120]})"
-                    ) from None
+                    raise Divergence(k + 1, "truth", f"truth integrator failed (t = "
+                                     f"{(k + 1) * step_s:.0f} s, u = {u:.4g}): "
+                                     f"{str(exc).splitlines()[-1][:120]}") from None
                 if not np.all(np.isfinite(x_true)):
-                    raise FloatingPointError(
-                        f"truth state non-finite at step {k + 1} (t = "
-                        f"{(k + 1) * exp.scenario['filter']['step_s']:.0f} s); the tether has "
-                        "diverged"
-                    )
+                    raise Divergence(k + 1, "truth", f"truth state non-finite (t = "
+                                     f"{(k + 1) * step_s:.0f} s)")
             if stepper is not None:
                 stepper.predict(k + 1, [nu, u], exp.sqrt_q)
+                _check_estimate(k + 1, stepper.x, n_f)
             u_prev = u
             if bar is not None:
                 bar.update(1)
+    except NonFiniteFilterError as exc:
+        status = "diverged"
+        divergence = {"step": exc.step, "stage": exc.stage, "reason": str(exc)}
+    except Divergence as exc:
+        status = "diverged"
+        divergence = {"step": exc.step, "stage": exc.stage, "reason": exc.reason}
     finally:
         if bar is not None:
             bar.close()
+    if status != "ok":
+        rec = {key: value[:slot] for key, value in rec.items()}
+        samples = samples[:slot]
     wall = time.perf_counter() - start
     return RunResult(
         experiment=exp, step=np.asarray(samples), nu=np.asarray(samples) * h, **rec,
         fallback_count=len(stepper.fallback_steps) if stepper is not None else 0,
         update_count=len(stepper.update_steps) if stepper is not None else 0,
-        wall_seconds=wall,
+        wall_seconds=wall, backend=backend, status=status, divergence=divergence,
     )

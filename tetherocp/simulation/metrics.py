@@ -4,8 +4,16 @@
   that differ from the truth by multiples of 2π in an angle count as equal, and truth and
   filter models of different n are comparable: the tip and the tether midpoint (arc length
   L/2) of each model, in m.
-* "Mean absolute position error" is the mean over the samples of the Euclidean norm of the
-  position error, over the final ``metric_orbits`` orbits of the run.
+* "Mean absolute position error" has two readings, both reported over the final
+  ``metric_orbits`` orbits: ``*_error_mean_m``, the mean of the Euclidean norm of the
+  position error, and ``*_error_abs_mean_m``, the mean absolute value of the in-plane (y,
+  along-track) and out-of-plane (z) error components, the two coordinates the paper's
+  Figs. 18-24 plot ("only the in-plane and out-of-plane Cartesian coordinates are shown").
+  The paper's words support the second: "absolute" is the word it uses for the scalar
+  angle errors, and the position errors it shows are components. For Gaussian errors of
+  equal spread the norm reads about twice the component value (1.60 σ against 0.80 σ).
+* Filter consistency: mean NEES (eᵀ P⁻¹ e, expected nx for a consistent filter) and the
+  fraction of state errors within the 99 % bounds, over the same final orbits.
 * Angle errors are those of the tip line's canonical angles, wrapped into (−π, π]; the
   state errors checked against the filter's 99 % bounds are taken on the angle branch
   nearest the truth (e(θ + π, π − φ) = e(θ, φ)).
@@ -17,7 +25,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from tetherocp.simulation.angles import align_aliases, wrap
 from tetherocp.simulation.loop import RunResult
+
+__all__ = ["align_aliases", "compute_metrics", "current_convergence_orbits",
+           "deviation_per_orbit", "mapped", "positions", "wrap"]
 
 #: Threshold of the relative current deviation that counts as converged.
 CURRENT_TOLERANCE = 0.05
@@ -31,35 +43,6 @@ def mapped(fn, states: np.ndarray, out: int = 0) -> np.ndarray:
     if isinstance(res, tuple | list):
         res = res[out]
     return np.asarray(res).T
-
-
-def wrap(angle):
-    """Angles wrapped into (−π, π]."""
-    return -np.mod(-np.asarray(angle) + np.pi, 2 * np.pi) + np.pi
-
-
-def align_aliases(x_est: np.ndarray, x_true: np.ndarray, n: int) -> np.ndarray:
-    """Estimate states moved, segment by segment, to the angle branch nearest the truth.
-
-    e(θ + π, π − φ) = e(θ, φ): the two branches are the same tether, so a filter that
-    converged on the other branch has not erred. Angles are also wrapped to within π of
-    the truth.
-    """
-    est = np.array(x_est, dtype=float)
-    th, ph = slice(0, n), slice(n, 2 * n)
-    dth, dph = slice(2 * n, 3 * n), slice(3 * n, 4 * n)
-    alt = est.copy()
-    alt[:, th] += np.pi
-    alt[:, ph] = np.pi - alt[:, ph]
-    alt[:, dph] = -alt[:, dph]
-    for cand in (est, alt):
-        cand[:, : 2 * n] = x_true[:, : 2 * n] + wrap(cand[:, : 2 * n] - x_true[:, : 2 * n])
-    d_est = np.abs(est[:, th] - x_true[:, th]) + np.abs(est[:, ph] - x_true[:, ph])
-    d_alt = np.abs(alt[:, th] - x_true[:, th]) + np.abs(alt[:, ph] - x_true[:, ph])
-    use_alt = d_alt < d_est
-    for block in (th, ph, dth, dph):
-        est[:, block] = np.where(use_alt, alt[:, block], est[:, block])
-    return est
 
 
 def positions(result: RunResult) -> dict[str, np.ndarray]:
@@ -109,13 +92,20 @@ def compute_metrics(result: RunResult) -> dict[str, float]:
     exp = result.experiment
     run_cfg = exp.scenario["run"]
     orbits = result.nu / (2 * np.pi)
+    if orbits.size == 0:  # diverged before the first sample
+        return {"orbits": 0.0, "metric_orbits": 0.0, "wall_seconds": float(result.wall_seconds),
+                "fallbacks": float(result.fallback_count), "updates": float(result.update_count)}
     final = orbits >= orbits[-1] - run_cfg["metric_orbits"] - 1e-9
     pos = positions(result)
-    tip_err = np.linalg.norm(pos["tip_est"] - pos["tip_true"], axis=1)
-    mid_err = np.linalg.norm(pos["mid_est"] - pos["mid_true"], axis=1)
+    tip_diff, mid_diff = pos["tip_est"] - pos["tip_true"], pos["mid_est"] - pos["mid_true"]
+    tip_err = np.linalg.norm(tip_diff, axis=1)
+    mid_err = np.linalg.norm(mid_diff, axis=1)
     out = {
+        "metric_orbits": float(min(run_cfg["metric_orbits"], orbits[-1])),
         "tip_error_mean_m": float(np.mean(tip_err[final])),
         "midpoint_error_mean_m": float(np.mean(mid_err[final])),
+        "tip_error_abs_mean_m": float(np.mean(np.abs(tip_diff[final, 1:]))),
+        "midpoint_error_abs_mean_m": float(np.mean(np.abs(mid_diff[final, 1:]))),
         "tip_error_max_m": float(np.max(tip_err[final])),
         "fallbacks": float(result.fallback_count),
         "updates": float(result.update_count),
@@ -135,6 +125,8 @@ def compute_metrics(result: RunResult) -> dict[str, float]:
         out["phi_error_mean_deg"] = float(np.degrees(np.mean(np.abs(lib_err[final, 1]))))
         sigma = np.sqrt(result.p_diag)
         out["within_99_bounds"] = float(np.mean(np.abs(err[final]) <= BOUND_99 * sigma[final]))
+        out["nees_mean"] = float(np.mean(result.nees[final]))
+        out["nx"] = float(n * 4)
     if exp.reference is not None:
         ref = exp.reference
         ref_tip = mapped(ref.problem.model.tip, ref.interpolate(result.nu))

@@ -2,8 +2,12 @@
 
 Layout::
 
-    /                 attrs: schema, versions, created, problem (TOML), scenario (TOML),
-                      scenario_name, mode, truth_n, filter_n, step_s, measurement_interval_s
+    /                 attrs: schema, versions (package, git revision, CasADi, NumPy), created,
+                      problem (TOML), scenario (TOML with every override applied),
+                      overrides ("table.key=value" lines), backend, status ("ok" or
+                      "diverged"; a diverged run also has divergence_step,
+                      divergence_stage, divergence_reason), scenario_name, mode, truth_n,
+                      filter_n, step_s, measurement_interval_s
     /time             nu (rad), t_s (s), step
     /truth            x, tip_m, midpoint_m
     /estimate         x, p_diag, tip_m, midpoint_m, state_error (same n only)
@@ -36,6 +40,11 @@ def save_run(result: RunResult, path: str | Path) -> Path:
     unit = "1 (eps)" if exp.filter_model.kind == "dumbbell" else "A"
     with atomic_h5(path, RUN_SCHEMA, sc.problem.text) as f:
         f.attrs["scenario"] = sc.text
+        f.attrs["overrides"] = "\n".join(sc.overrides)
+        f.attrs["backend"] = result.backend
+        f.attrs["status"] = result.status
+        for key, value in result.divergence.items():
+            f.attrs[f"divergence_{key}"] = value
         f.attrs["scenario_name"] = sc.name
         f.attrs["mode"] = exp.mode
         f.attrs["control_unit"] = unit
