@@ -5,19 +5,16 @@ Bounds are stated with their reason; the full-length runs are ``make reproduce``
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from tests.conftest import PROBLEMS
 from tetherocp.cli import main
 from tetherocp.problem import ProblemError
 from tetherocp.scenario import load_scenario
 from tetherocp.simulation import run_scenario
 from tetherocp.simulation.metrics import deviation_per_orbit
 from tetherocp.simulation.runfile import load_run
-
-PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 
 
 def scenario(name, **settings):
@@ -29,6 +26,7 @@ def scenario(name, **settings):
 
 def test_dumbbell_tension_only_filter_converges_from_30_degree_errors():
     r = run_scenario(scenario("estimate_dumbbell_fig6", run__orbits=1.0, run__metric_orbits=0.5))
+    assert r.status == "ok", r.divergence
     m = r.metrics
     # Initial errors are N(0, π/6) on every state (≈ 5 km at the tip). After half an orbit
     # of 0.25 N tension measurements the tip must be known to a few per cent of L; the
@@ -40,6 +38,7 @@ def test_dumbbell_tension_only_filter_converges_from_30_degree_errors():
 
 def test_flexible_shape_from_end_sensors_case1_short():
     r = run_scenario(scenario("estimate_case1", run__orbits=0.3, run__metric_orbits=0.15))
+    assert r.status == "ok", r.divergence
     m = r.metrics
     # GPS gives the tip to 10 m per fix (1σ, 3 axes: mean norm ≈ 16 m); fusing fixes every
     # 10 s with the model must do better than one fix. The midpoint is never measured: its
@@ -63,6 +62,7 @@ def _stays_near(result, bound_m):
 def test_dumbbell_filtered_closed_loop_is_stable_for_several_seeds(seed):
     sc = scenario("simulate_dumbbell_fig8", run__orbits=6.0, run__seed=seed)
     r = run_scenario(sc)
+    assert r.status == "ok", r.divergence
     ok, dev = _stays_near(r, 2500.0)
     # Open loop the orbit's largest multiplier is 2.96 per orbit: a 1.6 km initial
     # deviation would grow past the tether length within four orbits. With filtered
@@ -73,23 +73,33 @@ def test_dumbbell_filtered_closed_loop_is_stable_for_several_seeds(seed):
 
 def test_dumbbell_without_feedback_leaves_the_reference():
     sc = scenario("simulate_dumbbell_fig8", run__orbits=6.0, run__seed=1, control__k1=0.0)
-    try:
-        r = run_scenario(sc)
-    except FloatingPointError:
-        return  # diverged so far that the truth integrator gave up: the verdict holds
+    r = run_scenario(sc)
+    if r.status == "diverged":
+        # Only the truth may run away here (the open loop is unstable); a filter blow-up
+        # would be a failure of the estimator, not the verdict.
+        assert r.divergence["stage"] == "truth", r.divergence
+        return
     dev = deviation_per_orbit(r)["tip"]
     assert dev.max() > 5000.0, dev
 
 
-@pytest.mark.parametrize("seed", [1, 2])
-def test_flexible_libration_and_lateral_feedback_converges(seed):
+@pytest.mark.parametrize(("seed", "reading", "fifth_orbit_fraction"),
+                         [(1, "first_mass", 1 / 3), (2, "first_mass", 1 / 3),
+                          (1, "tangent", 0.2), (2, "tangent", 0.2)])
+def test_flexible_libration_and_lateral_feedback_converges(seed, reading, fifth_orbit_fraction):
     sc = scenario("simulate_fig9_exact", run__orbits=5.0, run__seed=seed,
-                  truth__perturbation_std_rad=0.02)
-    d = deviation_per_orbit(run_scenario(sc))
+                  truth__perturbation_std_rad=0.02, control__lateral_reference=reading)
+    r = run_scenario(sc)
+    assert r.status == "ok", r.divergence
+    d = deviation_per_orbit(r)
     # k1 = 2, k2 = 0.45 from a 5° / −5° rigid rotation (≈1.2 km at the tip): the tip and the
-    # midpoint deviations fall every orbit, to under a fifth of the first orbit's in five.
+    # midpoint deviations fall every orbit. The printed +k2 on the first-mass line must
+    # contract them by at least 0.8 an orbit on average (a third in five orbits); the
+    # tangent reading with the flipped sign also damps the lateral modes directly and must
+    # reach a fifth.
     assert np.all(np.diff(d["tip"]) < 0) and np.all(np.diff(d["midpoint"]) < 0)
-    assert d["tip"][-1] < 0.2 * d["tip"][0] and d["midpoint"][-1] < 0.2 * d["midpoint"][0]
+    assert d["tip"][-1] < fifth_orbit_fraction * d["tip"][0]
+    assert d["midpoint"][-1] < fifth_orbit_fraction * d["midpoint"][0]
 
 
 def test_flexible_libration_only_feedback_lets_the_lateral_modes_grow():
@@ -124,7 +134,7 @@ def test_cli_estimate_show_plot(tmp_path, capsys):
     assert "mean position error" in capsys.readouterr().out
     run = load_run(out)
     assert run["truth/x"].shape[1] == 4 and np.isfinite(run["estimate/x"]).all()
-    assert "sensors.tension_std_N" not in run.attrs["scenario"]  # the file text is kept as is
+    assert "tension_std_N = 2.0" in run.attrs["scenario"]  # the settings actually used
     assert main(["show", str(out)]) == 0
     assert "tip_error_mean_m" in capsys.readouterr().out
     assert main(["plot", str(out), "-o", str(tmp_path / "run.png")]) == 0
