@@ -68,7 +68,15 @@ def lateral_sign(reference: str, sign: str = "auto") -> float:
 
 
 def lateral_energy(model: TetherModel, reference: str) -> ca.Function:
-    """The model's ℰ Function for a reading (``"first_mass"`` or ``"tangent"``)."""
+    """The model's ℰ Function for a reading.
+
+    Parameters
+    ----------
+    model : TetherModel
+        The model whose state the controller reads.
+    reference : str
+        ``"first_mass"`` or ``"tangent"`` (see the module notes).
+    """
     if reference == "first_mass":
         return model.first_mass_energy_rate
     if reference == "tangent":

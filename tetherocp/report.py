@@ -105,6 +105,9 @@ class Report:
             lines += ["", f"## {title}", ""] + table
         if self.notes:
             lines += ["", "## Notes", ""] + [f"- {n}" for n in self.notes]
+        discussion = self.out / "discussion.md"
+        if discussion.exists():  # the written account of the gaps, kept beside the report
+            lines += ["", discussion.read_text(encoding="utf-8").rstrip()]
         lines += ["", "## Figures", ""]
         for name, caption in self.figures:
             lines += [f"**{caption}**", "", f"![{caption}]({name})", ""]
@@ -335,8 +338,9 @@ DIVERGENCE = ("estimate_case1", "simulate_case4_filtered", "simulate_dumbbell_fi
 
 def divergence_rates(rep: Report) -> None:
     """Start-up divergences over 100 seeds (``tetherocp sweep``), literal and default start."""
-    from tetherocp.cli import main as cli_main
-    from tetherocp.sweep import load_results
+    from dataclasses import replace
+
+    from tetherocp.sweep import load_results, load_sweep, run_sweep
 
     print("divergence sweeps", flush=True)
     rows = []
@@ -346,9 +350,8 @@ def divergence_rates(rep: Report) -> None:
             sweep = f"sweep_divergence_{name}{variant}"
             out = rep.runs / f"{sweep}.h5"
             if not (rep.reuse and out.exists()):
-                args = ["sweep", str(PROBLEMS / f"{sweep}.toml"), "-o", str(out), "-q",
-                        "--backend", rep.backend, "--overwrite"]
-                cli_main(args)
+                spec = replace(load_sweep(PROBLEMS / f"{sweep}.toml"), backend=rep.backend)
+                run_sweep(spec, out, overwrite=True, progress=False)
             status = [s.decode() if isinstance(s, bytes) else str(s)
                       for s in load_results(out).table["status"]]
             row.append(f"{sum(s == 'diverged' for s in status)} / {len(status)}")
