@@ -90,6 +90,7 @@ def test_the_readings_differ_by_the_powers_of_h_they_claim():
     assert var["held_closed_form"][0] == pytest.approx(q_a * h**2 + q_r * h**4 / 4)
 
 
+@pytest.mark.slow
 def test_a_case1_filter_with_held_noise_matches_its_closed_form():
     sc = load_scenario(PROBLEMS / "estimate_case1.toml")
     sc = sc.with_value("run.orbits", 0.05).with_value("run.metric_orbits", 0.05)
@@ -134,6 +135,7 @@ def test_feedback_waits_for_the_warm_up():
     assert np.any(r.u[t >= 120.0] != r.u_ref[t >= 120.0])
 
 
+@pytest.mark.slow
 def test_saturation_uses_the_tethers_own_limits(tmp_path):
     problem = (PROBLEMS / "dumbbell_i25_eps1.2_var.toml").read_text()
     assert "max_eps" not in problem
@@ -150,6 +152,7 @@ def test_saturation_uses_the_tethers_own_limits(tmp_path):
     assert clipped.u.max() <= 1.3 + 1e-12 and clipped.u.min() >= 0.0
 
 
+@pytest.mark.slow
 def test_a_diverged_run_is_written_with_its_status_and_exits_1(tmp_path, capsys):
     out = tmp_path / "d.h5"
     # The paper's literal start (kinked chain, P0 = 100 Q) with Q added as a covariance of
@@ -184,6 +187,7 @@ def test_overrides_are_recorded_in_the_run_file(tmp_path):
     assert again["sensors"]["tension_std_N"] != 2.5  # the file on disk is untouched
 
 
+@pytest.mark.slow
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(min_value=0, max_value=2**31 - 1))
 def test_default_start_never_leaves_its_bounds_on_short_loops(seed):

@@ -24,6 +24,7 @@ def scenario(name, **settings):
     return sc
 
 
+@pytest.mark.slow
 def test_dumbbell_tension_only_filter_converges_from_30_degree_errors():
     r = run_scenario(scenario("estimate_dumbbell_fig6", run__orbits=1.0, run__metric_orbits=0.5))
     assert r.status == "ok", r.divergence
@@ -36,6 +37,7 @@ def test_dumbbell_tension_only_filter_converges_from_30_degree_errors():
     assert m["fallbacks"] == 0
 
 
+@pytest.mark.slow
 def test_flexible_shape_from_end_sensors_case1_short():
     r = run_scenario(scenario("estimate_case1", run__orbits=0.3, run__metric_orbits=0.15))
     assert r.status == "ok", r.divergence
@@ -47,6 +49,7 @@ def test_flexible_shape_from_end_sensors_case1_short():
     assert m["midpoint_error_mean_m"] < 50.0
 
 
+@pytest.mark.slow
 def test_truth_and_filter_of_different_resolution_case2_short():
     r = run_scenario(scenario("estimate_case2", run__orbits=0.2, run__metric_orbits=0.1))
     assert r.experiment.truth_model.n == 8 and r.experiment.filter_model.n == 4
@@ -58,6 +61,7 @@ def _stays_near(result, bound_m):
     return dev[-1] < bound_m, dev
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_dumbbell_filtered_closed_loop_is_stable_for_several_seeds(seed):
     sc = scenario("simulate_dumbbell_fig8", run__orbits=6.0, run__seed=seed)
@@ -71,6 +75,7 @@ def test_dumbbell_filtered_closed_loop_is_stable_for_several_seeds(seed):
     assert r.metrics["within_99_bounds"] > 0.95
 
 
+@pytest.mark.slow
 def test_dumbbell_without_feedback_leaves_the_reference():
     sc = scenario("simulate_dumbbell_fig8", run__orbits=6.0, run__seed=1, control__k1=0.0)
     r = run_scenario(sc)
@@ -83,6 +88,7 @@ def test_dumbbell_without_feedback_leaves_the_reference():
     assert dev.max() > 5000.0, dev
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("seed", "reading", "fifth_orbit_fraction"),
                          [(1, "first_mass", 1 / 3), (2, "first_mass", 1 / 3),
                           (1, "tangent", 0.2), (2, "tangent", 0.2)])
@@ -102,6 +108,7 @@ def test_flexible_libration_and_lateral_feedback_converges(seed, reading, fifth_
     assert d["midpoint"][-1] < fifth_orbit_fraction * d["midpoint"][0]
 
 
+@pytest.mark.slow
 def test_flexible_libration_only_feedback_lets_the_lateral_modes_grow():
     sc = scenario("simulate_fig9_libration_only", run__orbits=12.0)
     d = deviation_per_orbit(run_scenario(sc))

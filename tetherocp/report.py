@@ -398,6 +398,57 @@ def lateral_readings(rep: Report) -> None:
               ["scenario", "ℰ reading", "tip, m", "midpoint, m", "bow, m", "peak |u|"], rows)
 
 
+def closed_loop_multipliers(rep: Report) -> None:
+    """Floquet multipliers of the Fig. 9 orbit under continuous energy-rate feedback.
+
+    On the reference orbit E = E_ref and ℰ = ℰ_ref, so u = u_ref and the orbit is also a
+    periodic orbit of the closed loop x' = f(x, ν, u(x, ν)). Its largest multiplier is the
+    growth per orbit of the worst disturbance: the evidence for how fast Fig. 10's lateral
+    modes can grow, and for which gains and readings damp them.
+    """
+    import casadi as ca
+
+    from tetherocp.periodic.floquet import floquet_multipliers, monodromy_by_integration
+    from tetherocp.simulation import build_experiment
+
+    print("closed-loop multipliers (Figs. 10-14)", flush=True)
+    rows = []
+    cases = (("open loop (k1 = k2 = 0)", 0.0, 0.0, "first_mass"),
+             ("libration only, k1 = 2 (Fig. 10)", 2.0, 0.0, "first_mass"),
+             ("k1 = 2, k2 = 0.45, ℰ `first_mass`, +k2 (Figs. 11-14)", 2.0, 0.45, "first_mass"),
+             ("k1 = 2, k2 = 0.45, ℰ `tangent`, −k2", 2.0, 0.45, "tangent"))
+    base = rep.scenario("simulate_fig9_exact")
+    for label, k1, k2, reading in cases:
+        sc = base.with_value("control.lateral_reference", reading)
+        exp = build_experiment(sc)
+        model, ctrl = exp.truth_model, exp.controller.function
+        x, nu = ca.SX.sym("x", model.nx), ca.SX.sym("nu")
+        u = ctrl(x, nu, ca.DM([k1, k2]))
+        rhs = ca.Function("closed_loop", [x, nu, ca.SX.sym("p", 0)], [model.rhs(x, nu, u)])
+        mono = monodromy_by_integration(rhs, exp.reference.x[0], rtol=1e-11, atol=1e-11)
+        mu = np.abs(floquet_multipliers(mono))
+        rows.append([label, f"{mu.max():.4f}", f"{np.sort(mu)[-2]:.4f}",
+                     f"{np.log(1e3) / np.log(mu.max()):.1f}" if mu.max() > 1 else "never"])
+    rep.table("Floquet multipliers of the Fig. 9 orbit under continuous feedback",
+              ["feedback", "max |μ|", "second |μ|", "orbits to grow 1000×"], rows)
+
+
+def libration_only_disturbance(rep: Report) -> None:
+    """Fig. 10 from three initial disturbances: when the lateral growth shows depends on how
+    much of the disturbance is in the lateral modes at the start."""
+    print("libration-only feedback vs initial disturbance (Fig. 10)", flush=True)
+    rows = []
+    for std in (0.0, 0.02, 0.1):
+        result, path = rep.run("simulate_fig9_libration_only", tag=f"fig10_perturbation{std:g}",
+                               truth__perturbation_std_rad=std, run__orbits=8.0)
+        run = load_run(path)
+        mid = _per_orbit(run, "midpoint")
+        rows.append([f"5° / −5° rotation + N(0, {std:g} rad) on every state",
+                     " / ".join(f"{v:.0f}" for v in mid), int(np.argmin(mid)) + 1])
+    rep.table("Fig. 10: midpoint deviation per orbit (m) against the initial disturbance",
+              ["initial disturbance", "orbits 1 … 8", "orbit of the minimum"], rows)
+
+
 SECTIONS = {
     "orbits": orbits_section,
     "dumbbell-estimation": dumbbell_estimation,
@@ -408,6 +459,8 @@ SECTIONS = {
     "noise-readings": noise_readings,
     "divergence": divergence_rates,
     "lateral-readings": lateral_readings,
+    "closed-loop-multipliers": closed_loop_multipliers,
+    "fig10-disturbance": libration_only_disturbance,
 }
 
 

@@ -10,7 +10,7 @@ Layout::
                       filter_n, step_s, measurement_interval_s
     /time             nu (rad), t_s (s), step
     /truth            x, tip_m, midpoint_m
-    /estimate         x, p_diag, tip_m, midpoint_m, state_error (same n only)
+    /estimate         x, p_diag, tip_m, midpoint_m, state_error and nees (same n only)
     /control          u, u_ref  (attr unit: "1 (eps)" or "A")
     /measurements     y (NaN rows where nothing was fused)
     /reference        x, tip_m, midpoint_m (when the run has a reference orbit)
@@ -71,6 +71,8 @@ def save_run(result: RunResult, path: str | Path) -> Path:
             err = align_aliases(result.x_est, result.x_true, exp.filter_model.n) - result.x_true
             ds = g.create_dataset("state_error", data=err, **_GZIP)
             ds.attrs["note"] = "estimate - truth on the angle branch nearest the truth"
+            g.create_dataset("nees", data=result.nees, **_GZIP).attrs["note"] = (
+                "normalised estimation error squared, e^T P^-1 e (expected: nx)")
         g = f.create_group("control")
         g.create_dataset("u", data=result.u).attrs["unit"] = unit
         g.create_dataset("u_ref", data=result.u_ref).attrs["unit"] = unit
