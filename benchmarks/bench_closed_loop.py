@@ -102,8 +102,8 @@ def onboard_loop(exp, backend: str):
     controller advanced by one onboard-step call per step (OnboardStepper): what loop.py
     would run with that change. Returns (estimates and controls at the record steps,
     wall time of the loop, s); bit-identical to loop.run (tests/test_backends.py)."""
-    from tetherocp.codegen.closed_loop import OnboardStepper
     from tetherocp.kernel import kernel_for
+    from tetherocp.onboard.step import OnboardStepper
 
     stepper = OnboardStepper(exp, backend)
     measure = kernel_for(exp.truth_model.measure, backend)

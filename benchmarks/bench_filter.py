@@ -167,8 +167,8 @@ def run_filterpy(exp, nu, eps, measured, Y):
 
 def bench_dumbbell(orbits: float, repeat: int):
     from tetherocp.codegen import compiled
-    from tetherocp.codegen.closed_loop import onboard_steps_function
     from tetherocp.kernel import Kernel
+    from tetherocp.onboard.step import onboard_steps_function
 
     exp, nu, x_true, eps, measured, Y = dumbbell_problem(orbits)
     rhs_np, _, measure_np = numpy_dumbbell(exp.filter_model.params)

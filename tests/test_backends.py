@@ -19,12 +19,12 @@ import pytest
 
 from tests.conftest import PROBLEMS
 from tetherocp.codegen import compiled, find_compiler
-from tetherocp.codegen.closed_loop import (
+from tetherocp.kernel import Kernel, kernel_for
+from tetherocp.onboard.step import (
     OnboardStepper,
     onboard_step_function,
     onboard_steps_function,
 )
-from tetherocp.kernel import Kernel, kernel_for
 from tetherocp.problem import load_problem
 from tetherocp.scenario import load_scenario
 from tetherocp.simulation import build_experiment, run, run_scenario

@@ -34,12 +34,12 @@ PACKAGE = ROOT / "tetherocp"
 # modules move.
 UNDOCUMENTED_MODULES = {
     "tetherocp.cli",
-    "tetherocp.codegen.cli",
     "tetherocp.estimation.cholesky",
     "tetherocp.io",
     "tetherocp.models.base",
     "tetherocp.models.dumbbell",
     "tetherocp.models.flexible",
+    "tetherocp.onboard.cli",
     "tetherocp.periodic.orbit",
     "tetherocp.plots",
     "tetherocp.problem",

@@ -19,10 +19,9 @@ from tests.conftest import ROOT
 PACKAGE = ROOT / "tetherocp"
 
 # From the bottom up; a module belongs to the first layer with a matching pattern. A folder
-# holds one layer, so the patterns name folders and top-level modules. Two folders still
-# hold two layers each: codegen/ also holds the onboard step and the C export (and their
-# command), and periodic/ also holds the tether orbits (orbit, continuation, family); their
-# layers have no folder of their own yet.
+# holds one layer, so the patterns name folders and top-level modules. One folder still
+# holds two layers: periodic/ also holds the tether orbits (orbit, continuation, family),
+# whose layer has no folder of its own yet.
 LAYERS = [
     ("base", ["tetherocp.constants", "tetherocp.io", "tetherocp.provenance", "tetherocp.data",
               "tetherocp.fourier", "tetherocp.plots", "tetherocp.problems", "tetherocp.solutions"]),
@@ -34,21 +33,16 @@ LAYERS = [
                                             "tetherocp.periodic.*"]),
     ("tether orbits", []),
     ("simulation", ["tetherocp.simulation", "tetherocp.simulation.*"]),
-    ("onboard step and C export", []),
+    ("onboard step and C export", ["tetherocp.onboard", "tetherocp.onboard.*"]),
     ("sweeps, report, demo", ["tetherocp.sweep", "tetherocp.sweep.*", "tetherocp.report",
                               "tetherocp.demo"]),
     ("cli", ["tetherocp.cli"]),
 ]
 
-# Imports that run up the layers today (importer, imported): the onboard step, the C export
-# and the codegen command need a built experiment, but live in the codegen back end's
-# folder. Each is to be removed by moving code, not by editing this list; the test fails
-# when one has gone, so that its entry is deleted and cannot come back unnoticed.
-KNOWN_UPWARD = {
-    ("tetherocp.codegen.cli", "tetherocp.simulation"),
-    ("tetherocp.codegen.closed_loop", "tetherocp.estimation"),
-    ("tetherocp.codegen.onboard", "tetherocp.simulation"),
-}
+# Imports that run up the layers today (importer, imported). Each is to be removed by moving
+# code, not by editing this list; the test fails when one has gone, so that its entry is
+# deleted and cannot come back unnoticed.
+KNOWN_UPWARD: set[tuple[str, str]] = set()
 
 
 def _module_name(path) -> str:

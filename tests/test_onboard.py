@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from tests.conftest import PROBLEMS
-from tetherocp.codegen.cli import add_parser, cmd_codegen
-from tetherocp.codegen.onboard import export_onboard, mark_unused_parameters
+from tetherocp.onboard.cli import add_parser, cmd_codegen
+from tetherocp.onboard.export import export_onboard, mark_unused_parameters
 from tetherocp.problem import ProblemError
 from tetherocp.scenario import load_scenario
 from tetherocp.simulation import build_experiment, run

@@ -468,7 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "their names without a path; a path that exists wins.")
     p.set_defaults(func=_cmd_problems)
 
-    from tetherocp.codegen.cli import add_parser as add_codegen_parser
+    from tetherocp.onboard.cli import add_parser as add_codegen_parser
     from tetherocp.sweep.cli import add_parser as add_sweep_parser
 
     add_sweep_parser(sub)

@@ -4,9 +4,9 @@
 >>> lib = compile_functions([f1, f2], name="closed_loop", flags=("-O3",))  # doctest: +SKIP
 >>> lib["f1_name"](x)  # doctest: +SKIP
 
-See :mod:`tetherocp.codegen.compile` for the cache layout and its guarantees,
-:mod:`tetherocp.codegen.closed_loop` for the one-Function onboard step and
-:mod:`tetherocp.codegen.onboard` for the standalone C export.
+See :mod:`tetherocp.codegen.compile` for the cache layout and its guarantees. The
+one-Function onboard step and the standalone C export are built from an experiment, so
+they live in the layer above the simulation, :mod:`tetherocp.onboard`.
 """
 
 from tetherocp.codegen.compile import (

@@ -19,7 +19,7 @@ compiler and nothing else (no Python, no CasADi runtime, no allocation)::
 Generated Functions (all with CasADi's calling convention ``f(arg, res, iw, w, mem)``):
 
 ``onboard_step``
-    :func:`tetherocp.codegen.closed_loop.onboard_step_function`: filter update if a
+    :func:`tetherocp.onboard.step.onboard_step_function`: filter update if a
     measurement is present, controller, filter predict.
 ``onboard_control``
     ``(x, nu, gains) -> u``: the controller alone (the reference law in open loop).
@@ -48,8 +48,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from tetherocp.codegen.closed_loop import onboard_step_function
 from tetherocp.codegen.compile import codegen_form
+from tetherocp.onboard.step import onboard_step_function
 from tetherocp.problem import Problem, ProblemError, load_problem
 from tetherocp.scenario import Scenario, load_scenario
 

@@ -57,8 +57,8 @@ def cmd_codegen(args) -> int:
     if args.onboard:
         if not args.output:
             raise ProblemError("tetherocp codegen --onboard needs -o DIR")
-        from tetherocp.codegen.onboard import FILES, export_onboard
         from tetherocp.io import check_output_dir
+        from tetherocp.onboard.export import FILES, export_onboard
 
         # Before the (long) export: a folder that cannot take the files fails at once.
         check_output_dir(args.output, FILES, [("input file", args.file)])
