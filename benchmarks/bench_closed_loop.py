@@ -69,7 +69,7 @@ def best_per_call(fn, calls: int, repeat: int = 5) -> float:
 def step_breakdown(exp) -> dict:
     """Time of each compiled kernel call at the initial state, s."""
     from tetherocp.codegen import compiled
-    from tetherocp.kernel import Kernel
+    from tetherocp.codegen.kernel import Kernel
     from tetherocp.simulation.truth import TruthStepper
 
     x, S, nu, u = exp.x_est0, exp.s0, 0.0, float(exp.reference_law(0.0))
@@ -102,7 +102,7 @@ def onboard_loop(exp, backend: str):
     controller advanced by one onboard-step call per step (OnboardStepper): what loop.py
     would run with that change. Returns (estimates and controls at the record steps,
     wall time of the loop, s); bit-identical to loop.run (tests/test_backends.py)."""
-    from tetherocp.kernel import kernel_for
+    from tetherocp.codegen.kernel import kernel_for
     from tetherocp.onboard.step import OnboardStepper
 
     stepper = OnboardStepper(exp, backend)

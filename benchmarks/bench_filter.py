@@ -113,7 +113,7 @@ def tip_error(exp, x_est, x_true, rows) -> float:
 
 def run_srukf(exp, nu, eps, measured, Y, backend):
     """The Python-loop filter (update if measured, then predict); returns estimates, time."""
-    from tetherocp.kernel import kernel_for
+    from tetherocp.codegen.kernel import kernel_for
 
     predict = kernel_for(exp.ukf.predict, backend)
     update = kernel_for(exp.ukf.update, backend)
@@ -167,7 +167,7 @@ def run_filterpy(exp, nu, eps, measured, Y):
 
 def bench_dumbbell(orbits: float, repeat: int):
     from tetherocp.codegen import compiled
-    from tetherocp.kernel import Kernel
+    from tetherocp.codegen.kernel import Kernel
     from tetherocp.onboard.step import onboard_steps_function
 
     exp, nu, x_true, eps, measured, Y = dumbbell_problem(orbits)
@@ -249,7 +249,7 @@ def bench_dumbbell(orbits: float, repeat: int):
 # ------------------------------------------------------------------------ flexible n8
 def bench_flexible(repeat: int):
     from tetherocp.codegen import compile_functions
-    from tetherocp.kernel import Kernel
+    from tetherocp.codegen.kernel import Kernel
     from tetherocp.scenario import load_scenario
     from tetherocp.simulation import build_experiment
 

@@ -9,8 +9,8 @@ one process, and every orbit is judged the same way: its start point is integrat
 one period with CVODES at rtol = atol = 1e-12 (:func:`tetherocp.models.propagate`) and
 the table shows ``max |x(2 pi) - x(0)|``. Peers get their best configuration: the
 ``solve_bvp`` right-hand side and its exact Jacobian are one mapped CasADi Function over
-the mesh, evaluated through preallocated buffers (:class:`tetherocp.kernel.Kernel`), and
-shooting uses the accurate propagator directly. Quick runs are timed as the best of
+the mesh, evaluated through preallocated buffers (:class:`tetherocp.codegen.Kernel`),
+and shooting uses the accurate propagator directly. Quick runs are timed as the best of
 three (for every method alike); wall and CPU seconds are both printed because the
 machine may be shared (wall > CPU then).
 
@@ -32,7 +32,7 @@ from scipy.integrate import solve_bvp
 from scipy.optimize import root
 
 import tetherocp
-from tetherocp.kernel import Kernel
+from tetherocp.codegen.kernel import Kernel
 from tetherocp.models import propagate
 from tetherocp.periodic import orbit as orbit_api
 from tetherocp.periodic.family import family_parameters

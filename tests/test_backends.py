@@ -19,7 +19,7 @@ import pytest
 
 from tests.conftest import PROBLEMS
 from tetherocp.codegen import compiled, find_compiler
-from tetherocp.kernel import Kernel, kernel_for
+from tetherocp.codegen.kernel import Kernel, kernel_for
 from tetherocp.onboard.step import (
     OnboardStepper,
     onboard_step_function,

@@ -4,7 +4,8 @@
 >>> lib = compile_functions([f1, f2], name="closed_loop", flags=("-O3",))  # doctest: +SKIP
 >>> lib["f1_name"](x)  # doctest: +SKIP
 
-See :mod:`tetherocp.codegen.compile` for the cache layout and its guarantees. The
+See :mod:`tetherocp.codegen.compile` for the cache layout and its guarantees, and
+:mod:`tetherocp.codegen.kernel` for evaluating a Function on NumPy buffers. The
 one-Function onboard step and the standalone C export are built from an experiment, so
 they live in the layer above the simulation, :mod:`tetherocp.onboard`.
 """
@@ -26,6 +27,7 @@ from tetherocp.codegen.compile import (
     find_compiler,
     select,
 )
+from tetherocp.codegen.kernel import Kernel, kernel_for
 
 __all__ = [
     "DEFAULT_BACKEND",
@@ -35,6 +37,7 @@ __all__ = [
     "CompiledLibrary",
     "CompilerError",
     "CompilerUnavailable",
+    "Kernel",
     "StructuredFunction",
     "cache_dir",
     "codegen_form",
@@ -42,5 +45,6 @@ __all__ = [
     "expand_exactly",
     "compiled",
     "find_compiler",
+    "kernel_for",
     "select",
 ]

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tetherocp.kernel import Kernel, kernel_for
+from tetherocp.codegen.kernel import Kernel, kernel_for
 
 __all__ = ["FilterResult", "FilterStepper", "NonFiniteFilterError", "run_filter"]
 

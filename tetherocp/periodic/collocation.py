@@ -150,7 +150,7 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sps
 
-from tetherocp.kernel import Kernel
+from tetherocp.codegen.kernel import Kernel
 
 from .lgl import barycentric_interpolate, interpolation_matrix, lgl
 

@@ -12,7 +12,7 @@ import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from tetherocp.kernel import Kernel
+from tetherocp.codegen.kernel import Kernel
 
 __all__ = ["floquet_exponents", "floquet_multipliers", "monodromy_by_integration"]
 

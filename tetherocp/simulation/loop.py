@@ -26,8 +26,8 @@ import numpy as np
 from scipy.linalg import solve_triangular
 
 from tetherocp.codegen import Backend
+from tetherocp.codegen.kernel import kernel_for
 from tetherocp.estimation import FilterStepper, NonFiniteFilterError
-from tetherocp.kernel import kernel_for
 from tetherocp.simulation.angles import align_aliases
 from tetherocp.simulation.experiment import Experiment
 

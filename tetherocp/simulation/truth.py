@@ -25,7 +25,7 @@ import math
 import casadi as ca
 import numpy as np
 
-from tetherocp.kernel import Kernel
+from tetherocp.codegen.kernel import Kernel
 
 __all__ = ["TruthStepper"]
 
