@@ -33,10 +33,10 @@ from scipy.optimize import root
 
 import tetherocp
 from tetherocp.codegen.kernel import Kernel
+from tetherocp.collocation.floquet import floquet_multipliers, monodromy_by_integration
 from tetherocp.models import propagate
 from tetherocp.periodic import orbit as orbit_api
 from tetherocp.periodic.family import family_parameters
-from tetherocp.periodic.floquet import floquet_multipliers, monodromy_by_integration
 
 ROOT = Path(__file__).resolve().parent.parent
 PERIOD = 2.0 * np.pi

@@ -19,9 +19,7 @@ from tests.conftest import ROOT
 PACKAGE = ROOT / "tetherocp"
 
 # From the bottom up; a module belongs to the first layer with a matching pattern. A folder
-# holds one layer, so the patterns name folders and top-level modules. One folder still
-# holds two layers: periodic/ also holds the tether orbits (orbit, continuation, family),
-# whose layer has no folder of its own yet.
+# holds one layer, so the patterns name folders and top-level modules.
 LAYERS = [
     ("base", ["tetherocp.constants", "tetherocp.io", "tetherocp.provenance", "tetherocp.data",
               "tetherocp.fourier", "tetherocp.plots", "tetherocp.problems", "tetherocp.solutions"]),
@@ -29,9 +27,9 @@ LAYERS = [
     ("settings", ["tetherocp.problem", "tetherocp.scenario"]),
     ("codegen back end", ["tetherocp.codegen", "tetherocp.codegen.*", "tetherocp.kernel"]),
     ("control, estimation, periodic core", ["tetherocp.control", "tetherocp.estimation",
-                                            "tetherocp.estimation.*", "tetherocp.periodic",
-                                            "tetherocp.periodic.*"]),
-    ("tether orbits", []),
+                                            "tetherocp.estimation.*", "tetherocp.collocation",
+                                            "tetherocp.collocation.*"]),
+    ("tether orbits", ["tetherocp.periodic", "tetherocp.periodic.*"]),
     ("simulation", ["tetherocp.simulation", "tetherocp.simulation.*"]),
     ("onboard step and C export", ["tetherocp.onboard", "tetherocp.onboard.*"]),
     ("sweeps, report, demo", ["tetherocp.sweep", "tetherocp.sweep.*", "tetherocp.report",

@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.polynomial import legendre as leg
 
-from tetherocp.periodic.lgl import (
+from tetherocp.collocation.lgl import (
     barycentric_interpolate,
     barycentric_weights,
     interpolation_matrix,

@@ -408,7 +408,7 @@ def closed_loop_multipliers(rep: Report) -> None:
     """
     import casadi as ca
 
-    from tetherocp.periodic.floquet import floquet_multipliers, monodromy_by_integration
+    from tetherocp.collocation.floquet import floquet_multipliers, monodromy_by_integration
     from tetherocp.simulation import build_experiment
 
     print("closed-loop multipliers (Figs. 10-14)", flush=True)

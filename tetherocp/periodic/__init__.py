@@ -1,11 +1,11 @@
-"""Periodic orbits of forced systems: LGL collocation, monodromy, Floquet multipliers.
+"""Periodic libration orbits of the tethers: solve, load, continuation, families.
 
-Model-agnostic core: everything imported here works for any CasADi right-hand side
-``(x[nx], nu[1], p[n_param]) -> xdot[nx]`` with a fixed forcing period in ``nu``.
-
-The tether orbits of a problem are in :mod:`tetherocp.periodic.orbit`; its public names
-are also reachable from here, imported on first use (the tether layer sits above this
-core and takes longer to import)::
+The tether-orbit layer, built on the model-agnostic core :mod:`tetherocp.collocation`
+(LGL collocation, monodromy, Floquet multipliers), whose public names are re-exported
+here. The orbits of a problem are in :mod:`tetherocp.periodic.orbit`, continuation in
+:mod:`tetherocp.periodic.continuation` and the problem families in
+:mod:`tetherocp.periodic.family`. The orbit names are also reachable from here, imported
+on first use (the orbit module takes longer to import)::
 
     orbit = tetherocp.periodic.solve(problem, nodes=150)     # PeriodicOrbit
     orbit = tetherocp.periodic.load("solutions/flexible_n8_fig9.h5")
@@ -13,18 +13,21 @@ core and takes longer to import)::
 ``load_orbit`` is the same function as ``load``, named for what it loads.
 """
 
-from .collocation import CollocationResult, PeriodicCollocation
-from .floquet import floquet_exponents, floquet_multipliers, monodromy_by_integration
-from .lgl import (
+from tetherocp.collocation import (
+    CollocationResult,
     LGLGrid,
+    PeriodicCollocation,
     barycentric_interpolate,
     barycentric_weights,
+    floquet_exponents,
+    floquet_multipliers,
     interpolation_matrix,
     lgl,
     lgl_barycentric_weights,
     lgl_diff_matrix,
     lgl_nodes,
     lgl_weights,
+    monodromy_by_integration,
 )
 
 __all__ = [
@@ -42,7 +45,7 @@ __all__ = [
     "lgl_nodes",
     "lgl_weights",
     "monodromy_by_integration",
-    # The tether-orbit layer, imported on first use (see __getattr__).
+    # The orbit module, imported on first use (see __getattr__).
     "PeriodicOrbit",
     "SolveError",
     "Stability",
@@ -57,7 +60,8 @@ _ORBIT_NAMES = {"PeriodicOrbit": "PeriodicOrbit", "SolveError": "SolveError",
 
 
 def __getattr__(name: str):
-    # Lazy, so importing the model-agnostic core never pulls in the tether layer above it.
+    # Lazy: importing this package for the core names or the families does not import
+    # the orbit module and all it needs.
     if name in _ORBIT_NAMES:
         from tetherocp.periodic import orbit
 

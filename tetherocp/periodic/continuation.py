@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg as sla
 
+from tetherocp.collocation.floquet import floquet_multipliers
 from tetherocp.io import atomic_h5, open_h5
 from tetherocp.periodic.family import family_parameters, parameter_index
-from tetherocp.periodic.floquet import floquet_multipliers
 from tetherocp.periodic.orbit import (
     PERIOD,
     PeriodicOrbit,

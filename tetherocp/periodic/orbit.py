@@ -1,7 +1,7 @@
 """Periodic libration orbits of a problem: solve, check stability, store and load.
 
 ``solve(problem)`` finds the 2π-periodic orbit of the problem's forced model by LGL
-collocation (:mod:`tetherocp.periodic.collocation`), computes its monodromy matrix from the
+collocation (:mod:`tetherocp.collocation`), computes its monodromy matrix from the
 collocated variational equation and, independently, by integrating the variational
 equations along the orbit, and returns a :class:`PeriodicOrbit`. ``save``/``load`` keep it
 in a self-describing HDF5 file (README, "HDF5 format").
@@ -16,10 +16,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from tetherocp.collocation.floquet import floquet_multipliers, monodromy_by_integration
+from tetherocp.collocation.transcription import CollocationResult, PeriodicCollocation
 from tetherocp.io import FileFormatError, atomic_h5, ipopt_version, open_h5, read_array
-from tetherocp.periodic.collocation import CollocationResult, PeriodicCollocation
 from tetherocp.periodic.family import family_parameters, family_rhs, structure_key
-from tetherocp.periodic.floquet import floquet_multipliers, monodromy_by_integration
 from tetherocp.problem import Problem, ProblemError, parse_problem
 
 ORBIT_SCHEMA = "tetherocp.orbit/1"
@@ -130,7 +130,7 @@ class PeriodicOrbit:
         numpy.ndarray
             Shape (K, nx).
         """
-        from tetherocp.periodic.lgl import barycentric_interpolate
+        from tetherocp.collocation.lgl import barycentric_interpolate
 
         nu = np.mod(np.atleast_1d(np.asarray(nu, dtype=float)), PERIOD)
         return barycentric_interpolate(self.tau, self.x, nu / np.pi - 1.0)
@@ -212,7 +212,7 @@ def solve(problem: Problem, nodes: int = 150, guess=None, solver: str | None = N
         and, if that fails, continues the current from zero in ``homotopy_steps`` steps;
         a stored orbit (object or HDF5 path, interpolated to the new nodes); or states.
     solver : str, optional
-        Back end of :class:`~tetherocp.periodic.collocation.PeriodicCollocation`.
+        Back end of :class:`~tetherocp.collocation.PeriodicCollocation`.
     stability : tuple of str
         Monodromy methods to compute: ``"collocation"`` and/or ``"integration"``.
     homotopy_steps : int

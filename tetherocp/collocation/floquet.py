@@ -1,7 +1,7 @@
 """Floquet multipliers, and the monodromy by integrating the variational equations.
 
 :func:`monodromy_by_integration` is the independent check of the collocated monodromy
-(:meth:`tetherocp.periodic.PeriodicCollocation.monodromy`): it shares only the model
+(:meth:`tetherocp.collocation.PeriodicCollocation.monodromy`): it shares only the model
 Function with it and integrates ``x' = f(x, nu, p)``, ``Phi' = A(x, nu, p) Phi``,
 ``Phi(0) = I`` over one period with an adaptive integrator.
 """

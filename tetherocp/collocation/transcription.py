@@ -151,8 +151,7 @@ import scipy.linalg as sla
 import scipy.sparse as sps
 
 from tetherocp.codegen.kernel import Kernel
-
-from .lgl import barycentric_interpolate, interpolation_matrix, lgl
+from tetherocp.collocation.lgl import barycentric_interpolate, interpolation_matrix, lgl
 
 __all__ = ["CollocationResult", "PeriodicCollocation", "lobatto_integration_matrix"]
 
