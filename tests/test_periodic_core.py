@@ -219,7 +219,7 @@ W_RESOLVED = [0.37, 1.73, 7.3, 19.9, 27.6]
 
 def test_lobatto_integration_matrix_is_exact():
     from tetherocp.collocation.lgl import lgl
-    from tetherocp.collocation.transcription import lobatto_integration_matrix
+    from tetherocp.collocation.monodromy import lobatto_integration_matrix
 
     tau, q = lobatto_integration_matrix(10)
     np.testing.assert_array_equal(tau, lgl(10).tau)
@@ -387,7 +387,7 @@ def test_dropping_node0_rows_makes_newton_and_monodromy_consistent():
 
 
 def test_gmres_several_right_hand_sides():
-    from tetherocp.collocation.transcription import _gmres
+    from tetherocp.collocation.krylov import _gmres
 
     rng = np.random.default_rng(0)
     a = 3 * np.eye(60) + rng.standard_normal((60, 60)) / 8
