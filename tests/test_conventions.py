@@ -34,7 +34,7 @@ PACKAGE = ROOT / "tetherocp"
 # modules move.
 UNDOCUMENTED_MODULES = {
     "tetherocp.cli",
-    "tetherocp.estimation.cholesky",
+    "tetherocp.estimation.factorizations",
     "tetherocp.io",
     "tetherocp.models.base",
     "tetherocp.models.dumbbell",

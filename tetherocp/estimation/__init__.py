@@ -10,14 +10,14 @@ run_filter
     Plain-Python multi-rate driver around a :class:`SquareRootUKF`.
 """
 
-from tetherocp.estimation.runner import (
+from tetherocp.estimation.sigma import SigmaPoints, SigmaWeights
+from tetherocp.estimation.srukf import SquareRootUKF
+from tetherocp.estimation.stepper import (
     FilterResult,
     FilterStepper,
     NonFiniteFilterError,
     run_filter,
 )
-from tetherocp.estimation.sigma import SigmaPoints, SigmaWeights
-from tetherocp.estimation.srukf import SquareRootUKF
 
 __all__ = [
     "FilterResult",

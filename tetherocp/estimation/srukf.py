@@ -40,8 +40,8 @@ Design choices (see also the class docstring):
 
 Structure (for C): each Function is built as an MX graph -- the model mapped over the
 sigma points (a loop in C), the QR and rank-1 up/downdates as small SX kernels applied
-column by column (:mod:`tetherocp.estimation.cholesky`), the fallback as a lazy branch (a
-``Function.if_else``: evaluated only when taken). With ``expand=True`` the public Function
+column by column (:mod:`tetherocp.estimation.factorizations`), the fallback as a lazy
+branch (a ``Function.if_else``: evaluated only when taken). With ``expand=True`` the public Function
 is that graph's exact SX expansion (the VM's fastest form), carrying a form to generate C
 from (:class:`tetherocp.codegen.StructuredFunction`): the graph itself for large filters,
 for small ones the flat arithmetic with the lazy fallback. All forms perform the same
@@ -57,7 +57,7 @@ import casadi as ca
 import numpy as np
 
 from tetherocp.codegen.compile import StructuredFunction, expand_exactly
-from tetherocp.estimation.cholesky import (
+from tetherocp.estimation.factorizations import (
     DEFAULT_RTOL,
     chol,
     cholupdate,
@@ -405,7 +405,7 @@ class SquareRootUKF:
         MX-only operations (e.g. an integrator); the kernels are SX either way.
     rtol : float, default 1e-12
         Positive-definiteness margin of downdates and Cholesky pivots (see
-        :data:`tetherocp.estimation.cholesky.DEFAULT_RTOL`). Raising it (e.g. to 0.5)
+        :data:`tetherocp.estimation.factorizations.DEFAULT_RTOL`). Raising it (e.g. to 0.5)
         forces the fallback path, which tests use.
 
     Attributes

@@ -1,4 +1,4 @@
-"""Unit tests of the symbolic square-root linear algebra (tetherocp.estimation.cholesky).
+"""Unit tests of the symbolic square-root linear algebra (tetherocp.estimation.factorizations).
 
 Every routine is compiled once per size into a casadi.Function and compared with NumPy on
 hypothesis-generated matrices. Matrices are drawn from a seed plus a conditioning
@@ -16,7 +16,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from tetherocp.estimation.cholesky import (
+from tetherocp.estimation.factorizations import (
     chol,
     cholupdate,
     cholupdate_columns,
