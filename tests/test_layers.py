@@ -1,10 +1,13 @@
 """Layers read downward: no module of tetherocp imports from a layer above its own.
 
 The order is that of the design notes, from the bottom: constants, io, fourier, plots →
-models → problem/scenario settings → codegen back end → control, estimation, periodic
-core → tether orbits → simulation → onboard step and C export → sweeps, report, demo →
-cli. The import graph is read with :mod:`ast` from the sources, function-level imports
-included (they defer loading, they do not remove the dependency); imports under
+models → problem/scenario settings → codegen back end (``codegen/``) → control,
+estimation (``estimation/``), periodic core (``collocation/``) → tether orbits
+(``periodic/``) → simulation (``simulation/``) → onboard step and C export (``onboard/``)
+→ sweeps (``sweep/``), report, demo → cli. A folder holds one layer, and the codegen back
+end and the periodic core know nothing about tethers: they import no model and no
+settings. The import graph is read with :mod:`ast` from the sources, function-level
+imports included (they defer loading, they do not remove the dependency); imports under
 ``if TYPE_CHECKING:`` are skipped. The root package ``tetherocp`` (the public facade, whose
 names load on first use) belongs to no layer: every submodule import runs it first anyway.
 """
@@ -41,6 +44,13 @@ LAYERS = [
 # code, not by editing this list; the test fails when one has gone, so that its entry is
 # deleted and cannot come back unnoticed.
 KNOWN_UPWARD: set[tuple[str, str]] = set()
+
+# Model-agnostic layers (Functions in, numbers out) and the tether-specific ones they must
+# not read: the models and the problem/scenario settings.
+MODEL_AGNOSTIC = ["tetherocp.codegen", "tetherocp.codegen.*", "tetherocp.kernel",
+                  "tetherocp.collocation", "tetherocp.collocation.*"]
+TETHER_SPECIFIC = ["tetherocp.models", "tetherocp.models.*", "tetherocp.problem",
+                   "tetherocp.scenario"]
 
 
 def _module_name(path) -> str:
@@ -120,6 +130,26 @@ def test_no_new_import_runs_up_the_layers():
         f"{m} -> {t} at {w}" for (m, t), w in sorted(new.items()))
     gone = KNOWN_UPWARD - set(upward)
     assert not gone, f"no longer upward, delete from KNOWN_UPWARD: {sorted(gone)}"
+
+
+def test_a_folder_holds_one_layer():
+    sources, _ = _graph()
+    folders = {}
+    for module, path in sources.items():
+        if path.parent != PACKAGE:  # a subpackage: its folder is tetherocp/<name>/
+            folders.setdefault(path.parent.relative_to(PACKAGE).parts[0], set()).add(module)
+    mixed = {folder: sorted({LAYERS[_layer(m)][0] for m in modules if _layer(m) is not None})
+             for folder, modules in folders.items()}
+    mixed = {folder: layers for folder, layers in mixed.items() if len(layers) > 1}
+    assert not mixed, f"folders holding more than one layer: {mixed}"
+
+
+def test_the_model_agnostic_layers_import_no_model_and_no_settings():
+    _, edges = _graph()
+    found = sorted(f"{module} -> {target} at {where}" for (module, target), where in edges.items()
+                   if any(fnmatchcase(module, p) for p in MODEL_AGNOSTIC)
+                   and any(fnmatchcase(target, p) for p in TETHER_SPECIFIC))
+    assert not found, "model-agnostic modules importing tether code: " + "; ".join(found)
 
 
 def test_the_layer_reader_sees_relative_and_function_level_imports(tmp_path):
