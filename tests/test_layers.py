@@ -15,9 +15,10 @@ names load on first use) belongs to no layer: every submodule import runs it fir
 from __future__ import annotations
 
 import ast
+import re
 from fnmatch import fnmatchcase
 
-from tests.conftest import ROOT
+from tests.conftest import README, ROOT
 
 PACKAGE = ROOT / "tetherocp"
 
@@ -150,6 +151,19 @@ def test_the_model_agnostic_layers_import_no_model_and_no_settings():
                    if any(fnmatchcase(module, p) for p in MODEL_AGNOSTIC)
                    and any(fnmatchcase(target, p) for p in TETHER_SPECIFIC))
     assert not found, "model-agnostic modules importing tether code: " + "; ".join(found)
+
+
+def test_the_readme_table_of_moved_modules_names_modules_that_exist():
+    sources, _ = _graph()
+    rows = re.findall(r"^\| `(tetherocp[\w.]*)` \| (.*) \|$", README.read_text(encoding="utf-8"),
+                      flags=re.MULTILINE)
+    assert rows, "README.md has no table of moved modules"
+    for old, new in rows:
+        modules = [m for m in re.findall(r"`(tetherocp[\w.]*)`", new) if m in sources]
+        assert modules, f"README: {old} moved to {new!r}, which names no existing module"
+        # An old path kept importable says so in its row.
+        assert old not in sources or "re-export" in new, \
+            f"README lists {old} as moved, but it is still a module"
 
 
 def test_the_layer_reader_sees_relative_and_function_level_imports(tmp_path):
