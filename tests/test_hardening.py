@@ -577,3 +577,14 @@ def test_resume_refuses_a_replaced_reference_orbit(tmp_path):
         f["orbit/x"][0, 0] += 1e-9
     with pytest.raises(ProblemError, match="reference_sha256"):
         SweepStore.resume(out, load_sweep(sweep_file))
+
+
+def test_a_scenario_beyond_the_step_budget_is_refused_wherever_it_is_changed():
+    from tetherocp.scenario import MAX_RUN_STEPS, load_scenario
+
+    sc = load_scenario(PROBLEMS / "estimate_case1.toml")
+    # 1000 orbits of 94 min at a 1 s step is 5.7 million steps: allowed; a 0.5 s step
+    # doubles it past the bound, from Python as from the command line.
+    assert sc.with_value("run.orbits", 1000.0)["run"]["orbits"] == 1000.0
+    with pytest.raises(ProblemError, match=f"{MAX_RUN_STEPS:,}"):
+        sc.with_value("run.orbits", 1000.0).with_value("filter.step_s", 0.5)

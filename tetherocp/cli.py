@@ -32,7 +32,6 @@ NODES_RANGE = (10, 1000)
 STEPS_RANGE = (1, 10_000)
 #: Most filter steps one closed-loop or estimation run may take (about 110 orbits of the
 #: paper's 6870 km orbit at 1 s); a run beyond it would take days.
-MAX_RUN_STEPS = 10_000_000
 
 
 class CommandError(RuntimeError):
@@ -257,7 +256,6 @@ def _cmd_run(args) -> int:
     if args.command == "estimate" and scenario["control"]["mode"] != "open":
         raise ProblemError(f"{args.scenario}: control.mode = {scenario['control']['mode']!r}; "
                            "'tetherocp estimate' runs open-loop scenarios (use 'simulate')")
-    _check_run_cost(scenario)
     check_output(args.output, _scenario_inputs(scenario))
     try:
         result = run_scenario(scenario, progress=not args.quiet, backend=args.backend)
@@ -305,18 +303,6 @@ def _scenario_inputs(scenario) -> list[tuple[str, object]]:
     """The files a scenario's run reads: no output may be one of them."""
     return [("scenario file", scenario.source), ("problem file", scenario.problem.source),
             ("reference orbit", scenario.reference_path)]
-
-
-def _check_run_cost(scenario) -> None:
-    """Refuse a run whose filter step count is beyond :data:`MAX_RUN_STEPS`."""
-    period = scenario.problem.params.period_s
-    steps = scenario["run"]["orbits"] * period / scenario["filter"]["step_s"]
-    if not steps <= MAX_RUN_STEPS:
-        raise ProblemError(
-            f"{scenario.source}: run.orbits = {scenario['run']['orbits']:g} of {period:.4g} s "
-            f"at filter.step_s = {scenario['filter']['step_s']:g} is {steps:.3g} steps; a run "
-            f"is limited to {MAX_RUN_STEPS:,} (fewer orbits or a longer step)"
-        )
 
 
 def _cmd_problems(args) -> int:

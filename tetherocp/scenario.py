@@ -136,6 +136,22 @@ _SPEC = {
     },
 }
 _TOP = ("name", "description", "problem", "reference")
+#: Most filter steps of one run: the cost bound of a scenario (a run of this length takes
+#: hours); checked whenever a scenario is loaded or changed, before anything is allocated.
+MAX_RUN_STEPS = 10_000_000
+
+
+def _check_cost(problem: Problem, settings: dict, source: str) -> None:
+    """Refuse a run whose filter step count is beyond :data:`MAX_RUN_STEPS`."""
+    period = problem.params.period_s
+    orbits, step = settings["run"]["orbits"], settings["filter"]["step_s"]
+    steps = orbits * period / step
+    if not steps <= MAX_RUN_STEPS:
+        raise ProblemError(
+            f"{source}: run.orbits = {orbits:g} of {period:.4g} s at filter.step_s = {step:g} "
+            f"is {steps:.3g} steps; a run is limited to {MAX_RUN_STEPS:,} (fewer orbits or a "
+            "longer step)"
+        )
 
 
 @dataclass(frozen=True)
@@ -195,6 +211,7 @@ class Scenario:
         if table == "filter" and name in ("process_noise", "process_noise_units"):
             data["filter"].pop("process_noise_units", None)
             data["filter"]["process_noise"] = _noise_model(value)
+        _check_cost(self.problem, settings, self.source)
         return replace(self, settings=settings, text=to_toml(data),
                        overrides=(*self.overrides, f"{key}={value!r}"))
 
@@ -289,6 +306,7 @@ def load_scenario(path: str | Path) -> Scenario:
             f"truth.initial = {settings['truth']['initial']!r} / control.mode = "
             f"{settings['control']['mode']!r}"
         )
+    _check_cost(problem, settings, str(path))
     return Scenario(
         name=data.get("name", path.stem),
         problem=problem,
