@@ -449,6 +449,30 @@ def libration_only_disturbance(rep: Report) -> None:
               ["initial disturbance", "orbits 1 … 8", "orbit of the minimum"], rows)
 
 
+def fig7_evidence(rep: Report) -> None:
+    """What sets the Fig. 7 angle errors: the process noise, or the tension measurements."""
+    print("Fig. 7: what limits the angle errors", flush=True)
+    rows = []
+    cases = (("as shipped (held Q, tension fused every 10 s)", {}),
+             ("Q on the rates 100× smaller", {"filter__process_noise_rate": 1e-4,
+                                              "filter__process_noise_angle": 1e-8}),
+             ("Q on the rates 10⁴× smaller", {"filter__process_noise_rate": 1e-6,
+                                              "filter__process_noise_angle": 1e-10}),
+             ("tension fused every 1 s (not the paper's text)",
+              {"filter__measurement_interval_s": 1.0}))
+    for k, (label, overrides) in enumerate(cases):
+        result, path = rep.run("simulate_dumbbell_fig8", tag=f"fig7_evidence{k}", **overrides)
+        m = result.metrics
+        run = load_run(path)
+        sigma = np.degrees(np.sqrt(run["estimate/p_diag"][:, :2]).mean(axis=0))
+        rows.append([label, f"{m['theta_error_mean_deg']:.3f} ({m['theta_error_mean_deg'] / 0.32:.2f}×)",
+                     f"{m['phi_error_mean_deg']:.3f} ({m['phi_error_mean_deg'] / 0.34:.2f}×)",
+                     f"{sigma[0]:.2f} / {sigma[1]:.2f}", f"{m['nees_mean'] / m['nx']:.2f}"])
+    rep.table("Fig. 7 (σ = 4 N): mean absolute angle errors, deg (paper 0.32 / 0.34)",
+              ["filter", "in-plane", "out-of-plane", "filter's own σ θ / φ, deg", "NEES / nx"],
+              rows)
+
+
 SECTIONS = {
     "orbits": orbits_section,
     "dumbbell-estimation": dumbbell_estimation,
@@ -461,6 +485,7 @@ SECTIONS = {
     "lateral-readings": lateral_readings,
     "closed-loop-multipliers": closed_loop_multipliers,
     "fig10-disturbance": libration_only_disturbance,
+    "fig7-evidence": fig7_evidence,
 }
 
 

@@ -46,12 +46,13 @@ _MAX_STEPS = 100_000
 def _dop853_tableau():
     """Butcher tableau and error weights of DOP853 (12 stages plus the FSAL stage)."""
     # The coefficients are long rational-derived decimals; SciPy's table is the one its
-    # own DOP853 is validated with, so it is taken from there rather than re-typed.
-    from scipy.integrate._ivp import dop853_coefficients as dop
+    # own DOP853 is validated with, so it is read from that solver's public class
+    # attributes rather than re-typed.
+    from scipy.integrate import DOP853
 
-    s = dop.N_STAGES
-    return (np.asarray(dop.A[:s, :s]), np.asarray(dop.B), np.asarray(dop.C[:s]),
-            np.asarray(dop.E3), np.asarray(dop.E5))
+    s = DOP853.n_stages
+    return (np.asarray(DOP853.A[:s, :s]), np.asarray(DOP853.B), np.asarray(DOP853.C[:s]),
+            np.asarray(DOP853.E3), np.asarray(DOP853.E5))
 
 
 def dop853_step_function(rhs: ca.Function, rtol: float, atol: float,
