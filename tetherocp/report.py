@@ -364,7 +364,9 @@ def divergence_rates(rep: Report) -> None:
 
 def _per_orbit(run, key: str) -> np.ndarray:
     nu = run["time/nu"]
-    orbit = np.floor(nu / (2 * np.pi) + 1e-9).astype(int)
+    # The last sample lands within half a filter step of the final orbit's end: count that
+    # orbit as complete (a step is about 2e-4 of an orbit).
+    orbit = np.floor(nu / (2 * np.pi) + 1e-3).astype(int)
     if key == "bow":  # the midpoint's offset from the chord, against the reference's
         d = (run["truth/midpoint_m"] - 0.5 * run["truth/tip_m"]) - (
             run["reference/midpoint_m"] - 0.5 * run["reference/tip_m"])
