@@ -72,7 +72,7 @@ def plot_orbit(orbit, path, samples: int = 400) -> Path:
     ax.legend()
     ax = axes[1, 1]
     law = orbit.problem.current
-    ax.plot(nu, law.mean + law.amplitude * np.sin(law.harmonic * nu))
+    ax.plot(nu, law.values(nu))
     ax.set_xlabel("true anomaly ν, rad")
     ax.set_ylabel("ε̄" if orbit.problem.kind == "dumbbell" else "current, A")
     for a in axes.ravel():

@@ -17,10 +17,16 @@ A problem file names every physical quantity with its unit in the key::
     dipole_T_m3 = 8.0e15        # optional
 
     [current]
-    law = "harmonic"            # "constant" or "harmonic": mean + amplitude sin(k nu)
+    law = "harmonic"            # "constant", "harmonic" (mean + amplitude sin(k nu)) or "fourier"
     mean_A = 1.0
     amplitude_A = 0.25
     harmonic = 2                # k, optional, default 2
+
+A ``fourier`` law is u(ν) = mean + Σ_{k=1}^{K} (a_k cos kν + b_k sin kν), with
+``cos_A = [a_1, …, a_K]`` and ``sin_A = [b_1, …, b_K]`` (``cos_eps``/``sin_eps`` for the
+dimensionless dumbbell current; a shorter list is padded with zeros); ``tetherocp
+optimize`` writes its optimal law in this form. An optional ``[optimize]`` table states an
+optimal-current problem (:data:`OPTIMIZE_KEYS`, :mod:`tetherocp.periodic.optimal`).
 
 The dumbbell may give the dimensionless current directly (``mean_eps``,
 ``amplitude_eps``) or in amperes, converted with ε̄ = f_e I μ_m / (μ (m_s + m_t/3)),
@@ -39,9 +45,11 @@ from pathlib import Path
 from typing import Any
 
 import casadi as ca
+import numpy as np
 
 from tetherocp.constants import DIPOLE_T_M3, F_E_UNIFORM, MU_EARTH_M3_S2
 from tetherocp.data import resolve
+from tetherocp.fourier import FourierSeries
 from tetherocp.models import TetherModel, TetherParameters, build_model
 
 
@@ -76,6 +84,16 @@ def _inclination(v):
     return 0 <= v <= 180
 
 
+#: Most harmonics a ``fourier`` current law may have (far more than a periodic orbit at
+#: N = 150 nodes resolves).
+MAX_HARMONICS = 100
+
+
+def _coefficients(v):
+    """Fourier coefficients: a list of at most MAX_HARMONICS finite numbers."""
+    return len(v) <= MAX_HARMONICS and all(math.isfinite(c) for c in v)
+
+
 _TETHER = {
     "model": (str, lambda v: v in ("dumbbell", "flexible"), "'dumbbell' or 'flexible'", _REQUIRED),
     "segments": (int, lambda v: 1 <= v <= 200, "an integer from 1 to 200", None),
@@ -99,12 +117,22 @@ _ORBIT = {
     "dipole_T_m3": (float, _finite, "a finite dipole strength in T m^3", DIPOLE_T_M3),
 }
 _CURRENT = {
-    "law": (str, lambda v: v in ("constant", "harmonic"), "'constant' or 'harmonic'", _REQUIRED),
+    "law": (str, lambda v: v in ("constant", "harmonic", "fourier"),
+            "'constant', 'harmonic' or 'fourier'", _REQUIRED),
     "mean_A": (float, _finite, "a finite current in A", None),
     "amplitude_A": (float, _finite, "a finite current amplitude in A", None),
     "mean_eps": (float, _finite, "a finite dimensionless current", None),
     "amplitude_eps": (float, _finite, "a finite dimensionless amplitude", None),
     "harmonic": (int, lambda v: 0 <= v <= 100, "an integer from 0 to 100", 2),
+    # law = "fourier": a_1 … a_K and b_1 … b_K of mean + Σ a_k cos kν + b_k sin kν.
+    "cos_A": (list, _coefficients, f"a list of at most {MAX_HARMONICS} finite currents in A",
+              None),
+    "sin_A": (list, _coefficients, f"a list of at most {MAX_HARMONICS} finite currents in A",
+              None),
+    "cos_eps": (list, _coefficients, f"a list of at most {MAX_HARMONICS} finite dimensionless "
+                "currents", None),
+    "sin_eps": (list, _coefficients, f"a list of at most {MAX_HARMONICS} finite dimensionless "
+                "currents", None),
     "current_factor": (float, lambda v: 0 < v <= 1, "a factor in (0, 1]", F_E_UNIFORM),
     # The tether's own limits: a bare tether cannot reverse its current (min 0 by default)
     # and collects only so much. Applied when a scenario sets control.saturate = true.
@@ -113,13 +141,39 @@ _CURRENT = {
     "min_eps": (float, _finite, "a finite dimensionless current", None),
     "max_eps": (float, _finite, "a finite dimensionless current", None),
 }
+#: The optional ``[optimize]`` table: an optimal-current problem on the periodic orbit
+#: (:mod:`tetherocp.periodic.optimal`). I_max is the ``[current]`` table's max_A / max_eps.
+OPTIMIZE_KEYS = {
+    # "drag": maximise the orbit-averaged deorbit (along-track, −y) force; "thrust": the
+    # +y force; "libration": minimise the tip-line amplitude max(|θ|, |φ|) at the nodes
+    # subject to a mean drag of at least min_drag_N.
+    "objective": (str, lambda v: v in ("drag", "thrust", "libration"),
+                  "'drag', 'thrust' or 'libration'", _REQUIRED),
+    "parametrization": (str, lambda v: v in ("fourier", "nodes"), "'fourier' (coefficients of "
+                        "a Fourier series) or 'nodes' (free current at every node)", "fourier"),
+    "harmonics": (int, lambda v: 0 <= v <= 50, "an integer from 0 to 50", 4),
+    "nodes": (int, lambda v: 10 <= v <= 1000, "an integer from 10 to 1000", 150),
+    "theta_max_deg": (float, _within(0.0, 90.0, lo_open=True), "an angle in (0, 90] deg", None),
+    "phi_max_deg": (float, _within(0.0, 90.0, lo_open=True), "an angle in (0, 90] deg", None),
+    "midpoint_deflection_max_m": (float, _positive, "a finite distance > 0 m", None),
+    "mean_current_max_A": (float, _positive, "a finite current > 0 A", None),
+    "mean_current_max_eps": (float, _positive, "a finite dimensionless current > 0", None),
+    "mean_current_A": (float, _nonnegative, "a finite current >= 0 A", None),
+    "mean_current_eps": (float, _nonnegative, "a finite dimensionless current >= 0", None),
+    "min_drag_N": (float, _finite, "a finite force in N", None),
+    "tol": (float, _within(1e-14, 1e-2), "a tolerance from 1e-14 to 1e-2", 1e-9),
+    "max_iter": (int, lambda v: 1 <= v <= 100_000, "an integer from 1 to 100000", 1000),
+}
 _TOP = {"name": str, "description": str}
 _TABLES = {"tether": _TETHER, "orbit": _ORBIT, "current": _CURRENT}
+#: Tables a problem may leave out.
+_OPTIONAL_TABLES = {"optimize": OPTIMIZE_KEYS}
+_ALL_TABLES = {**_TABLES, **_OPTIONAL_TABLES}
 
 
 @dataclass(frozen=True)
 class CurrentLaw:
-    """Open-loop control law u(ν) = mean + amplitude · sin(harmonic · ν).
+    """Open-loop control law u(ν) = mean + amplitude · sin(harmonic · ν) [+ Fourier terms].
 
     Attributes
     ----------
@@ -134,6 +188,10 @@ class CurrentLaw:
         (u_min, u_max) the tether can carry, in the same unit: by default (0, ∞), since a
         bare tether cannot reverse its current. Not part of the law's identity (a stored
         orbit solved without limits still fits a problem that states them).
+    cos, sin : tuple of float
+        The ``fourier`` law's a_1 … a_K and b_1 … b_K (same length, in the law's unit), added
+        to ``mean`` (a_0); empty for the constant and harmonic laws. A fourier law has
+        ``amplitude`` 0.
     """
 
     mean: float
@@ -141,10 +199,45 @@ class CurrentLaw:
     harmonic: int
     unit: str
     limits: tuple[float, float] = field(default=(0.0, math.inf), compare=False)
+    cos: tuple[float, ...] = ()
+    sin: tuple[float, ...] = ()
+
+    @property
+    def is_fourier(self) -> bool:
+        """Whether the law has Fourier terms beyond mean + amplitude sin(kν)."""
+        return bool(self.cos or self.sin)
+
+    @cached_property
+    def series(self) -> FourierSeries:
+        """The Fourier terms (a_0 = 0) as a :class:`~tetherocp.fourier.FourierSeries`."""
+        return FourierSeries(np.array((0.0,) + tuple(self.cos)),
+                             np.array((0.0,) + tuple(self.sin)))
 
     def expression(self, nu):
         """The law as a CasADi expression (or float) of ν."""
-        return self.mean + self.amplitude * ca.sin(self.harmonic * nu)
+        return self.expression_of(nu, self.mean, self.amplitude)
+
+    def expression_of(self, nu, mean, amplitude):
+        """The law with its mean and amplitude replaced (e.g. by CasADi parameters).
+
+        Parameters
+        ----------
+        nu : float or casadi.SX
+            True anomaly, rad.
+        mean, amplitude : float or casadi.SX
+            In the law's unit; the Fourier terms, if any, are added unchanged.
+        """
+        u = mean + amplitude * ca.sin(self.harmonic * nu)
+        if self.is_fourier:
+            # Only for fourier laws, so the constant and harmonic laws keep their graph.
+            u = u + self.series.expression(nu)
+        return u
+
+    def values(self, nu) -> np.ndarray:
+        """The law at numeric ν (array_like, rad), as an array."""
+        nu = np.asarray(nu, dtype=float)
+        u = self.mean + self.amplitude * np.sin(self.harmonic * nu)
+        return u + self.series(nu) if self.is_fourier else u
 
     def __call__(self, nu):
         return self.expression(nu)
@@ -186,6 +279,11 @@ class Problem:
     description: str = ""
     data: dict = field(repr=False, compare=False, default_factory=dict)
 
+    @property
+    def optimize(self) -> dict | None:
+        """The validated ``[optimize]`` table (defaults filled in), or None without one."""
+        return self.data.get("optimize")
+
     @cached_property
     def model(self) -> TetherModel:
         """The symbolic model (built on first use, then cached)."""
@@ -210,8 +308,8 @@ class Problem:
             The new value.
         """
         table, _, name = key.partition(".")
-        if table not in _TABLES or name not in _TABLES[table]:
-            allowed = ", ".join(f"{t}.{k}" for t, spec in _TABLES.items() for k in spec)
+        if table not in _ALL_TABLES or name not in _ALL_TABLES[table]:
+            allowed = ", ".join(f"{t}.{k}" for t, spec in _ALL_TABLES.items() for k in spec)
             raise ProblemError(f"unknown parameter {key!r}; allowed: {allowed}")
         data = copy.deepcopy(self.data)
         data.setdefault(table, {})[name] = value
@@ -240,6 +338,8 @@ def _toml_value(v) -> str:
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, float):
         return repr(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     return str(v)
 
 
@@ -281,6 +381,16 @@ def parse_problem(text: str, source: str = "<string>") -> Problem:
 
 def _check(source: str, where: str, key: str, value, spec):
     kind, ok, allowed, _ = spec
+    if kind is list:
+        if not isinstance(value, list) or any(
+                isinstance(c, bool) or not isinstance(c, int | float) for c in value):
+            raise ProblemError(f"{source}: [{where}] {key} = {value!r} is not allowed; "
+                               f"expected {allowed}")
+        try:
+            value = [float(c) for c in value]
+        except OverflowError:
+            raise ProblemError(f"{source}: [{where}] {key} = {value!r} is out of range; "
+                               f"expected {allowed}") from None
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
         try:
             value = float(value)
@@ -298,7 +408,7 @@ def _check(source: str, where: str, key: str, value, spec):
 
 
 def _table(source: str, data: dict, name: str) -> dict:
-    spec = _TABLES[name]
+    spec = _ALL_TABLES[name]
     raw = data.get(name)
     if raw is None:
         raise ProblemError(f"{source}: missing table [{name}]")
@@ -324,10 +434,10 @@ def _from_data(data: dict, text: str, source: str) -> Problem:
     if not isinstance(data, dict):
         raise ProblemError(f"{source}: a problem file must be a TOML document of tables")
     for key, value in data.items():
-        if key in _TABLES:
+        if key in _ALL_TABLES:
             continue
         if key not in _TOP:
-            allowed = ", ".join(list(_TOP) + [f"[{t}]" for t in _TABLES])
+            allowed = ", ".join(list(_TOP) + [f"[{t}]" for t in _ALL_TABLES])
             raise ProblemError(f"{source}: unknown key {key!r}; allowed: {allowed}")
         if not isinstance(value, _TOP[key]):
             raise ProblemError(f"{source}: {key} = {value!r} must be a string")
@@ -354,7 +464,12 @@ def _from_data(data: dict, text: str, source: str) -> Problem:
         mu_m3_s2=orbit["mu_m3_s2"],
         dipole_T_m3=orbit["dipole_T_m3"],
     )
-    law = _current_law(source, kind, current, params)
+    law = _current_law(source, kind, current, params, data["current"])
+    optimize = None
+    if "optimize" in data:
+        optimize = _table(source, data, "optimize")
+        _check_optimize(source, kind, optimize, law,
+                        "eps" if any(k.endswith("_eps") for k in current) else "A")
     # Derived numbers must be finite too: each key can be in range while the dimensionless
     # current (a ratio of them) overflows.
     for what, v in (("the orbital rate", params.omega_rad_s), ("the mean current", law.mean),
@@ -363,7 +478,11 @@ def _from_data(data: dict, text: str, source: str) -> Problem:
             raise ProblemError(f"{source}: {what} derived from these values is {v!r}; "
                                "expected a finite number (check [current] and [orbit])")
     validated = {k: v for k, v in data.items() if k in _TOP}
+    if current["law"] == "fourier":
+        current = {k: v for k, v in current.items() if k != "harmonic"}  # not part of the law
     validated.update(tether=tether, orbit=orbit, current=current)
+    if optimize is not None:
+        validated["optimize"] = optimize
     return Problem(
         name=data.get("name", ""),
         kind=kind,
@@ -376,9 +495,10 @@ def _from_data(data: dict, text: str, source: str) -> Problem:
     )
 
 
-def _current_law(source: str, kind: str, current: dict, params: TetherParameters) -> CurrentLaw:
-    amps = [k for k in ("mean_A", "amplitude_A") if k in current]
-    epss = [k for k in ("mean_eps", "amplitude_eps") if k in current]
+def _current_law(source: str, kind: str, current: dict, params: TetherParameters,
+                 raw: dict) -> CurrentLaw:
+    amps = [k for k in ("mean_A", "amplitude_A", "cos_A", "sin_A") if k in current]
+    epss = [k for k in ("mean_eps", "amplitude_eps", "cos_eps", "sin_eps") if k in current]
     if amps and epss:
         raise ProblemError(
             f"{source}: [current] mixes {amps[0]} and {epss[0]}; give the current either in "
@@ -400,6 +520,20 @@ def _current_law(source: str, kind: str, current: dict, params: TetherParameters
         )
     if current["law"] == "harmonic" and amp_key not in current:
         raise ProblemError(f"{source}: missing key [current] {amp_key} (law = 'harmonic')")
+    series_keys = [k for k in ("cos_A", "sin_A", "cos_eps", "sin_eps") if k in current]
+    if current["law"] != "fourier" and series_keys:
+        raise ProblemError(f"{source}: [current] {series_keys[0]} is not allowed with law = "
+                           f"{current['law']!r}; expected law = 'fourier'")
+    if current["law"] == "fourier":
+        for key in (amp_key, "harmonic"):
+            if key in raw:
+                raise ProblemError(f"{source}: [current] {key} is not allowed with law = "
+                                   f"'fourier'; expected mean_{unit}, cos_{unit}, sin_{unit}")
+    cos = list(current.get(f"cos_{unit}", []))
+    sin = list(current.get(f"sin_{unit}", []))
+    width = max(len(cos), len(sin))
+    cos += [0.0] * (width - len(cos))
+    sin += [0.0] * (width - len(sin))
     mean, amplitude = current[mean_key], current.get(amp_key, 0.0)
     limit_keys = [k for k in ("min_A", "max_A", "min_eps", "max_eps") if k in current]
     if any(not k.endswith(unit) for k in limit_keys):
@@ -417,5 +551,32 @@ def _current_law(source: str, kind: str, current: dict, params: TetherParameters
             / (params.mu_m3_s2 * (params.subsatellite_mass_kg + params.tether_mass_kg / 3))
         )
         return CurrentLaw(mean * scale, amplitude * scale, current["harmonic"], "eps",
-                          (limits[0] * scale, limits[1] * scale))
-    return CurrentLaw(mean, amplitude, current["harmonic"], unit, limits)
+                          (limits[0] * scale, limits[1] * scale),
+                          tuple(c * scale for c in cos), tuple(c * scale for c in sin))
+    return CurrentLaw(mean, amplitude, current["harmonic"], unit, limits, tuple(cos), tuple(sin))
+
+
+def _check_optimize(source: str, kind: str, opt: dict, law: CurrentLaw, file_unit: str) -> None:
+    """Cross-key checks of a validated ``[optimize]`` table.
+
+    ``file_unit`` is the unit the ``[current]`` table gave its current in (``"A"`` or
+    ``"eps"``); the mean-current budgets must use the same one.
+    """
+    other = "eps" if file_unit == "A" else "A"
+    for key in opt:
+        if key.endswith(f"_{other}"):
+            raise ProblemError(f"{source}: [optimize] {key} is not allowed here; give it in the "
+                               f"unit of [current] ({key[: -len(other)]}{file_unit})")
+    if kind != "flexible" and "midpoint_deflection_max_m" in opt:
+        raise ProblemError(f"{source}: [optimize] midpoint_deflection_max_m is not allowed for "
+                           "the dumbbell (a rigid rod does not deflect); expected the flexible "
+                           "model")
+    if not math.isfinite(law.limits[1]):
+        raise ProblemError(f"{source}: [optimize] needs I_max: give [current] max_{file_unit}")
+    if opt["objective"] == "libration" and "min_drag_N" not in opt:
+        raise ProblemError(f"{source}: [optimize] min_drag_N is required with objective = "
+                           "'libration' (the mean deorbit force to keep, N)")
+    budgets = [k for k in opt if k.startswith("mean_current_")]
+    if len(budgets) > 1:
+        raise ProblemError(f"{source}: [optimize] {budgets[0]} and {budgets[1]} together; give "
+                           "one mean-current budget")

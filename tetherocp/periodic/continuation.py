@@ -129,7 +129,7 @@ def _point(problem: Problem, nodes: int, value: float, x: np.ndarray, key: str) 
     colloc = collocation_for(prob, nodes - 1)
     law = prob.current
     orbit = PeriodicOrbit(prob, colloc.nu, colloc.grid.tau, x,
-                          law.mean + law.amplitude * np.sin(law.harmonic * colloc.nu),
+                          law.values(colloc.nu),
                           "Solve_Succeeded", 0, 0.0, 0.0)
     stab = compute_stability(orbit, colloc, methods=("collocation",))["collocation"]
     amp = orbit.amplitudes_deg()

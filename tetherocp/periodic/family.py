@@ -42,7 +42,9 @@ def family_rhs(problem: Problem) -> ca.Function:
     nu = ca.SX.sym("nu")
     p = ca.SX.sym("p", len(PARAMETERS))
     params = replace(problem.params, inclination_deg=p[2], perigee_deg=p[3])
-    u = p[0] + p[1] * ca.sin(problem.current.harmonic * nu)
+    # The law's own expression with its mean and amplitude as parameters (a fourier law's
+    # further terms stay fixed), so every law reaches the solver by the same path.
+    u = problem.current.expression_of(nu, p[0], p[1])
     xdot = rhs_expression(problem.kind, params, x, nu, u)
     return ca.Function("family_rhs", [x, nu, p], [xdot], ["x", "nu", "p"], ["xdot"])
 
@@ -80,11 +82,12 @@ def structure_key(problem: Problem) -> tuple:
     Returns
     -------
     tuple
-        Hashable: the model kind, the parameters other than the orbit angles, and the
-        current harmonic.
+        Hashable: the model kind, the parameters other than the orbit angles, the
+        current harmonic and a fourier law's coefficients.
     """
     params = replace(problem.params, inclination_deg=0.0, perigee_deg=0.0)
-    return (problem.kind, params, problem.current.harmonic)
+    law = problem.current
+    return (problem.kind, params, law.harmonic, law.cos, law.sin)
 
 
 def parameter_index(problem: Problem, key: str) -> tuple[int, float]:
