@@ -588,3 +588,36 @@ def test_a_scenario_beyond_the_step_budget_is_refused_wherever_it_is_changed():
     assert sc.with_value("run.orbits", 1000.0)["run"]["orbits"] == 1000.0
     with pytest.raises(ProblemError, match=f"{MAX_RUN_STEPS:,}"):
         sc.with_value("run.orbits", 1000.0).with_value("filter.step_s", 0.5)
+
+
+def test_a_branch_file_whose_arrays_do_not_fit_its_problem_is_refused(tmp_path):
+    import h5py
+
+    from tetherocp.io import FileFormatError
+    from tetherocp.periodic.continuation import load_branch
+
+    path = tmp_path / "b.h5"
+    with h5py.File(path, "w") as f:
+        f.attrs.update(schema="tetherocp.branch/1", key="orbit.inclination_deg",
+                       method="natural", nodes=11, seconds=0.0,
+                       problem=(PROBLEMS / "dumbbell_i45_eps1.5.toml").read_text())
+        g = f.create_group("branch")
+        g["value"] = [1.0, 2.0]
+        g["x"] = np.zeros((2, 11, 6))  # a dumbbell state has 4 entries, not 6
+        g["multipliers"] = np.ones((2, 4))
+        g["amplitude_in_plane_deg"] = [0.0, 0.0]
+        g["amplitude_out_of_plane_deg"] = [0.0, 0.0]
+        f.create_group("events").attrs["count"] = 0
+    with pytest.raises(FileFormatError, match="/branch/x"):
+        load_branch(path)
+    assert main(["show", str(path)]) == 2
+
+
+def test_solve_refuses_node_counts_outside_its_range_from_python_too():
+    from tetherocp.periodic import solve
+    from tetherocp.problem import load_problem
+
+    problem = load_problem(PROBLEMS / "dumbbell_i45_eps1.5.toml")
+    for nodes in (5, 1_000_000, 2.5, True):
+        with pytest.raises(ProblemError, match="nodes"):
+            solve(problem, nodes=nodes)

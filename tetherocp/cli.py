@@ -16,6 +16,7 @@ import warnings
 from pathlib import Path
 
 from tetherocp import __version__
+from tetherocp.constants import NODES_RANGE
 from tetherocp.problem import ProblemError, load_problem
 
 EXIT_FAILURE = 1
@@ -27,7 +28,6 @@ EXIT_BROKEN_PIPE = 141
 #: Polynomial degrees N the periodic-orbit commands accept: below 10 no libration orbit is
 #: resolved, above 1000 the dense collocation matrices grow past what the machine holds
 #: (the work is O(N^2) per state and the paper used 150).
-NODES_RANGE = (10, 1000)
 #: Continuation steps accepted by ``tetherocp continue``.
 STEPS_RANGE = (1, 10_000)
 #: Most filter steps one closed-loop or estimation run may take (about 110 orbits of the

@@ -8,3 +8,8 @@ DIPOLE_T_M3 = 8.0e15
 
 #: Current distribution factor of a uniform current on a rigid tether (dimensionless).
 F_E_UNIFORM = 0.5
+
+#: Polynomial degrees N a periodic-orbit solve accepts: below 10 the libration cycle is not
+#: resolved, and above 1000 the dense collocation matrices (O(N²) per state pair) outgrow
+#: the machine.
+NODES_RANGE = (10, 1000)

@@ -29,7 +29,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from tetherocp.collocation.floquet import floquet_multipliers
-from tetherocp.io import atomic_h5, open_h5
+from tetherocp.io import FileFormatError, atomic_h5, open_h5, read_array
 from tetherocp.periodic.family import family_parameters, parameter_index
 from tetherocp.periodic.orbit import (
     PERIOD,
@@ -392,20 +392,38 @@ def load_branch(path: str | Path) -> Branch:
         The points, their multipliers and the located events.
     """
     with open_h5(path, "tetherocp.branch") as f:
+        for key in ("problem", "key", "method", "nodes", "seconds"):
+            if key not in f.attrs:
+                raise FileFormatError(f"{path}: branch file without the '{key}' attribute")
+        if "branch" not in f or "events" not in f:
+            raise FileFormatError(f"{path}: branch file without its /branch and /events groups")
         problem = parse_problem(str(f.attrs["problem"]), source=f"{path}:problem")
-        g = f["branch"]
-        branch = Branch(problem, str(f.attrs["key"]), str(f.attrs["method"]),
-                        int(f.attrs["nodes"]), seconds=float(f.attrs["seconds"]))
-        for i, v in enumerate(g["value"][()]):
-            branch.points.append(BranchPoint(float(v), g["x"][i], g["multipliers"][i],
-                                             float(g["amplitude_in_plane_deg"][i]),
-                                             float(g["amplitude_out_of_plane_deg"][i])))
-        e = f["events"]
-        for i in range(int(e.attrs["count"])):
-            kind = e["kind"][i]
-            kind = kind.decode() if isinstance(kind, bytes) else str(kind)
-            branch.events.append(Event(kind, float(e["value"][i]), float(e["max_multiplier"][i]),
-                                       (-1, -1)))
+        nodes, nx = int(f.attrs["nodes"]), problem.model.nx
+        g, e = f["branch"], f["events"]
+        # Shapes are checked against the file's own problem before anything is read.
+        value = read_array(g, "value", path, (None,), finite=True)
+        m = value.size
+        x = read_array(g, "x", path, (m, nodes, nx), finite=True)  # "nodes" counts the points
+        mult = read_array(g, "multipliers", path, (m, nx), kinds="fc")
+        a_in = read_array(g, "amplitude_in_plane_deg", path, (m,))
+        a_out = read_array(g, "amplitude_out_of_plane_deg", path, (m,))
+        branch = Branch(problem, str(f.attrs["key"]), str(f.attrs["method"]), nodes,
+                        seconds=float(f.attrs["seconds"]))
+        for i, v in enumerate(value):
+            branch.points.append(BranchPoint(float(v), x[i], mult[i], float(a_in[i]),
+                                             float(a_out[i])))
+        count = int(e.attrs.get("count", -1))
+        if count < 0:
+            raise FileFormatError(f"{path}: /events without its 'count' attribute")
+        if count:
+            kinds = e["kind"][()] if "kind" in e else None
+            if kinds is None or len(kinds) != count:
+                raise FileFormatError(f"{path}: /events/kind does not hold {count} events")
+            ev_value = read_array(e, "value", path, (count,))
+            ev_mu = read_array(e, "max_multiplier", path, (count,))
+            for i in range(count):
+                kind = kinds[i].decode() if isinstance(kinds[i], bytes) else str(kinds[i])
+                branch.events.append(Event(kind, float(ev_value[i]), float(ev_mu[i]), (-1, -1)))
     return branch
 
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from tetherocp.collocation.floquet import floquet_multipliers, monodromy_by_integration
 from tetherocp.collocation.transcription import CollocationResult, PeriodicCollocation
+from tetherocp.constants import NODES_RANGE
 from tetherocp.io import FileFormatError, atomic_h5, ipopt_version, open_h5, read_array
 from tetherocp.periodic.family import family_parameters, family_rhs, structure_key
 from tetherocp.problem import Problem, ProblemError, parse_problem
@@ -222,7 +223,12 @@ def solve(problem: Problem, nodes: int = 150, guess=None, solver: str | None = N
     ------
     SolveError
         If the solver does not converge (the message gives its status).
+    ProblemError
+        If ``nodes`` is not an integer within :data:`NODES_RANGE`.
     """
+    lo, hi = NODES_RANGE
+    if isinstance(nodes, bool) or not isinstance(nodes, int | np.integer) or not lo <= nodes <= hi:
+        raise ProblemError(f"nodes = {nodes!r} is not allowed; expected an integer from {lo} to {hi}")
     colloc = collocation_for(problem, nodes, solver)
     p = family_parameters(problem)
     nx = colloc.nx
