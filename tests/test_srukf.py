@@ -137,11 +137,9 @@ def test_sigma_weights_values():
     assert np.allclose(w.W_mean[1:], 2 / 3, atol=1e-15)
     assert w.W_mean.sum() == pytest.approx(1.0, abs=1e-14)
     assert POSITIVE.weights(4).W0_cov == pytest.approx(5 / 3, abs=1e-14)
-    pts = SigmaPoints().points(np.zeros(2), np.eye(2))
-    assert pts.shape == (2, 5)
     # kappa None means 3 - L, so the spread is sqrt(3 alpha^2) = sqrt(0.75) for every L
-    np.testing.assert_allclose(pts[:, 1:3], np.sqrt(0.75) * np.eye(2), rtol=0, atol=1e-15)
-    np.testing.assert_allclose(pts[:, 3:5], -np.sqrt(0.75) * np.eye(2), rtol=0, atol=1e-15)
+    for L in (2, 4, 70):
+        assert SigmaPoints().weights(L).gamma == pytest.approx(np.sqrt(0.75), abs=1e-15)
 
 
 def test_sigma_rejects_bad_parameters():

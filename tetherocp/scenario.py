@@ -110,7 +110,7 @@ _SPEC = {
         # Older name of the same choice: "per_unit_nu" is "density".
         "process_noise_units": (lambda v: v in ("per_unit_nu", "per_step"),
                                 "'per_unit_nu' (spectral density) or 'per_step'", None),
-        "initial_covariance_scale": (lambda v: _num(v) and v > 0, "a factor > 0", None),
+        "initial_covariance_scale": (lambda v: _num(v) and v > 0, "a factor > 0", 100.0),
         "initial_std": (lambda v: _num(v) and v > 0, "a standard deviation > 0", None),
         "initial_error_std": (lambda v: _num(v) and v >= 0, "a standard deviation >= 0", 0.1),
         "initial_error": (lambda v: v in ("independent", "rigid"), "'independent' or 'rigid'",

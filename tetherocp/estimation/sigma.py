@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import casadi as ca
 import numpy as np
 
 __all__ = ["SigmaPoints", "SigmaWeights"]
@@ -137,29 +136,3 @@ class SigmaPoints:
         W_mean.setflags(write=False)
         W_cov.setflags(write=False)
         return SigmaWeights(L=L, lam=lam, gamma=math.sqrt(L + lam), W_mean=W_mean, W_cov=W_cov)
-
-    def points(self, x, S, L: int | None = None):
-        """Symmetric sigma points ``[x, x + gamma S, x - gamma S]`` (Eq. 23).
-
-        Parameters
-        ----------
-        x : array-like or casadi.SX/MX, shape (n, 1)
-            Centre.
-        S : array-like or casadi.SX/MX, shape (n, n)
-            Lower-triangular square root of the covariance (P = S S^T).
-        L : int, optional
-            Dimension used for the weights (defaults to n). A larger L (augmented
-            filter) only changes gamma.
-
-        Returns
-        -------
-        casadi matrix (for casadi input) or numpy.ndarray, shape (n, 2n + 1)
-        """
-        n = S.shape[1]
-        g = self.weights(n if L is None else L).gamma
-        if isinstance(x, (ca.SX, ca.MX, ca.DM)):
-            xs = ca.repmat(x, 1, n)
-            return ca.horzcat(x, xs + g * S, xs - g * S)
-        x = np.asarray(x, dtype=float).reshape(-1, 1)
-        S = np.asarray(S, dtype=float)
-        return np.hstack([x, x + g * S, x - g * S])

@@ -133,7 +133,7 @@ def _initial_factor(scenario: Scenario, model: TetherModel) -> np.ndarray:
     if "initial_std" in cfg:
         p0 = np.eye(model.nx) * cfg["initial_std"] ** 2
     else:
-        scale = cfg.get("initial_covariance_scale", 100.0)
+        scale = cfg["initial_covariance_scale"]
         q = process_noise_variances(model, cfg["process_noise_angle"], cfg["process_noise_rate"])
         # The scale multiplies the Q values as given, whatever the noise reading.
         p0 = np.diag(scale * q)
