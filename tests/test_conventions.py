@@ -263,3 +263,12 @@ def test_readme_python_example_runs(tmp_path, monkeypatch):
     assert (tmp_path / "fig9.h5").is_file()
     assert namespace["stored"].max_multiplier == pytest.approx(namespace["orbit"].max_multiplier)
     assert namespace["result"].metrics["orbits"] == pytest.approx(1.0, rel=1e-3)  # whole 1 s steps
+
+
+def test_every_scenario_key_is_documented_once_in_the_scenario_module():
+    import tetherocp.scenario as scenario
+
+    # The module docstring is the one description of the format (the README points to it).
+    missing = [f"[{table}] {key}" for table, spec in scenario._SPEC.items() for key in spec
+               if f"\n    {key} = " not in scenario.__doc__]
+    assert not missing, missing

@@ -10,6 +10,8 @@ experiment tracks or repeats a periodic orbit, the stored reference orbit::
     [run]
     orbits = 10.0
     seed = 1
+    metric_orbits = 4.0         # the error metrics average over the final orbits
+    record_every_s = 10.0       # a sample is stored this often
 
     [truth]
     segments = 8                # optional: the truth model's n (default: the problem's)
@@ -18,6 +20,7 @@ experiment tracks or repeats a periodic orbit, the stored reference orbit::
     in_plane_offset_deg = 0.0   # added to every θ_j
     out_of_plane_offset_deg = 0.0
     shape_disturbance_m = 0.0   # bow the tether (half sine, this many m at the midpoint)
+    rtol = 1e-12                # the truth integrator's tolerances (relative and absolute)
 
     [sensors]
     tension_std_N = 0.25
@@ -32,10 +35,15 @@ experiment tracks or repeats a periodic orbit, the stored reference orbit::
     process_noise_rate = 1e-1   # Q on the rate equations
     process_noise = "held"      # how Q enters: "held", "held_closed_form", "density",
                                 # "per_step" (tetherocp.simulation.noise)
-    initial_covariance_scale = 100.0   # P0 = scale · Q, or initial_std = …
+    initial_covariance_scale = 100.0   # P0 = scale · Q, or instead
+    initial_std = …                    # P0 = initial_std² I
     initial_error_std = 0.1            # estimate error N(0, σ), same units as the state
     initial_error = "independent"      # or "rigid": one draw for the whole chain
     initial_covariance = "as_given"    # or "with_error": P0 + the error draw's covariance
+    alpha = 0.5                 # unscented spread, and
+    beta = 2.0                  # prior-knowledge weight (paper's values)
+    kappa = …                   # optional; default 3 − L (L the filter's sigma dimension)
+    process_noise_units = …     # older name of process_noise ("per_unit_nu" = "density")
 
     [control]
     mode = "open"               # "open", "exact" or "filtered"
@@ -126,7 +134,6 @@ _SPEC = {
                  "open"),
         "k1": (_num, "a finite gain", 0.0),
         "k2": (_num, "a finite gain", 0.0),
-        "control_step_s": (lambda v: _num(v) and 0 < v <= 600, "a step in (0, 600] s", 1.0),
         "start_s": (lambda v: _num(v) and v >= 0, "a time >= 0 s", 0.0),
         "saturate": (lambda v: isinstance(v, bool), "true or false", False),
         "lateral_reference": (lambda v: v in ("first_mass", "tangent"),
