@@ -444,8 +444,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
         p.add_argument("--backend", choices=("vm", "c", "auto"), default="auto",
                        help="where the per-step kernels run: compiled C (auto, the default, "
-                       "when a C compiler is found; cached, the first build of an n = 8 "
-                       "filter takes about 20 s) or CasADi's VM; both give the same numbers")
+                       "when a C compiler is found; built once into the kernel cache, the "
+                       "first build of an n = 8 filter takes a while) or CasADi's VM; both "
+                       "give the same numbers")
         p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("problems", help="list the problem, scenario, sweep and orbit files that ship",
