@@ -1,0 +1,44 @@
+"""Every run mode gives the numbers it gave before the loop was chunked, bit for bit.
+
+Oracle: ``tests/data/loop_reference.npz``, written by ``tests/data/make_loop_reference.py``
+with the loop as it was (one kernel call per predict, update, controller and truth step).
+The chunked loop calls the same Functions, each step's operations unchanged, so the
+comparison is exact: estimates, factors' diagonals, truth, controls, measurements, NEES,
+counts and, for diverged runs, the step, stage and reason of the first bad value. Both
+back ends are checked, since they agreed bit for bit when the file was written.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.data.make_loop_reference import CASES, arrays_of, scenario_of
+from tetherocp.codegen import find_compiler
+from tetherocp.simulation import build_experiment, run
+
+REFERENCE = Path(__file__).resolve().parent / "data" / "loop_reference.npz"
+BACKENDS = ["vm", "c"] if find_compiler() is not None else ["vm"]
+
+
+@pytest.fixture(scope="module")
+def reference():
+    with np.load(REFERENCE) as data:
+        return {key: data[key] for key in data.files}
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_run_equals_recorded_loop(reference, name, backend):
+    if name.startswith(("case4", "diverged_estimate")) and backend == "vm":
+        pytest.skip("the flexible n = 8 filter in the VM: covered by the C run and the "
+                    "VM = C tests")
+    got = arrays_of(run(build_experiment(scenario_of(name)), backend=backend))
+    for key, value in got.items():
+        want = reference[f"{name}/{key}"]
+        if value.dtype.kind == "f":
+            np.testing.assert_array_equal(value, want, err_msg=f"{name}: {key}")
+        else:
+            assert value.tolist() == want.tolist(), f"{name}: {key}"
