@@ -343,6 +343,9 @@ def divergence_rates(rep: Report) -> None:
     from tetherocp.sweep import load_results, load_sweep, run_sweep
 
     print("divergence sweeps", flush=True)
+    if rep.quick:
+        rep.notes.append("Quick run: the 100-seed divergence sweeps are left to `make reproduce`.")
+        return
     rows = []
     for name in DIVERGENCE:
         row = [name]
