@@ -99,6 +99,49 @@ def _cmd_periodic(args) -> int:
     return 0
 
 
+def _cmd_optimize(args) -> int:
+    from tetherocp.io import check_output
+    from tetherocp.periodic.optimal import OptimizeError, optimize
+    from tetherocp.periodic.orbit import SolveError
+
+    problem = load_problem(args.problem)
+    if problem.optimize is None:
+        raise ProblemError(f"{problem.source}: no [optimize] table (see "
+                           "problems/optimize_dumbbell_drag.toml)")
+    check_output(args.output, [("problem file", problem.source), ("guess orbit", args.guess)])
+    methods = ("collocation",) if args.no_integration else ("collocation", "integration")
+    try:
+        orbit = optimize(problem, nodes=args.nodes, guess=args.guess, stability=methods)
+    except (OptimizeError, SolveError) as exc:
+        raise CommandError(str(exc)) from None
+    orbit.save(args.output)
+    opt = orbit.optimum
+    unit = "deg" if opt.objective == "libration" else "N"
+    print(f"{problem.name}: {opt.status} in {opt.iterations} iterations, "
+          f"{opt.solve_seconds:.2f} s (ipopt, N = {orbit.nodes - 1}, {opt.parametrization})")
+    print(f"  objective {opt.objective}: {opt.objective_value:.6g} {unit}; mean along-track "
+          f"force {opt.mean_force_N:.6g} N (negative: deorbit), mean current "
+          f"{opt.mean_current_A:.6g} A")
+    _print_active(opt)
+    _print_stability(orbit)
+    print("optimal law (for a problem file):")
+    print(opt.current_table.rstrip())
+    print(f"wrote {args.output}")
+    return 0
+
+
+def _print_active(opt) -> None:
+    groups: dict[str, list] = {}
+    for row in opt.constraints:
+        groups.setdefault((row["name"], row["bound"]), []).append(row)
+    if not groups:
+        print("  active constraints: none")
+    for (name, bound), rows in groups.items():
+        mults = [r["multiplier"] for r in rows]
+        print(f"  active {name} ({bound}) at {len(rows)} node(s): multipliers "
+              f"{min(mults):.3g} to {max(mults):.3g}")
+
+
 def _cmd_continue(args) -> int:
     from tetherocp.io import check_output
     from tetherocp.periodic.continuation import continue_orbit
@@ -171,6 +214,10 @@ def _cmd_show(args) -> int:
 
         with _Reading(args.file):
             orbit = load(args.file)
+            if _has_optimum(args.file):
+                from tetherocp.periodic.optimal import load_optimum
+
+                orbit = load_optimum(args.file)
         print(f"{args.file}: periodic orbit ({schema})")
         print(f"  problem: {orbit.problem.name} — {orbit.problem.description}")
         print(f"  model: {orbit.problem.model!r}")
@@ -179,6 +226,16 @@ def _cmd_show(args) -> int:
               f"{orbit.solve_seconds:.3f} s, N = {orbit.nodes - 1}, residual {orbit.max_residual:.2e}")
         with _Reading(args.file):
             _print_stability(orbit)
+        if getattr(orbit, "optimum", None) is not None:
+            opt = orbit.optimum
+            unit = "deg" if opt.objective == "libration" else "N"
+            print(f"  optimum: {opt.objective} = {opt.objective_value:.6g} {unit}, mean "
+                  f"along-track force {opt.mean_force_N:.6g} N, mean current "
+                  f"{opt.mean_current_A:.6g} A ({opt.parametrization}, {opt.status})")
+            _print_active(opt)
+            print("  optimal law:")
+            for line in opt.current_table.rstrip().splitlines():
+                print(f"    {line}")
         return 0
     if schema.startswith("tetherocp.branch"):
         from tetherocp.periodic.continuation import load_branch
@@ -219,9 +276,14 @@ def _cmd_plot(args) -> int:
     with _Reading(args.file):
         if schema.startswith("tetherocp.orbit"):
             from tetherocp.periodic.orbit import load
-            from tetherocp.plots import plot_orbit
+            from tetherocp.plots import plot_optimum, plot_orbit
 
-            plot_orbit(load(args.file), out)
+            if _has_optimum(args.file):
+                from tetherocp.periodic.optimal import load_optimum
+
+                plot_optimum(load_optimum(args.file), out)
+            else:
+                plot_orbit(load(args.file), out)
         elif schema.startswith("tetherocp.branch"):
             from tetherocp.periodic.continuation import load_branch
             from tetherocp.plots import plot_branch
@@ -240,6 +302,14 @@ def _cmd_plot(args) -> int:
             raise ProblemError(f"{args.file}: no plot for schema {schema!r}")
     print(f"wrote {out}")
     return 0
+
+
+def _has_optimum(path) -> bool:
+    """Whether an orbit file holds an optimum (written by ``tetherocp optimize``)."""
+    from tetherocp.io import open_h5
+
+    with open_h5(path, "tetherocp.orbit") as f:
+        return "optimum" in f
 
 
 def _cmd_run(args) -> int:
@@ -394,6 +464,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-integration", action="store_true",
                    help="skip the integrated monodromy (faster for large n)")
     p.set_defaults(func=_cmd_periodic)
+
+    p = sub.add_parser(
+        "optimize", help="find the optimal periodic current law and its orbit",
+        description="Solve the problem's [optimize] table: the current law (Fourier "
+        "coefficients or free node values, within the [current] limits) and its 2π-periodic "
+        "orbit together, on the LGL transcription with IPOPT, maximising the orbit-averaged "
+        "deorbit (or boost) force or minimising the libration amplitude, under libration, "
+        "midpoint and mean-current bounds. Stores the orbit with the optimal law, the "
+        "active constraints, the NLP multipliers and the Floquet multipliers; prints the "
+        "law as a [current] table. Exits 1 naming the constraint when infeasible.",
+    )
+    p.add_argument("problem", help="problem TOML with an [optimize] table")
+    p.add_argument("-o", "--output", required=True, help="output HDF5 orbit file")
+    p.add_argument("--nodes", type=_int_in(*NODES_RANGE), default=None,
+                   help="polynomial degree N (default: [optimize] nodes, 150)")
+    p.add_argument("--guess", help="orbit HDF5 to start from: an optimum or orbit of the same "
+                   "model, or a dumbbell one for a flexible problem (default: cold start for "
+                   "the dumbbell, the fixed-law orbit for the flexible model)")
+    p.add_argument("--no-integration", action="store_true",
+                   help="skip the integrated monodromy (faster for large n)")
+    p.set_defaults(func=_cmd_optimize)
 
     p = sub.add_parser(
         "continue", help="continue a periodic orbit in one parameter",

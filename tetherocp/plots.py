@@ -172,3 +172,73 @@ def plot_branch(branch, path) -> Path:
         ax.grid(alpha=0.3)
     fig.suptitle(f"{branch.problem.name}: branch in {branch.key} ({branch.method})")
     return save(fig, path)
+
+
+def plot_optimum(orbit, path, samples: int = 400) -> Path:
+    """An optimal periodic orbit: current, tip-line angles and force along the orbit.
+
+    Parameters
+    ----------
+    orbit : tetherocp.periodic.optimal.OptimalOrbit
+        The optimum (its problem carries the optimal law and the ``[optimize]`` table).
+    path : str or pathlib.Path
+        Output figure.
+    samples : int
+        Points over one orbit for the interpolated curves.
+    """
+    problem, opt = orbit.problem, orbit.optimum
+    model = problem.model
+    nu = np.linspace(0.0, 2 * np.pi, samples)
+    xs = orbit.interpolate(nu)
+    lib = np.asarray(model.libration.map(samples)(xs.T)).T
+    pos = np.asarray(model.positions.map(samples)(xs.T)).reshape(3, samples, model.n + 1) / 1e3
+    settings = problem.optimize or {}
+    unit = "ε̄" if problem.kind == "dumbbell" else "current, A"
+    fig, axes = plt.subplots(2, 2, figsize=(10, 8))
+    ax = axes[0, 0]
+    ax.plot(nu, problem.current.values(nu), label="stored Fourier law")
+    ax.plot(orbit.nu, orbit.current, ".", ms=3, label="optimum at the nodes")
+    lo, hi = problem.current.limits
+    for v in (lo, hi):
+        if np.isfinite(v):
+            ax.axhline(v, color="0.5", ls="--", lw=0.8)
+    ax.set_ylabel(unit)
+    ax.legend(fontsize=8)
+    ax.set_title("current")
+    ax = axes[0, 1]
+    ax.plot(nu, np.degrees(lib[:, 0]), label="θ (in-plane)")
+    ax.plot(nu, np.degrees(lib[:, 1]), label="φ (out-of-plane)")
+    for key, color in (("theta_max_deg", "C0"), ("phi_max_deg", "C1")):
+        if key in settings:
+            for sign in (-1, 1):
+                ax.axhline(sign * settings[key], color=color, ls="--", lw=0.8)
+    ax.set_ylabel("tip-line angle, deg")
+    ax.legend(fontsize=8)
+    ax.set_title("libration")
+    ax = axes[1, 0]
+    ax.plot(orbit.nu, opt.force_N[:, 1], label="along-track F_y")
+    ax.plot(orbit.nu, opt.force_N[:, 0], lw=0.8, label="radial F_x")
+    ax.plot(orbit.nu, opt.force_N[:, 2], lw=0.8, label="normal F_z")
+    ax.axhline(opt.mean_force_N, color="k", ls=":", lw=1.0,
+               label=f"mean F_y = {opt.mean_force_N:.4g} N")
+    ax.set_ylabel("electrodynamic force, N (F_y < 0: deorbit)")
+    ax.legend(fontsize=8)
+    ax.set_title("force on the system")
+    for a in axes.ravel()[:3]:
+        a.set_xlabel("true anomaly ν, rad")
+    ax = axes[1, 1]
+    for j in range(0, samples, samples // 8):
+        ax.plot(pos[1, j], pos[0, j], color="0.6", lw=0.8, marker="." if model.n > 1 else None)
+    ax.plot(pos[1, :, 0], pos[0, :, 0], lw=1.2, label="tip")
+    ax.set_xlabel("y (along-track), km")
+    ax.set_ylabel("x (radial), km")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title("orbital plane")
+    for a in axes.ravel():
+        a.grid(alpha=0.3)
+    mu = orbit.max_multiplier if orbit.stability else float("nan")
+    value_unit = "deg" if opt.objective == "libration" else "N"
+    fig.suptitle(f"{problem.name}: optimum ({opt.objective} = {opt.objective_value:.4g} "
+                 f"{value_unit}), N = {orbit.nodes - 1}, max |μ| = {mu:.4g}")
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    return save(fig, path)

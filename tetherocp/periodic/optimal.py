@@ -1,0 +1,799 @@
+"""Optimal periodic current: the LGL transcription as an optimal-control problem.
+
+``optimize(problem)`` finds the current law I(ν) and the 2π-periodic libration orbit
+together, on the same LGL nodes, models and differentiation matrix as
+:func:`tetherocp.periodic.solve`, as one NLP solved by IPOPT with exact CasADi derivatives.
+The problem file's ``[optimize]`` table (:data:`tetherocp.problem.OPTIMIZE_KEYS`) states
+the objective and the constraints.
+
+Electrodynamic force on the system
+----------------------------------
+A tether element dl carrying the current I (flowing along dl, i.e. away from the main
+satellite: DESIGN's sign) feels dF = I dl × B. The models take the dipole field uniform
+over the tether (L ≪ R) and equal to its value at the main satellite,
+B = (μ_m / R³) b(ν), b = (−2 sin(ϖ+ν) sin i, cos(ϖ+ν) sin i, cos i) in the orbital frame
+(x radial, y along-track, z orbit normal; :func:`tetherocp.models.geometry.dipole_direction`).
+With a uniform current the integral over the tether is that of dl alone:
+
+* flexible chain: dl runs along the straight links, ∫ dl = Σ_j l_j e_j = r_tip, so
+  F = I (μ_m/R³) r_tip × b — the force depends on the chain only through the tip vector;
+* dumbbell: the same with r_tip = L e(θ, φ), and I = ε̄ / (f_e μ_m / (μ (m_s + m_t/3)))
+  (the problem file's conversion).
+
+This is the force on the whole system (main satellite, tether and subsatellite): the
+flexible model hands each lumped mass half of each adjacent link's force, and the half of
+link n at the main satellite acts on the main satellite. Its along-track component
+F_y = I (μ_m/R³) (r_z b_x − r_x b_z) changes the semimajor axis (Gauss: da/dt = 2 F_y /
+(m n_orbit) for a circular orbit). For the vertical tether (r = L x̂) F_y = −I (μ_m/R³) L
+cos i: a positive current gives **F_y < 0, drag: deorbit** on a prograde orbit (the
+passive bare tether's mode, since the motional EMF v × B drives the current upward); F_y >
+0 is thrust (boost). The orbit average is F̄_y = (1/2π) ∫ F_y dν, by the LGL quadrature.
+
+Objectives (``[optimize] objective``)
+-------------------------------------
+``"drag"``
+    maximise the mean deorbit force −F̄_y (N);
+``"thrust"``
+    maximise F̄_y;
+``"libration"``
+    minimise the tip-line amplitude s = max_k max(|θ_k|, |φ_k|) over the nodes (an
+    epigraph variable), subject to a mean drag −F̄_y ≥ ``min_drag_N``.
+
+Constraints
+-----------
+Collocation of the dynamics at nodes 1..N with X_0 ≡ X_N (node 0's rows dropped, exactly
+as the orbit solver: see :mod:`tetherocp.collocation.transcription`); I_min ≤ I(ν_k) ≤
+I_max at the nodes (the ``[current]`` limits; a Fourier law may exceed them slightly
+between nodes); optionally the mean current (1/2π) ∫ I dν ≤ or = a budget; |θ_k| ≤ θ_max
+and |φ_k| ≤ φ_max on the tip line; and for the flexible model the midpoint's distance from
+the tip line, |r_mid × r_tip| / |r_tip| ≤ d_max.
+
+Parametrisation (``[optimize] parametrization``)
+-----------------------------------------------
+``"fourier"``: c = (a_0, a_1 … a_K, b_1 … b_K), I(ν) = a_0 + Σ a_k cos kν + b_k sin kν,
+``harmonics`` = K: the stored law is exactly the optimised one. ``"nodes"``: the current
+at every node is free (the polynomial through them is the law); the stored Fourier law is a
+least-squares fit of order ``harmonics`` (or 40) to it, and a bang-bang optimum is then
+approximated with Gibbs ripples.
+
+Numerics
+--------
+The dynamics rows carry an assembled exact Jacobian, ``kron(D_per, I) − (T/2)
+blockdiag(A_k)`` for the states and ``−(T/2) diag(∂f/∂u) kron(B, 1)`` for the current
+parameters (B: the basis at the nodes), through CasADi's ``custom_jacobian`` like the orbit
+solver's IPOPT back end: the dense D would otherwise cost one AD sweep per unknown. The
+Lagrangian Hessian is CasADi's AD of that Jacobian and of the other (node-separable)
+constraints.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sps
+
+from tetherocp.collocation.lgl import lgl
+from tetherocp.fourier import FourierSeries
+from tetherocp.io import FileFormatError, atomic_h5, ipopt_version, open_h5, read_array
+from tetherocp.models.geometry import dipole_direction
+from tetherocp.periodic.orbit import (
+    ORBIT_SCHEMA,
+    PeriodicOrbit,
+    compute_stability,
+    load,
+    write_orbit_group,
+    write_stability_group,
+)
+from tetherocp.problem import Problem, ProblemError, parse_problem, to_toml
+
+__all__ = ["OptimalOrbit", "OptimizeError", "Optimum", "along_track_force", "amperes_per_unit",
+           "load_optimum", "optimize"]
+
+#: IPOPT options unless the [optimize] table overrides tol / max_iter.
+IPOPT_OPTIONS = {
+    "print_level": 0,
+    "sb": "yes",
+    "mu_strategy": "adaptive",
+    # METIS ordering was the fastest MUMPS ordering on the collocation KKT matrices.
+    "mumps_pivot_order": 5,
+}
+
+#: A constraint counts as active when within this of its bound (in its own unit, relative
+#: to max(1, |bound|)).
+ACTIVE_TOL = 1e-6
+
+#: Order of the Fourier fit stored for the free-node parametrisation without ``harmonics``.
+NODES_FIT_HARMONICS = 40
+
+
+class OptimizeError(RuntimeError):
+    """IPOPT found no optimum; the message names the constraint it could not satisfy."""
+
+
+def amperes_per_unit(problem: Problem) -> float:
+    """Amperes per unit of the model's control (1 for the flexible tether).
+
+    Parameters
+    ----------
+    problem : Problem
+        The problem; the dumbbell's ε̄ = f_e I μ_m / (μ (m_s + m_t/3)).
+
+    Returns
+    -------
+    float
+        I / u, A.
+    """
+    if problem.kind == "flexible":
+        return 1.0
+    p = problem.params
+    f_e = problem.data["current"]["current_factor"]
+    return p.mu_m3_s2 * (p.subsatellite_mass_kg + p.tether_mass_kg / 3) / (f_e * p.dipole_T_m3)
+
+
+def _force_expression(problem: Problem, x, nu, u):
+    """F = I (μ_m/R³) r_tip × b, N, as a CasADi expression (see the module docstring)."""
+    p = problem.params
+    r_tip = problem.model.tip(x)[0]
+    b = dipole_direction(nu, p.inclination_rad, p.perigee_rad)
+    return u * amperes_per_unit(problem) * p.field_scale_T * ca.cross(r_tip, b)
+
+
+def along_track_force(problem: Problem, x, nu, u) -> np.ndarray:
+    """The electrodynamic force on the system at states ``x``, N (orbital frame).
+
+    Parameters
+    ----------
+    problem : Problem
+        The problem (model and field geometry).
+    x : array_like, shape (K, nx)
+        States.
+    nu : array_like, shape (K,)
+        True anomaly, rad.
+    u : array_like, shape (K,)
+        Control in the model's unit (ε̄ or A).
+
+    Returns
+    -------
+    numpy.ndarray, shape (K, 3)
+        F = I (μ_m/R³) r_tip × b; column 1 (y) is the along-track force, negative = drag.
+    """
+    xs = ca.SX.sym("x", problem.model.nx)
+    ns, us = ca.SX.sym("nu"), ca.SX.sym("u")
+    fn = ca.Function("force", [xs, ns, us], [_force_expression(problem, xs, ns, us)])
+    x = np.atleast_2d(np.asarray(x, dtype=float))
+    nu = np.atleast_1d(np.asarray(nu, dtype=float))
+    u = np.broadcast_to(np.asarray(u, dtype=float), nu.shape)
+    return np.asarray(fn.map(nu.size)(x.T, nu[None, :], u[None, :])).T
+
+
+@dataclass
+class Optimum:
+    """What the optimiser found, beside the orbit.
+
+    Attributes
+    ----------
+    objective : str
+        ``"drag"``, ``"thrust"`` or ``"libration"``.
+    objective_value : float
+        Mean drag −F̄_y (N), mean thrust F̄_y (N) or the amplitude (deg), by objective.
+    mean_force_N : float
+        F̄_y, the orbit-averaged along-track force, N (negative: deorbit).
+    mean_current_A : float
+        (1/2π) ∫ I dν, A.
+    parametrization : str
+        ``"fourier"`` or ``"nodes"``.
+    harmonics : int
+        K of the stored law.
+    current_table : str
+        The optimal law as a problem file's ``[current]`` table (TOML).
+    force_N : numpy.ndarray, shape (N + 1, 3)
+        Electrodynamic force on the system at the nodes, N.
+    constraints : list of dict
+        The active constraints: ``name``, ``node`` (−1 for a scalar one), ``bound``
+        (``"lower"``/``"upper"``/``"equality"``), ``value``, ``limit`` and ``multiplier``
+        (the KKT multiplier in the sign convention that makes an inequality's ≥ 0).
+    lam_g : numpy.ndarray
+        IPOPT's constraint multipliers (CasADi's sign: > 0 at an upper bound).
+    lam_x : numpy.ndarray
+        Multipliers of the unknowns' simple bounds.
+    g_names : list of str
+        The constraint group of each entry of ``lam_g``.
+    status : str
+        IPOPT's return status.
+    iterations : int
+        IPOPT iterations.
+    solve_seconds : float
+        Wall time of the NLP (build and solve), s.
+    source_text : str
+        The problem text as given (with the law it started from).
+    """
+
+    objective: str
+    objective_value: float
+    mean_force_N: float
+    mean_current_A: float
+    parametrization: str
+    harmonics: int
+    current_table: str
+    force_N: np.ndarray
+    constraints: list = field(default_factory=list)
+    lam_g: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    lam_x: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    g_names: list = field(default_factory=list)
+    status: str = ""
+    iterations: int = 0
+    solve_seconds: float = 0.0
+    source_text: str = ""
+
+
+@dataclass
+class OptimalOrbit(PeriodicOrbit):
+    """A periodic orbit whose problem carries the optimal ``fourier`` law, with the optimum.
+
+    Attributes
+    ----------
+    optimum : Optimum or None
+        The objective, active constraints and multipliers.
+    """
+
+    optimum: Optimum | None = None
+
+    def save(self, path: str | Path) -> Path:
+        """Write the orbit and its optimum to ``path`` atomically."""
+        return save_optimum(self, path)
+
+
+# --------------------------------------------------------------------------- settings
+@dataclass(frozen=True)
+class _Settings:
+    objective: str
+    parametrization: str
+    harmonics: int
+    nodes: int
+    u_min: float
+    u_max: float
+    theta_max: float | None  # rad
+    phi_max: float | None
+    deflection_max_m: float | None
+    mean_max: float | None  # control unit
+    mean_eq: float | None
+    min_drag_N: float | None
+    tol: float
+    max_iter: int
+
+
+def _settings(problem: Problem, nodes: int | None) -> _Settings:
+    opt = problem.optimize
+    if opt is None:
+        raise ProblemError(f"{problem.source}: no [optimize] table; 'tetherocp optimize' needs "
+                           "one (see problems/optimize_*.toml)")
+    # Budgets are given in the unit of [current]; the dumbbell's amperes become ε̄.
+    to_u = 1.0
+    if problem.kind == "dumbbell" and "mean_A" in problem.data["current"]:
+        to_u = 1.0 / amperes_per_unit(problem)
+
+    def budget(stem):
+        for unit, factor in (("A", to_u if problem.kind == "dumbbell" else 1.0), ("eps", 1.0)):
+            if f"{stem}_{unit}" in opt:
+                return opt[f"{stem}_{unit}"] * factor
+        return None
+
+    def angle(key):
+        return math.radians(opt[key]) if key in opt else None
+
+    lo, hi = problem.current.limits
+    return _Settings(
+        objective=opt["objective"], parametrization=opt["parametrization"],
+        harmonics=opt["harmonics"], nodes=int(nodes or opt["nodes"]), u_min=lo, u_max=hi,
+        theta_max=angle("theta_max_deg"), phi_max=angle("phi_max_deg"),
+        deflection_max_m=opt.get("midpoint_deflection_max_m"),
+        mean_max=budget("mean_current_max"), mean_eq=budget("mean_current"),
+        min_drag_N=opt.get("min_drag_N"), tol=opt["tol"], max_iter=opt["max_iter"],
+    )
+
+
+def _check_consistent(problem: Problem, s: _Settings) -> None:
+    """Contradictions visible without solving: they exit 1 like an infeasible NLP."""
+    unit = "A" if problem.kind == "flexible" else "eps"
+    for what, value in (("mean current", s.mean_eq), ("mean-current budget", s.mean_max)):
+        if value is None:
+            continue
+        if value > s.u_max * (1 + 1e-12) or (what == "mean current" and value < s.u_min):
+            raise OptimizeError(
+                f"{problem.name}: infeasible: the {what} {value:.6g} {unit} is outside the "
+                f"current limits [{s.u_min:.6g}, {s.u_max:.6g}] {unit} (constraint "
+                f"'{'mean_current' if what == 'mean current' else 'mean_current_max'}' with "
+                "'current_limits')")
+
+
+# --------------------------------------------------------------------------- the NLP
+def _basis(settings: _Settings, nu: np.ndarray) -> np.ndarray:
+    """Values of the current's basis functions at ``nu``: shape (len(nu), n_c)."""
+    k = np.arange(1, settings.harmonics + 1)
+    return np.hstack([np.ones((nu.size, 1)), np.cos(np.outer(nu, k)), np.sin(np.outer(nu, k))])
+
+
+class _Transcription:
+    """The NLP of one problem and node count (built once, solved from any start)."""
+
+    def __init__(self, problem: Problem, settings: _Settings):
+        self.problem, self.s = problem, settings
+        model = problem.model
+        nx, n = model.nx, settings.nodes
+        self.nx, self.n = nx, n
+        grid = lgl(n)
+        self.grid = grid
+        self.nu = np.pi * (grid.tau + 1.0)
+        h = np.pi  # dν/dτ
+        d = grid.D
+        d_per = d[1:, 1:].copy()
+        d_per[:, -1] += d[1:, 0]  # X_0 ≡ X_N
+        # Quadrature of a periodic function on nodes 1..N: node 0's weight joins node N's.
+        w = grid.weights[1:].copy()
+        w[-1] += grid.weights[0]
+        self.mean_weights = 0.5 * w  # (1/2π) ∫ dν = (h/2π) Σ w_k = ½ Σ w_k
+        nu_k = self.nu[1:]
+        if settings.parametrization == "fourier":
+            basis = _basis(settings, nu_k)
+        else:
+            basis = np.eye(n)
+        self.basis = basis
+        nc = basis.shape[1]
+        self.nc = nc
+        libration = settings.objective == "libration"
+
+        xs, ns, us = ca.SX.sym("x", nx), ca.SX.sym("nu"), ca.SX.sym("u")
+        f = model.rhs(xs, ns, us)
+        node = ca.Function("opt_node", [xs, ns, us],
+                           [f, ca.densify(ca.jacobian(f, xs)), ca.densify(ca.jacobian(f, us))])
+        f_map = node.map("opt_node_map", "serial", n, [], [])
+        lib = model.libration(xs)
+        force = _force_expression(problem, xs, ns, us)
+        outputs = [lib[0], lib[1], force[1]]
+        if settings.deflection_max_m is not None:
+            r_mid, r_tip = model.midpoint(xs), model.tip(xs)[0]
+            outputs.append(ca.norm_2(ca.cross(r_mid, r_tip)) / ca.norm_2(r_tip))
+        path = ca.Function("opt_path", [xs, ns, us], [ca.vertcat(*outputs)]).map(n, "serial")
+
+        z = ca.MX.sym("X", nx, n)
+        c = ca.MX.sym("c", nc)
+        bm = ca.DM(sps.csc_matrix(basis)) if settings.parametrization == "nodes" else ca.DM(basis)
+        u_row = ca.mtimes(bm, c).T
+        nu_row = ca.DM(nu_k).T
+        fz, a_map, b_map = f_map(z, nu_row, u_row)
+        r = ca.mtimes(z, ca.DM(d_per.T)) - h * fz
+        # Exact Jacobian assembled (see the module docstring).
+        k_lin = ca.DM(sps.kron(sps.csc_matrix(d_per), sps.identity(nx), format="csc"))
+        sp_a = ca.Sparsity.dense(nx, nx)
+        blockdiag = ca.MX(ca.diagcat(*([sp_a] * n)), ca.vec(a_map))
+        jac_z = k_lin - h * blockdiag
+        spread = ca.DM(sps.csc_matrix(np.kron(basis, np.ones((nx, 1)))))
+        jac_c = -h * ca.mtimes(ca.diag(ca.vec(b_map)), spread)
+        r_out = ca.MX.sym("r_out", nx, n)
+        jac_fun = ca.Function("jac_opt_g", [z, c, r_out], [jac_z, jac_c])
+        g_fun = ca.Function("opt_g", [z, c], [r], {"custom_jacobian": jac_fun, "jac_penalty": 0})
+
+        zz = ca.MX.sym("z", nx * n)
+        extra = ca.MX.sym("s", 1 if libration else 0)
+        zc = ca.vertcat(zz, c, extra)
+        zmat = ca.reshape(zz, nx, n)
+        u_nodes = ca.mtimes(bm, c)
+        out = path(zmat, nu_row, u_row)
+        theta, phi, fy = out[0, :].T, out[1, :].T, out[2, :].T
+        mean_fy = ca.dot(ca.DM(self.mean_weights), fy)
+        mean_u = ca.dot(ca.DM(self.mean_weights), u_nodes)
+
+        groups: list[tuple[str, ca.MX, np.ndarray, np.ndarray]] = []
+        groups.append(("dynamics", ca.vec(g_fun(zmat, c)), np.zeros(nx * n), np.zeros(nx * n)))
+        if settings.parametrization == "fourier":
+            groups.append(("current_limits", u_nodes, np.full(n, settings.u_min),
+                           np.full(n, settings.u_max)))
+        if settings.theta_max is not None:
+            groups.append(("theta_max", theta, np.full(n, -settings.theta_max),
+                           np.full(n, settings.theta_max)))
+        if settings.phi_max is not None:
+            groups.append(("phi_max", phi, np.full(n, -settings.phi_max),
+                           np.full(n, settings.phi_max)))
+        if settings.deflection_max_m is not None:
+            groups.append(("midpoint_deflection_max", out[3, :].T, np.zeros(n),
+                           np.full(n, settings.deflection_max_m)))
+        if settings.mean_max is not None:
+            groups.append(("mean_current_max", mean_u, [-np.inf], [settings.mean_max]))
+        if settings.mean_eq is not None:
+            groups.append(("mean_current", mean_u, [settings.mean_eq], [settings.mean_eq]))
+        if settings.min_drag_N is not None:
+            groups.append(("min_drag", -mean_fy, [settings.min_drag_N], [np.inf]))
+        if libration:
+            groups.append(("amplitude_theta_upper", theta - extra, np.full(n, -np.inf),
+                           np.zeros(n)))
+            groups.append(("amplitude_theta_lower", theta + extra, np.zeros(n),
+                           np.full(n, np.inf)))
+            groups.append(("amplitude_phi_upper", phi - extra, np.full(n, -np.inf), np.zeros(n)))
+            groups.append(("amplitude_phi_lower", phi + extra, np.zeros(n), np.full(n, np.inf)))
+        self.groups = [(name, expr.size1()) for name, expr, _, _ in groups]
+        self.lbg = np.concatenate([np.asarray(lo, float) for _, _, lo, _ in groups])
+        self.ubg = np.concatenate([np.asarray(hi, float) for _, _, _, hi in groups])
+        g = ca.vertcat(*[expr for _, expr, _, _ in groups])
+
+        # The force objective in units of the vertical tether's force at I_max, so that
+        # IPOPT's tolerances mean the same for a 1 A and a 30 A tether.
+        p = problem.params
+        self.force_ref = max(settings.u_max * amperes_per_unit(problem) * p.field_scale_T
+                             * p.length_m, 1e-12)
+        if settings.objective == "drag":
+            obj = mean_fy / self.force_ref
+        elif settings.objective == "thrust":
+            obj = -mean_fy / self.force_ref
+        else:
+            obj = extra
+        nlp = {"x": zc, "f": obj, "g": g}
+        opts = {"print_time": False, "error_on_fail": False}
+        for key, val in {**IPOPT_OPTIONS, "tol": settings.tol,
+                         "max_iter": settings.max_iter}.items():
+            opts["ipopt." + key] = val
+        self.solver = ca.nlpsol("optimal_current", "ipopt", nlp, opts)
+        self.diag = ca.Function("opt_diag", [zc], [mean_fy, mean_u, u_nodes, g])
+        self.lbx = np.full(zc.size1(), -np.inf)
+        self.ubx = np.full(zc.size1(), np.inf)
+        if settings.parametrization == "nodes":
+            self.lbx[nx * n: nx * n + nc] = settings.u_min
+            self.ubx[nx * n: nx * n + nc] = settings.u_max
+        if libration:
+            self.lbx[-1] = 0.0
+
+    def coefficients_from(self, u_values: np.ndarray) -> np.ndarray:
+        """Least-squares current parameters c from the current at nodes 1..N."""
+        c, *_ = np.linalg.lstsq(self.basis, u_values, rcond=None)
+        return c
+
+    def g_names(self) -> list[str]:
+        """The group name of every constraint row."""
+        return [name for name, size in self.groups for _ in range(size)]
+
+
+# --------------------------------------------------------------------------- start
+def _start(problem: Problem, tr: _Transcription, guess):
+    """States (N + 1, nx) and node currents (N,) to start from."""
+    nx, nu = tr.nx, tr.nu
+    s = tr.s
+    mid = 0.5 * (s.u_min + s.u_max)
+    if guess is None and problem.kind == "dumbbell":
+        # Cold start: the equilibrium (the exact orbit at zero current) and a constant
+        # current in mid-range; IPOPT finds the orbit and the law together.
+        return np.zeros((nu.size, nx)), np.full(tr.n, mid)
+    if guess is None:
+        # The flexible model: the fixed-law orbit of the problem's own law (Newton-GMRES,
+        # well under a second), whose current is then the start of the law.
+        from tetherocp.periodic.orbit import solve
+
+        guess = solve(problem, nodes=tr.n, stability=())
+    if isinstance(guess, str | Path):
+        guess = load_optimum(guess) if _has_optimum(guess) else load(guess)
+    if not isinstance(guess, PeriodicOrbit):
+        raise ValueError("guess must be None, a PeriodicOrbit or an orbit file")
+    x = guess.interpolate(nu)
+    u = guess.problem.current.values(nu[1:]) * amperes_per_unit(guess.problem) \
+        / amperes_per_unit(problem)
+    if guess.x.shape[1] == nx:
+        return x, u
+    if guess.problem.kind == "dumbbell" or guess.x.shape[1] == 4:
+        # A dumbbell orbit starts a flexible chain straight along the rod: every segment at
+        # the rod's angles and rates.
+        n = nx // 4
+        return np.repeat(x, n, axis=1).reshape(nu.size, 4, n).reshape(nu.size, nx), u
+    raise ProblemError(f"guess orbit has {guess.x.shape[1]} states; this problem needs {nx}")
+
+
+def _has_optimum(path) -> bool:
+    try:
+        with open_h5(path, "tetherocp.orbit") as f:
+            return "optimum" in f
+    except (OSError, FileFormatError):
+        return False
+
+
+# --------------------------------------------------------------------------- solve
+def optimize(problem: Problem, nodes: int | None = None, guess=None,
+             stability: tuple[str, ...] = ("collocation", "integration")) -> OptimalOrbit:
+    """Optimal periodic current and its orbit for a problem with an ``[optimize]`` table.
+
+    Parameters
+    ----------
+    problem : Problem
+        Dumbbell or flexible problem with ``[optimize]`` and ``[current] max_A``/``max_eps``.
+    nodes : int, optional
+        N (default: ``[optimize] nodes``, 150).
+    guess : None, PeriodicOrbit, OptimalOrbit or path, optional
+        Start: None is a cold start for the dumbbell and the fixed-law orbit for the
+        flexible model; an orbit (file) of the same model, or a dumbbell orbit for a
+        flexible problem (the chain starts straight along the rod, the law is converted to
+        amperes).
+    stability : tuple of str
+        Monodromy methods for the Floquet multipliers (as :func:`tetherocp.periodic.solve`).
+
+    Returns
+    -------
+    OptimalOrbit
+        Its ``problem`` carries the optimal ``fourier`` law (``problem.text`` is a problem
+        file with it), its ``optimum`` the objective, active constraints and multipliers.
+
+    Raises
+    ------
+    OptimizeError
+        If IPOPT does not converge; the message names the constraint group with the largest
+        violation at its last iterate.
+    ProblemError
+        If the problem has no ``[optimize]`` table.
+    """
+    settings = _settings(problem, nodes)
+    _check_consistent(problem, settings)
+    start = time.perf_counter()
+    tr = _Transcription(problem, settings)
+    x0, u0 = _start(problem, tr, guess)
+    z0 = x0[1:].copy()
+    z0[-1] = 0.5 * (x0[0] + x0[-1])
+    c0 = tr.coefficients_from(np.clip(u0, settings.u_min, settings.u_max))
+    w0 = [z0.ravel(), c0]
+    if settings.objective == "libration":
+        lib = np.asarray(problem.model.libration.map(tr.n + 1)(x0.T))
+        w0.append([max(float(np.max(np.abs(lib[:2]))), 1e-3)])
+    sol = tr.solver(x0=np.concatenate(w0), lbg=tr.lbg, ubg=tr.ubg, lbx=tr.lbx, ubx=tr.ubx)
+    stats = tr.solver.stats()
+    status = str(stats.get("return_status", "unknown"))
+    w = np.asarray(sol["x"]).ravel()
+    seconds = time.perf_counter() - start
+    if not stats.get("success", False):
+        raise OptimizeError(_failure(problem, tr, w, status))
+    return _optimal_orbit(problem, tr, w, sol, status, int(stats.get("iter_count", 0)),
+                          seconds, stability)
+
+
+def _violations(tr: _Transcription, g: np.ndarray) -> dict[str, float]:
+    """Largest violation of each constraint group (in the group's unit)."""
+    excess = np.maximum(tr.lbg - g, 0.0) + np.maximum(g - tr.ubg, 0.0)
+    out, i = {}, 0
+    for name, size in tr.groups:
+        out[name] = out.get(name, 0.0)
+        out[name] = max(out[name], float(np.max(excess[i: i + size]))) if size else out[name]
+        i += size
+    return out
+
+
+def _failure(problem: Problem, tr: _Transcription, w: np.ndarray, status: str) -> str:
+    g = np.asarray(tr.diag(w)[3]).ravel()
+    viol = _violations(tr, g)
+    # Bounds on the unknowns (the free node currents) are kept by IPOPT; the groups are
+    # what it may fail to satisfy. The dynamics residual is in rad per unit ν, the others
+    # in their own units: report the group that is violated, dynamics last (a failed
+    # bound drags the orbit off its dynamics, not the other way round).
+    bad = [name for name, v in viol.items() if v > 1e-6 and name != "dynamics"]
+    if not bad and viol.get("dynamics", 0.0) > 1e-6:
+        bad = ["dynamics"]
+    words = {"dynamics": "the periodic dynamics (collocation)", "current_limits":
+             "the current limits", "theta_max": "|theta| <= theta_max_deg",
+             "phi_max": "|phi| <= phi_max_deg", "midpoint_deflection_max":
+             "the midpoint deflection bound", "mean_current_max": "the mean-current budget",
+             "mean_current": "the required mean current", "min_drag": "min_drag_N"}
+    if bad:
+        worst = max(bad, key=lambda k: viol[k])
+        what = (f"constraint '{worst}' ({words.get(worst, worst)}) violated by "
+                f"{viol[worst]:.3g}")
+    else:
+        what = "no constraint violated at the last iterate (the optimum was not reached)"
+    infeasible = "infeasible" if "Infeasible" in status else "not solved"
+    return f"{problem.name}: {infeasible}: IPOPT {status}; {what}"
+
+
+def _optimal_orbit(problem, tr, w, sol, status, iterations, seconds, stability):
+    nx, n, s = tr.nx, tr.n, tr.s
+    z = w[: nx * n].reshape(n, nx)
+    c = w[nx * n: nx * n + tr.nc]
+    x = np.vstack([z[-1:], z])
+    mean_fy, mean_u, u_nodes, g = (np.asarray(v).ravel() for v in tr.diag(w))
+    u_nodes = np.concatenate([u_nodes[-1:], u_nodes])
+    law_problem, table, harmonics = _law_problem(problem, tr, c, u_nodes)
+    force = along_track_force(problem, x, tr.nu, u_nodes)
+    lam_g = np.asarray(sol["lam_g"]).ravel()
+    lam_x = np.asarray(sol["lam_x"]).ravel()
+    lib = np.asarray(problem.model.libration.map(n + 1)(x.T))
+    amplitude = float(np.degrees(np.max(np.abs(lib[:2]))))
+    value = {"drag": -float(mean_fy[0]), "thrust": float(mean_fy[0]),
+             "libration": amplitude}[s.objective]
+    optimum = Optimum(
+        objective=s.objective, objective_value=value, mean_force_N=float(mean_fy[0]),
+        mean_current_A=float(mean_u[0]) * amperes_per_unit(problem),
+        parametrization=s.parametrization, harmonics=harmonics, current_table=table,
+        force_N=force, constraints=_active(tr, g, lam_g, w, lam_x), lam_g=lam_g,
+        lam_x=lam_x, g_names=tr.g_names(), status=status, iterations=iterations,
+        solve_seconds=seconds, source_text=problem.text,
+    )
+    dyn = g[: nx * n]
+    orbit = OptimalOrbit(problem=law_problem, nu=tr.nu.copy(), tau=tr.grid.tau.copy(), x=x,
+                         current=u_nodes, status=status, iterations=iterations,
+                         solve_seconds=seconds, max_residual=float(np.max(np.abs(dyn))),
+                         solver="ipopt", optimum=optimum)
+    if stability:
+        orbit.stability = compute_stability(orbit, methods=stability)
+    return orbit
+
+
+def _active(tr, g, lam_g, w, lam_x) -> list[dict]:
+    """Active inequality and equality constraints with KKT multipliers (≥ 0 when valid)."""
+    out = []
+    i = 0
+    for name, size in tr.groups:
+        if name == "dynamics":
+            i += size
+            continue
+        for j in range(size):
+            lo, hi, v, lam = tr.lbg[i + j], tr.ubg[i + j], g[i + j], lam_g[i + j]
+            node = j + 1 if size == tr.n else -1
+            if lo == hi:
+                out.append({"name": name, "node": node, "bound": "equality", "value": v,
+                            "limit": hi, "multiplier": lam})
+            elif np.isfinite(hi) and abs(v - hi) <= ACTIVE_TOL * max(1.0, abs(hi)):
+                out.append({"name": name, "node": node, "bound": "upper", "value": v,
+                            "limit": hi, "multiplier": lam})
+            elif np.isfinite(lo) and abs(v - lo) <= ACTIVE_TOL * max(1.0, abs(lo)):
+                out.append({"name": name, "node": node, "bound": "lower", "value": v,
+                            "limit": lo, "multiplier": -lam})
+        i += size
+    start = tr.nx * tr.n
+    for j in range(tr.nc if tr.s.parametrization == "nodes" else 0):
+        v = w[start + j]
+        for bound, limit, sign in (("upper", tr.s.u_max, 1.0), ("lower", tr.s.u_min, -1.0)):
+            if abs(v - limit) <= ACTIVE_TOL * max(1.0, abs(limit)):
+                out.append({"name": "current_limits", "node": j + 1, "bound": bound,
+                            "value": v, "limit": limit, "multiplier": sign * lam_x[start + j]})
+    return out
+
+
+def _law_problem(problem: Problem, tr: _Transcription, c: np.ndarray, u_nodes: np.ndarray):
+    """The problem with the optimal law as its ``[current]`` table, and that table."""
+    s = tr.s
+    if s.parametrization == "fourier":
+        k = s.harmonics
+        a0, a, b = c[0], c[1: k + 1], c[k + 1:]
+    else:
+        k = s.harmonics or NODES_FIT_HARMONICS
+        # Fit to the node polynomial on a uniform grid (the law is that polynomial).
+        m = 4 * max(k, tr.n) + 1
+        nu_u = 2 * np.pi * np.arange(m) / m
+        vals = tr.grid.interpolate(u_nodes, nu_u / np.pi - 1.0)
+        series = FourierSeries.fit(vals, harmonics=k, rtol=0.0)
+        a0, a, b = series.a[0], series.a[1:], series.b[1:]
+        k = series.harmonics
+    data = copy.deepcopy(problem.data)
+    current = data["current"]
+    unit = "eps" if any(key.endswith("_eps") for key in current) else "A"
+    factor = 1.0
+    if problem.kind == "dumbbell" and unit == "A":
+        factor = amperes_per_unit(problem)
+    table = {"law": "fourier", f"mean_{unit}": float(a0 * factor),
+             f"cos_{unit}": [float(v * factor) for v in a],
+             f"sin_{unit}": [float(v * factor) for v in b]}
+    for key in ("min_A", "max_A", "min_eps", "max_eps", "current_factor"):
+        if key in current:
+            table[key] = current[key]
+    data["current"] = table
+    if problem.name:
+        data["name"] = problem.name
+    text = to_toml(data)
+    law_problem = parse_problem(text, source=f"{problem.source} (optimal law)")
+    law_problem = replace(law_problem, name=problem.name)
+    lines = [f"{key} = {_toml(value)}" for key, value in table.items()]
+    return law_problem, "[current]\n" + "\n".join(lines) + "\n", int(k)
+
+
+def _toml(v) -> str:
+    from tetherocp.problem import _toml_value
+
+    return _toml_value(v)
+
+
+# --------------------------------------------------------------------------- files
+def save_optimum(orbit: OptimalOrbit, path: str | Path) -> Path:
+    """Write an :class:`OptimalOrbit` atomically: the orbit schema plus ``/optimum``.
+
+    Parameters
+    ----------
+    orbit : OptimalOrbit
+        The optimal orbit.
+    path : str or pathlib.Path
+        Output HDF5 file.
+    """
+    path = Path(path)
+    opt = orbit.optimum
+    with atomic_h5(path, ORBIT_SCHEMA, orbit.problem.text) as f:
+        f.attrs["ipopt_version"] = ipopt_version()
+        f.attrs["problem_name"] = orbit.problem.name
+        write_orbit_group(f.create_group("orbit"), orbit)
+        if orbit.stability:
+            write_stability_group(f.create_group("stability"), orbit.stability)
+        g = f.create_group("optimum")
+        for key in ("objective", "parametrization", "current_table", "status", "source_text"):
+            g.attrs[key] = getattr(opt, key)
+        g.attrs["objective_unit"] = "deg" if opt.objective == "libration" else "N"
+        for key in ("objective_value", "mean_force_N", "mean_current_A", "solve_seconds"):
+            g.attrs[key] = float(getattr(opt, key))
+        g.attrs["harmonics"] = int(opt.harmonics)
+        g.attrs["iterations"] = int(opt.iterations)
+        g.create_dataset("force_N", data=opt.force_N).attrs["unit"] = "N"
+        g.create_dataset("lam_g", data=opt.lam_g)
+        g.create_dataset("lam_x", data=opt.lam_x)
+        g.create_dataset("g_names", data=np.array(opt.g_names, dtype=h5_str()))
+        act = g.create_group("active")
+        rows = opt.constraints
+        act.create_dataset("name", data=np.array([r["name"] for r in rows], dtype=h5_str()))
+        act.create_dataset("bound", data=np.array([r["bound"] for r in rows], dtype=h5_str()))
+        for key in ("node",):
+            act.create_dataset(key, data=np.array([r[key] for r in rows], dtype=int))
+        for key in ("value", "limit", "multiplier"):
+            act.create_dataset(key, data=np.array([r[key] for r in rows], dtype=float))
+    return path
+
+
+def h5_str():
+    """The HDF5 variable-length UTF-8 string type."""
+    import h5py
+
+    return h5py.string_dtype()
+
+
+def load_optimum(path: str | Path) -> OptimalOrbit:
+    """Read an orbit file written by :func:`save_optimum`.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The HDF5 file.
+
+    Raises
+    ------
+    FileFormatError
+        If it is no orbit file or has no valid ``/optimum`` group.
+    """
+    orbit = load(path)
+    with open_h5(path, "tetherocp.orbit") as f:
+        if "optimum" not in f:
+            raise FileFormatError(f"{path}: no /optimum group (not written by 'tetherocp "
+                                  "optimize')")
+        g = f["optimum"]
+        m = orbit.nodes
+
+        def text(key):
+            v = g.attrs.get(key, "")
+            return v.decode() if isinstance(v, bytes) else str(v)
+
+        def strings(group, key):
+            return [s.decode() if isinstance(s, bytes) else str(s) for s in group[key][()]]
+
+        act = g["active"]
+        names = strings(act, "name")
+        k = len(names)
+        bounds = strings(act, "bound")
+        cols = {key: read_array(act, key, path, (k,), "fiu") for key in
+                ("node", "value", "limit", "multiplier")}
+        rows = [{"name": names[i], "node": int(cols["node"][i]), "bound": bounds[i],
+                 "value": float(cols["value"][i]), "limit": float(cols["limit"][i]),
+                 "multiplier": float(cols["multiplier"][i])} for i in range(k)]
+        optimum = Optimum(
+            objective=text("objective"), objective_value=float(g.attrs["objective_value"]),
+            mean_force_N=float(g.attrs["mean_force_N"]),
+            mean_current_A=float(g.attrs["mean_current_A"]),
+            parametrization=text("parametrization"), harmonics=int(g.attrs["harmonics"]),
+            current_table=text("current_table"),
+            force_N=read_array(g, "force_N", path, (m, 3), "f", finite=True),
+            constraints=rows, lam_g=read_array(g, "lam_g", path, None, "f"),
+            lam_x=read_array(g, "lam_x", path, None, "f"), g_names=strings(g, "g_names"),
+            status=text("status"), iterations=int(g.attrs["iterations"]),
+            solve_seconds=float(g.attrs["solve_seconds"]), source_text=text("source_text"),
+        )
+    fields = {k: getattr(orbit, k) for k in PeriodicOrbit.__dataclass_fields__}
+    return OptimalOrbit(**fields, optimum=optimum)
