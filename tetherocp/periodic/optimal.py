@@ -581,9 +581,11 @@ def _failure(problem: Problem, tr: _Transcription, w: np.ndarray, status: str) -
              "the midpoint deflection bound", "mean_current_max": "the mean-current budget",
              "mean_current": "the required mean current", "min_drag": "min_drag_N"}
     if bad:
-        worst = max(bad, key=lambda k: viol[k])
-        what = (f"constraint '{worst}' ({words.get(worst, worst)}) violated by "
-                f"{viol[worst]:.3g}")
+        # Every group IPOPT left violated, worst first: an infeasible pair (a libration
+        # bound and a required mean current) shows up as one of them traded for the other.
+        bad.sort(key=lambda k: -viol[k])
+        what = "; ".join(f"constraint '{k}' ({words.get(k, k)}) violated by {viol[k]:.3g}"
+                         for k in bad)
     else:
         what = "no constraint violated at the last iterate (the optimum was not reached)"
     infeasible = "infeasible" if "Infeasible" in status else "not solved"
