@@ -10,7 +10,10 @@ on first use (the orbit module takes longer to import)::
     orbit = tetherocp.periodic.solve(problem, nodes=150)     # PeriodicOrbit
     orbit = tetherocp.periodic.load("solutions/flexible_n8_fig9.h5")
 
-``load_orbit`` is the same function as ``load``, named for what it loads.
+``load_orbit`` is the same function as ``load``, named for what it loads. The optimal
+periodic current (:mod:`tetherocp.periodic.optimal`) is reachable the same way::
+
+    optimum = tetherocp.periodic.optimize(problem)           # OptimalOrbit
 """
 
 from tetherocp.collocation import (
@@ -52,11 +55,20 @@ __all__ = [
     "load",
     "load_orbit",
     "solve",
+    # The optimal-current module, imported on first use.
+    "OptimalOrbit",
+    "load_optimum",
+    "optimize",
 ]
 
 # Public name -> name in tetherocp.periodic.orbit.
 _ORBIT_NAMES = {"PeriodicOrbit": "PeriodicOrbit", "SolveError": "SolveError",
                 "Stability": "Stability", "load": "load", "load_orbit": "load", "solve": "solve"}
+
+
+# Public name -> name in tetherocp.periodic.optimal.
+_OPTIMAL_NAMES = {"OptimalOrbit": "OptimalOrbit", "load_optimum": "load_optimum",
+                  "optimize": "optimize"}
 
 
 def __getattr__(name: str):
@@ -66,8 +78,12 @@ def __getattr__(name: str):
         from tetherocp.periodic import orbit
 
         return getattr(orbit, _ORBIT_NAMES[name])
+    if name in _OPTIMAL_NAMES:
+        from tetherocp.periodic import optimal
+
+        return getattr(optimal, _OPTIMAL_NAMES[name])
     raise AttributeError(f"module 'tetherocp.periodic' has no attribute {name!r}")
 
 
 def __dir__():
-    return sorted(set(globals()) | set(_ORBIT_NAMES))
+    return sorted(set(globals()) | set(_ORBIT_NAMES) | set(_OPTIMAL_NAMES))
