@@ -153,7 +153,7 @@ def main(argv=None) -> int:
         scenario = load_scenario(path)
         if args.quick:
             scenario = scenario.with_value("run.orbits", 3.0 if "dumbbell" in label else 1.0)
-        orbits = scenario["run"]["orbits"]
+        orbits = scenario.run.orbits
         period = 2 * math.pi / scenario.problem.params.omega_rad_s
         t0 = time.perf_counter()
         exp = build_experiment(scenario)

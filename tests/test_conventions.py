@@ -269,6 +269,6 @@ def test_every_scenario_key_is_documented_once_in_the_scenario_module():
     import tetherocp.scenario as scenario
 
     # The module docstring is the one description of the format (the README points to it).
-    missing = [f"[{table}] {key}" for table, spec in scenario._SPEC.items() for key in spec
-               if f"\n    {key} = " not in scenario.__doc__]
+    missing = [f"[{table}] {key}" for table, cls in scenario.TABLES.items()
+               for key in cls.keys_declared() if f"\n    {key} = " not in scenario.__doc__]
     assert not missing, missing

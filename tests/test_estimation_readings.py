@@ -122,7 +122,7 @@ def test_with_error_p0_adds_the_draws_covariance():
     wit = build_experiment(sc.with_value("filter.initial_covariance", "with_error"))
     p_lit, p_wit = lit.s0 @ lit.s0.T, wit.s0 @ wit.s0.T
     np.testing.assert_allclose(p_wit - p_lit, initial_error_covariance(
-        wit.filter_model, 0.1, sc["filter"]["initial_error"]), atol=1e-12)
+        wit.filter_model, 0.1, sc.filter.initial_error), atol=1e-12)
 
 
 def test_feedback_waits_for_the_warm_up():
@@ -184,7 +184,7 @@ def test_overrides_are_recorded_in_the_run_file(tmp_path):
     assert run.attrs["overrides"].splitlines() == ["run.orbits=0.02", "sensors.tension_std_N=2.5"]
     assert run.attrs["backend"] in ("c", "vm")
     assert run.attrs["tetherocp_version"] and run.attrs["casadi_version"] == ca.__version__
-    assert again["sensors"]["tension_std_N"] != 2.5  # the file on disk is untouched
+    assert again.sensors.tension_std_N != 2.5  # the file on disk is untouched
 
 
 @pytest.mark.slow

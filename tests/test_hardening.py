@@ -585,7 +585,7 @@ def test_a_scenario_beyond_the_step_budget_is_refused_wherever_it_is_changed():
     sc = load_scenario(PROBLEMS / "estimate_case1.toml")
     # 1000 orbits of 94 min at a 1 s step is 5.7 million steps: allowed; a 0.5 s step
     # doubles it past the bound, from Python as from the command line.
-    assert sc.with_value("run.orbits", 1000.0)["run"]["orbits"] == 1000.0
+    assert sc.with_value("run.orbits", 1000.0).run.orbits == 1000.0
     with pytest.raises(ProblemError, match=f"{MAX_RUN_STEPS:,}"):
         sc.with_value("run.orbits", 1000.0).with_value("filter.step_s", 0.5)
 

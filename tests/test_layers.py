@@ -28,7 +28,7 @@ LAYERS = [
     ("base", ["tetherocp.constants", "tetherocp.io", "tetherocp.provenance", "tetherocp.data",
               "tetherocp.fourier", "tetherocp.plots", "tetherocp.problems", "tetherocp.solutions"]),
     ("models", ["tetherocp.models", "tetherocp.models.*"]),
-    ("settings", ["tetherocp.problem", "tetherocp.scenario"]),
+    ("settings", ["tetherocp.settings", "tetherocp.problem", "tetherocp.scenario"]),
     ("codegen back end", ["tetherocp.codegen", "tetherocp.codegen.*", "tetherocp.kernel"]),
     ("control, estimation, periodic core", ["tetherocp.control", "tetherocp.estimation",
                                             "tetherocp.estimation.*", "tetherocp.collocation",

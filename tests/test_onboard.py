@@ -111,7 +111,7 @@ def test_stdin_rejects_short_lines(program):
 def test_export_from_problem_file(tmp_path):
     """A problem file: default settings; its stored orbit makes it a closed loop."""
     result = export_onboard(PROBLEMS / "dumbbell_i25_eps1.2_var.toml", tmp_path / "p")
-    assert result.scenario["control"]["mode"] == "filtered"
+    assert result.scenario.control.mode == "filtered"
     assert (result.nx, result.ny) == (4, 3)
     assert result.work["onboard_step"][3] > 0  # work vector size reported
 

@@ -51,7 +51,7 @@ def run_demo(scenario_path: str | Path = DEFAULT_SCENARIO, out_dir: str | Path =
     scenario = load_scenario(scenario_path)
     if orbits is not None:
         scenario = scenario.with_value("run.orbits", orbits)
-        scenario = scenario.with_value("run.metric_orbits", min(orbits, scenario["run"]["metric_orbits"]))
+        scenario = scenario.with_value("run.metric_orbits", min(orbits, scenario.run.metric_orbits))
     problem = scenario.problem
     start = time.perf_counter()
     orbit: PeriodicOrbit = solve(problem, nodes=nodes)

@@ -51,11 +51,7 @@ from tetherocp.constants import DIPOLE_T_M3, F_E_UNIFORM, MU_EARTH_M3_S2
 from tetherocp.data import resolve
 from tetherocp.fourier import FourierSeries
 from tetherocp.models import TetherModel, TetherParameters, build_model
-
-
-class ProblemError(ValueError):
-    """A problem or scenario file is missing a key, has an unknown key or a bad value."""
-
+from tetherocp.settings import ProblemError
 
 # Each key: (type, check, explanation of what is allowed, default or _REQUIRED).
 _REQUIRED = object()

@@ -65,8 +65,8 @@ class Report:
     def scenario(self, name: str, **overrides):
         sc = load_scenario(PROBLEMS / f"{name}.toml")
         if self.quick:
-            sc = sc.with_value("run.orbits", min(sc["run"]["orbits"], 1.0))
-            sc = sc.with_value("run.metric_orbits", min(sc["run"]["metric_orbits"], 1.0))
+            sc = sc.with_value("run.orbits", min(sc.run.orbits, 1.0))
+            sc = sc.with_value("run.metric_orbits", min(sc.run.metric_orbits, 1.0))
         for key, value in overrides.items():
             sc = sc.with_value(key, value)
         return sc

@@ -60,13 +60,13 @@ allowed (:class:`~tetherocp.problem.ProblemError`).
 
 from __future__ import annotations
 
-import math
 import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 from tetherocp.data import resolve, resolve_reference
 from tetherocp.problem import Problem, ProblemError, load_problem, to_toml
+from tetherocp.settings import Table, parse_table, replace_value, setting
 
 
 def _noise_model(value: str) -> str:
@@ -74,91 +74,143 @@ def _noise_model(value: str) -> str:
     return "density" if value == "per_unit_nu" else value
 
 
-def _num(v) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+def _one_of(*options):
+    return lambda v: v in options
+
+
+def _words(*options) -> str:
+    return ", ".join(map(repr, options[:-1])) + f" or {options[-1]!r}"
 
 
 #: How the filter's Q enters (see :mod:`tetherocp.simulation.noise`).
 NOISE_MODELS = ("held", "held_closed_form", "density", "per_step")
 
-_SPEC = {
-    "run": {
-        "orbits": (lambda v: _num(v) and 0 < v <= 1000, "a number of orbits in (0, 1000]", 5.0),
-        "metric_orbits": (lambda v: _num(v) and v > 0, "a number of orbits > 0", 4.0),
-        "record_every_s": (lambda v: _num(v) and v > 0, "an interval > 0 s", 10.0),
-        "seed": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
-                 "an integer >= 0", 0),
-    },
-    "truth": {
-        "segments": (lambda v: isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 200,
-                     "an integer from 1 to 200", None),
-        "initial": (lambda v: v in ("equilibrium", "reference", "repeat_reference"),
-                    "'equilibrium', 'reference' or 'repeat_reference'", "equilibrium"),
-        "perturbation_std_rad": (lambda v: _num(v) and v >= 0, "a standard deviation >= 0", 0.0),
-        "in_plane_offset_deg": (_num, "a finite angle in deg", 0.0),
-        "out_of_plane_offset_deg": (_num, "a finite angle in deg", 0.0),
-        "shape_disturbance_m": (_num, "a finite bow of the midpoint in m", 0.0),
-        "rtol": (lambda v: _num(v) and 0 < v < 1e-3, "a tolerance in (0, 1e-3)", 1e-12),
-    },
-    "sensors": {
-        "tension_std_N": (lambda v: _num(v) and v > 0, "a standard deviation > 0 N", 1.0),
-        "gps_std_m": (lambda v: _num(v) and v > 0, "a standard deviation > 0 m", 10.0),
-    },
-    "filter": {
-        "enabled": (lambda v: isinstance(v, bool), "true or false", True),
-        "segments": (lambda v: isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 200,
-                     "an integer from 1 to 200", None),
-        "step_s": (lambda v: _num(v) and 0 < v <= 600, "a step in (0, 600] s", 1.0),
-        "measurement_interval_s": (lambda v: _num(v) and 0 < v <= 6000,
-                                   "an interval in (0, 6000] s", 10.0),
-        "process_noise_angle": (lambda v: _num(v) and v >= 0, "a variance >= 0 (rad^2)", 1e-5),
-        "process_noise_rate": (lambda v: _num(v) and v >= 0, "a variance >= 0", 1e-1),
-        "process_noise": (lambda v: v in NOISE_MODELS,
-                          "one of " + ", ".join(map(repr, NOISE_MODELS)), "held"),
-        # Older name of the same choice: "per_unit_nu" is "density".
-        "process_noise_units": (lambda v: v in ("per_unit_nu", "per_step"),
-                                "'per_unit_nu' (spectral density) or 'per_step'", None),
-        "initial_covariance_scale": (lambda v: _num(v) and v > 0, "a factor > 0", 100.0),
-        "initial_std": (lambda v: _num(v) and v > 0, "a standard deviation > 0", None),
-        "initial_error_std": (lambda v: _num(v) and v >= 0, "a standard deviation >= 0", 0.1),
-        "initial_error": (lambda v: v in ("independent", "rigid"), "'independent' or 'rigid'",
-                          "independent"),
-        "initial_covariance": (lambda v: v in ("as_given", "with_error"),
-                               "'as_given' or 'with_error'", "as_given"),
-        "alpha": (lambda v: _num(v) and 0 < v <= 1, "a number in (0, 1]", 0.5),
-        "beta": (lambda v: _num(v) and v >= 0, "a number >= 0", 2.0),
-        "kappa": (_num, "a finite number (default 3 - L)", None),
-    },
-    "control": {
-        "mode": (lambda v: v in ("open", "exact", "filtered"), "'open', 'exact' or 'filtered'",
-                 "open"),
-        "k1": (_num, "a finite gain", 0.0),
-        "k2": (_num, "a finite gain", 0.0),
-        "start_s": (lambda v: _num(v) and v >= 0, "a time >= 0 s", 0.0),
-        "saturate": (lambda v: isinstance(v, bool), "true or false", False),
-        "lateral_reference": (lambda v: v in ("first_mass", "tangent"),
-                              "'first_mass' or 'tangent'", "first_mass"),
-        "lateral_sign": (lambda v: v in ("auto", "printed", "flipped"),
-                         "'auto', 'printed' or 'flipped'", "auto"),
-    },
-}
+
+@dataclass(frozen=True)
+class RunSettings(Table):
+    """``[run]``: length, metrics window, sampling and seed of a run."""
+
+    orbits: float = setting(5.0, "a number of orbits in (0, 1000]", lambda v: 0 < v <= 1000)
+    metric_orbits: float = setting(4.0, "a number of orbits > 0", lambda v: v > 0)
+    record_every_s: float = setting(10.0, "an interval > 0 s", lambda v: v > 0)
+    seed: int = setting(0, "an integer >= 0", lambda v: v >= 0)
+
+
+@dataclass(frozen=True)
+class TruthSettings(Table):
+    """``[truth]``: the truth model's resolution, initial state and integrator."""
+
+    segments: int | None = setting(None, "an integer from 1 to 200", lambda v: 1 <= v <= 200)
+    initial: str = setting("equilibrium", _words("equilibrium", "reference", "repeat_reference"),
+                           _one_of("equilibrium", "reference", "repeat_reference"))
+    perturbation_std_rad: float = setting(0.0, "a standard deviation >= 0", lambda v: v >= 0)
+    in_plane_offset_deg: float = setting(0.0, "a finite angle in deg")
+    out_of_plane_offset_deg: float = setting(0.0, "a finite angle in deg")
+    shape_disturbance_m: float = setting(0.0, "a finite bow of the midpoint in m")
+    rtol: float = setting(1e-12, "a tolerance in (0, 1e-3)", lambda v: 0 < v < 1e-3)
+
+
+@dataclass(frozen=True)
+class SensorSettings(Table):
+    """``[sensors]``: noise of the tension sensor and of the GPS."""
+
+    tension_std_N: float = setting(1.0, "a standard deviation > 0 N", lambda v: v > 0)
+    gps_std_m: float = setting(10.0, "a standard deviation > 0 m", lambda v: v > 0)
+
+
+@dataclass(frozen=True)
+class FilterSettings(Table):
+    """``[filter]``: the SR-UKF's model, rates, noise and start."""
+
+    enabled: bool = setting(True, "true or false")
+    segments: int | None = setting(None, "an integer from 1 to 200", lambda v: 1 <= v <= 200)
+    step_s: float = setting(1.0, "a step in (0, 600] s", lambda v: 0 < v <= 600)
+    measurement_interval_s: float = setting(10.0, "an interval in (0, 6000] s",
+                                            lambda v: 0 < v <= 6000)
+    process_noise_angle: float = setting(1e-5, "a variance >= 0 (rad^2)", lambda v: v >= 0)
+    process_noise_rate: float = setting(1e-1, "a variance >= 0", lambda v: v >= 0)
+    process_noise: str = setting("held", "one of " + ", ".join(map(repr, NOISE_MODELS)),
+                                 _one_of(*NOISE_MODELS))
+    # Older name of the same choice ("per_unit_nu" is "density"), folded into
+    # process_noise when a file is read.
+    process_noise_units: str | None = setting(
+        None, "'per_unit_nu' (spectral density) or 'per_step'", _one_of("per_unit_nu", "per_step"))
+    initial_covariance_scale: float = setting(100.0, "a factor > 0", lambda v: v > 0)
+    initial_std: float | None = setting(None, "a standard deviation > 0", lambda v: v > 0)
+    initial_error_std: float = setting(0.1, "a standard deviation >= 0", lambda v: v >= 0)
+    initial_error: str = setting("independent", _words("independent", "rigid"),
+                                 _one_of("independent", "rigid"))
+    initial_covariance: str = setting("as_given", _words("as_given", "with_error"),
+                                      _one_of("as_given", "with_error"))
+    alpha: float = setting(0.5, "a number in (0, 1]", lambda v: 0 < v <= 1)
+    beta: float = setting(2.0, "a number >= 0", lambda v: v >= 0)
+    kappa: float | None = setting(None, "a finite number (default 3 - L)")
+
+
+@dataclass(frozen=True)
+class ControlSettings(Table):
+    """``[control]``: the feedback mode, gains and the readings of Eq. (15)."""
+
+    mode: str = setting("open", _words("open", "exact", "filtered"),
+                        _one_of("open", "exact", "filtered"))
+    k1: float = setting(0.0, "a finite gain")
+    k2: float = setting(0.0, "a finite gain")
+    start_s: float = setting(0.0, "a time >= 0 s", lambda v: v >= 0)
+    saturate: bool = setting(False, "true or false")
+    lateral_reference: str = setting("first_mass", _words("first_mass", "tangent"),
+                                     _one_of("first_mass", "tangent"))
+    lateral_sign: str = setting("auto", _words("auto", "printed", "flipped"),
+                                _one_of("auto", "printed", "flipped"))
+
+
+#: The tables of a scenario file and their settings classes.
+TABLES: dict[str, type] = {"run": RunSettings, "truth": TruthSettings,
+                           "sensors": SensorSettings, "filter": FilterSettings,
+                           "control": ControlSettings}
+
+
 _TOP = ("name", "description", "problem", "reference")
 #: Most filter steps of one run: the cost bound of a scenario (a run of this length takes
 #: hours); checked whenever a scenario is loaded or changed, before anything is allocated.
 MAX_RUN_STEPS = 10_000_000
 
 
-def _check_cost(problem: Problem, settings: dict, source: str) -> None:
+def _check_cost(problem: Problem, run: RunSettings, filt: FilterSettings, source: str) -> None:
     """Refuse a run whose filter step count is beyond :data:`MAX_RUN_STEPS`."""
     period = problem.params.period_s
-    orbits, step = settings["run"]["orbits"], settings["filter"]["step_s"]
-    steps = orbits * period / step
+    steps = run.orbits * period / filt.step_s
     if not steps <= MAX_RUN_STEPS:
         raise ProblemError(
-            f"{source}: run.orbits = {orbits:g} of {period:.4g} s at filter.step_s = {step:g} "
-            f"is {steps:.3g} steps; a run is limited to {MAX_RUN_STEPS:,} (fewer orbits or a "
-            "longer step)"
+            f"{source}: run.orbits = {run.orbits:g} of {period:.4g} s at filter.step_s = "
+            f"{filt.step_s:g} is {steps:.3g} steps; a run is limited to {MAX_RUN_STEPS:,} "
+            "(fewer orbits or a longer step)"
         )
+
+
+def _check_together(problem: Problem, tables: dict, reference, source: str) -> None:
+    """The checks that involve more than one key."""
+    if problem.kind == "dumbbell":
+        for table in ("truth", "filter"):
+            if tables[table].segments not in (None, 1):
+                raise ProblemError(f"{source}: [{table}] segments is not allowed for the dumbbell")
+    initial, mode = tables["truth"].initial, tables["control"].mode
+    if (initial != "equilibrium" or mode != "open") and reference is None:
+        raise ProblemError(
+            f"{source}: missing key 'reference' (a periodic-orbit HDF5 file), needed by "
+            f"truth.initial = {initial!r} / control.mode = {mode!r}"
+        )
+    _check_cost(problem, tables["run"], tables["filter"], source)
+
+
+def _fold_older_names(filt: FilterSettings, source: str, both: bool) -> FilterSettings:
+    """``process_noise_units`` (the older key) read as ``process_noise``."""
+    if filt.process_noise_units is None:
+        return filt
+    if both:
+        raise ProblemError(f"{source}: [filter] gives both process_noise and its older name "
+                           "process_noise_units; keep process_noise")
+    return replace(filt, process_noise=_noise_model(filt.process_noise_units),
+                   process_noise_units=None)
 
 
 @dataclass(frozen=True)
@@ -173,14 +225,18 @@ class Scenario:
         The physical problem (the truth model's, before ``truth.segments``).
     reference_path : pathlib.Path or None
         Stored periodic orbit the experiment repeats or tracks.
-    settings : dict
-        Validated tables ``run``, ``truth``, ``sensors``, ``filter``, ``control`` with
-        defaults filled in.
+    run, truth, sensors, filter, control : Table
+        The validated tables (:class:`RunSettings`, :class:`TruthSettings`,
+        :class:`SensorSettings`, :class:`FilterSettings`, :class:`ControlSettings`),
+        frozen, every key present with its value or its default; ``scenario["filter"]``
+        is the same object as ``scenario.filter``.
     text : str
         The scenario's TOML text: the file's, or regenerated with every override of
         :meth:`with_value` applied, so a run file records the settings actually used.
     source : str
         Where it came from.
+    description : str
+        The file's description line.
     overrides : tuple of str
         ``"table.key=value"`` for every :meth:`with_value` applied, in order.
     """
@@ -188,50 +244,60 @@ class Scenario:
     name: str
     problem: Problem
     reference_path: Path | None
-    settings: dict
+    run: RunSettings
+    truth: TruthSettings
+    sensors: SensorSettings
+    filter: FilterSettings
+    control: ControlSettings
     text: str
     source: str
     description: str = ""
     overrides: tuple[str, ...] = ()
 
-    def __getitem__(self, table: str) -> dict:
-        return self.settings[table]
+    def __getitem__(self, table: str) -> Table:
+        if table not in TABLES:
+            raise KeyError(table)
+        return getattr(self, table)
 
     def with_value(self, key: str, value) -> Scenario:
-        """A copy with one ``table.key`` setting changed and re-validated."""
+        """A copy with one ``table.key`` setting changed and re-validated.
+
+        Parameters
+        ----------
+        key : str
+            ``"table.key"``, e.g. ``"sensors.tension_std_N"``.
+        value : object
+            The new value, checked like a value in a file.
+        """
         table, _, name = key.partition(".")
-        if table not in _SPEC or name not in _SPEC[table]:
-            allowed = ", ".join(f"{t}.{k}" for t, spec in _SPEC.items() for k in spec)
+        if table not in TABLES or name not in TABLES[table].keys_declared():
+            allowed = ", ".join(f"{t}.{k}" for t, cls in TABLES.items()
+                                for k in cls.keys_declared())
             raise ProblemError(f"unknown scenario setting {key!r}; allowed: {allowed}")
-        ok, allowed, default = _SPEC[table][name]
-        if not ok(value):
-            raise ProblemError(f"{self.source}: [{table}] {name} = {value!r} is not allowed; "
-                               f"expected {allowed}")
-        settings = {t: dict(v) for t, v in self.settings.items()}
-        value = float(value) if isinstance(default, float) else value
-        settings[table][name] = value
-        if table == "filter" and name in ("process_noise", "process_noise_units"):
-            settings["filter"].pop("process_noise_units", None)
-            settings["filter"]["process_noise"] = _noise_model(value)
+        changed = replace_value(getattr(self, table), name, value, self.source, table)
+        value = getattr(changed, name)
         data = tomllib.loads(self.text)
         data.setdefault(table, {})[name] = value
-        if table == "filter" and name in ("process_noise", "process_noise_units"):
-            data["filter"].pop("process_noise_units", None)
-            data["filter"]["process_noise"] = _noise_model(value)
-        _check_cost(self.problem, settings, self.source)
-        return replace(self, settings=settings, text=to_toml(data),
+        if table == "filter":
+            changed = _fold_older_names(changed, self.source, both=False)
+            if name in ("process_noise", "process_noise_units"):
+                data["filter"].pop("process_noise_units", None)
+                data["filter"]["process_noise"] = changed.process_noise
+        tables = {t: getattr(self, t) for t in TABLES} | {table: changed}
+        _check_together(self.problem, tables, self.reference_path, self.source)
+        return replace(self, **{table: changed}, text=to_toml(data),
                        overrides=(*self.overrides, f"{key}={value!r}"))
 
     def truth_problem(self) -> Problem:
         """The truth model's problem (``truth.segments`` applied)."""
-        n = self.settings["truth"].get("segments")
+        n = self.truth.segments
         if n is None or n == self.problem.params.segments:
             return self.problem
         return self.problem.with_value("tether.segments", n)
 
     def filter_problem(self) -> Problem:
         """The filter model's problem (``filter.segments`` applied)."""
-        n = self.settings["filter"].get("segments")
+        n = self.filter.segments
         if n is None or n == self.problem.params.segments:
             return self.problem
         return self.problem.with_value("tether.segments", n)
@@ -263,8 +329,8 @@ def load_scenario(path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(f"{path}: not valid TOML ({exc})") from None
     for key, value in data.items():
-        if key not in _TOP and key not in _SPEC:
-            allowed = ", ".join(list(_TOP) + [f"[{t}]" for t in _SPEC])
+        if key not in _TOP and key not in TABLES:
+            allowed = ", ".join(list(_TOP) + [f"[{t}]" for t in TABLES])
             raise ProblemError(f"{path}: unknown key {key!r}; allowed: {allowed}")
         if key in _TOP and not isinstance(value, str):
             raise ProblemError(f"{path}: {key} = {value!r} must be a string")
@@ -272,54 +338,16 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ProblemError(f"{path}: missing key 'problem' (path of the problem TOML)")
     problem = load_problem(resolve_reference(path, data["problem"]))
     reference = resolve_reference(path, data["reference"]) if "reference" in data else None
-    settings = {}
-    for table, spec in _SPEC.items():
-        raw = data.get(table, {})
-        if not isinstance(raw, dict):
-            raise ProblemError(f"{path}: {table} = {raw!r} must be a table [{table}]")
-        for key in raw:
-            if key not in spec:
-                raise ProblemError(
-                    f"{path}: unknown key [{table}] {key}; allowed keys: {', '.join(spec)}"
-                )
-        out = {}
-        for key, (ok, allowed, default) in spec.items():
-            if key in raw:
-                value = raw[key]
-                if not ok(value):
-                    raise ProblemError(
-                        f"{path}: [{table}] {key} = {value!r} is not allowed; expected {allowed}"
-                    )
-                out[key] = float(value) if isinstance(value, int) and isinstance(default, float) \
-                    else value
-            elif default is not None:
-                out[key] = default
-        settings[table] = out
-    filt = settings["filter"]
-    if "process_noise_units" in filt:
-        if "process_noise" in data.get("filter", {}):
-            raise ProblemError(f"{path}: [filter] gives both process_noise and its older name "
-                               "process_noise_units; keep process_noise")
-        filt["process_noise"] = _noise_model(filt.pop("process_noise_units"))
-    if problem.kind == "dumbbell":
-        for table in ("truth", "filter"):
-            if settings[table].get("segments", 1) != 1:
-                raise ProblemError(f"{path}: [{table}] segments is not allowed for the dumbbell")
-    needs_reference = settings["truth"]["initial"] != "equilibrium" or \
-        settings["control"]["mode"] != "open"
-    if needs_reference and reference is None:
-        raise ProblemError(
-            f"{path}: missing key 'reference' (a periodic-orbit HDF5 file), needed by "
-            f"truth.initial = {settings['truth']['initial']!r} / control.mode = "
-            f"{settings['control']['mode']!r}"
-        )
-    _check_cost(problem, settings, str(path))
+    tables = {t: parse_table(cls, data.get(t), str(path), t) for t, cls in TABLES.items()}
+    tables["filter"] = _fold_older_names(tables["filter"], str(path),
+                                         both="process_noise" in data.get("filter", {}))
+    _check_together(problem, tables, reference, str(path))
     return Scenario(
         name=data.get("name", path.stem),
         problem=problem,
         reference_path=reference,
-        settings=settings,
         text=text,
         source=str(path),
         description=data.get("description", ""),
+        **tables,
     )

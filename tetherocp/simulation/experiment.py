@@ -108,7 +108,7 @@ class Experiment:
     @property
     def mode(self) -> str:
         """Control mode: ``"open"``, ``"exact"`` or ``"filtered"``."""
-        return self.scenario["control"]["mode"]
+        return self.scenario.control.mode
 
     def reference_law(self, nu):
         """u_ref(ν), in the model's control unit."""
@@ -117,28 +117,28 @@ class Experiment:
 
 def noise_roots(scenario: Scenario, model: TetherModel, h: float) -> tuple[np.ndarray, np.ndarray]:
     """Process-noise root of the scenario's reading, and the measurement-noise root."""
-    cfg, sensors = scenario["filter"], scenario["sensors"]
-    sqrt_q = process_noise_root(model, cfg["process_noise_angle"], cfg["process_noise_rate"], h,
-                                cfg["process_noise"])
-    r = np.full(3, sensors["tension_std_N"] ** 2)
+    cfg, sensors = scenario.filter, scenario.sensors
+    sqrt_q = process_noise_root(model, cfg.process_noise_angle, cfg.process_noise_rate, h,
+                                cfg.process_noise)
+    r = np.full(3, sensors.tension_std_N ** 2)
     if model.kind == "flexible":
-        r = np.concatenate([r, np.full(3, sensors["gps_std_m"] ** 2)])
+        r = np.concatenate([r, np.full(3, sensors.gps_std_m ** 2)])
     return sqrt_q, np.diag(np.sqrt(r))
 
 
 def _initial_factor(scenario: Scenario, model: TetherModel) -> np.ndarray:
     """Root of P0: ``initial_std`` σ I, or scale · Q (the paper's "P0 = 100 Q"), plus the
     covariance of the initial error draw when ``initial_covariance = "with_error"``."""
-    cfg = scenario["filter"]
-    if "initial_std" in cfg:
-        p0 = np.eye(model.nx) * cfg["initial_std"] ** 2
+    cfg = scenario.filter
+    if cfg.initial_std is not None:
+        p0 = np.eye(model.nx) * cfg.initial_std ** 2
     else:
-        scale = cfg["initial_covariance_scale"]
-        q = process_noise_variances(model, cfg["process_noise_angle"], cfg["process_noise_rate"])
+        scale = cfg.initial_covariance_scale
+        q = process_noise_variances(model, cfg.process_noise_angle, cfg.process_noise_rate)
         # The scale multiplies the Q values as given, whatever the noise reading.
         p0 = np.diag(scale * q)
-    if cfg["initial_covariance"] == "with_error":
-        p0 = p0 + initial_error_covariance(model, cfg["initial_error_std"], cfg["initial_error"])
+    if cfg.initial_covariance == "with_error":
+        p0 = p0 + initial_error_covariance(model, cfg.initial_error_std, cfg.initial_error)
     return np.linalg.cholesky(p0)
 
 
@@ -183,14 +183,14 @@ def build_experiment(scenario: Scenario, reference=None) -> Experiment:
     """
     from tetherocp.periodic.orbit import load as load_orbit
 
-    run, truth_cfg, filt, ctrl = (scenario[t] for t in ("run", "truth", "filter", "control"))
+    run, truth_cfg, filt, ctrl = scenario.run, scenario.truth, scenario.filter, scenario.control
     truth_model = scenario.truth_problem().model
     filter_model = scenario.filter_problem().model
     params = scenario.problem.params
-    h = params.omega_rad_s * filt["step_s"]
-    steps = int(round(run["orbits"] * 2 * math.pi / h))
-    measure_every = max(1, int(round(filt["measurement_interval_s"] / filt["step_s"])))
-    record_every = max(1, int(round(run["record_every_s"] / filt["step_s"])))
+    h = params.omega_rad_s * filt.step_s
+    steps = int(round(run.orbits * 2 * math.pi / h))
+    measure_every = max(1, int(round(filt.measurement_interval_s / filt.step_s)))
+    record_every = max(1, int(round(run.record_every_s / filt.step_s)))
 
     if reference is None and scenario.reference_path is not None:
         if not Path(scenario.reference_path).exists():
@@ -206,8 +206,8 @@ def build_experiment(scenario: Scenario, reference=None) -> Experiment:
             f"another tether, orbit or current law than the scenario's problem "
             f"({scenario.problem.name})"
         )
-    rng = np.random.default_rng(run["seed"])
-    initial = truth_cfg["initial"]
+    rng = np.random.default_rng(run.seed)
+    initial = truth_cfg.initial
     if initial == "equilibrium":
         x_true0 = truth_model.equilibrium()
     else:
@@ -217,46 +217,46 @@ def build_experiment(scenario: Scenario, reference=None) -> Experiment:
                 f"n = {truth_model.n}; the reference has n = {reference.x.shape[1] // 4}"
             )
         x_true0 = reference.x[0].copy()
-    if initial == "repeat_reference" and (truth_cfg["perturbation_std_rad"] or
-                                          truth_cfg["shape_disturbance_m"] or
-                                          truth_cfg["in_plane_offset_deg"] or
-                                          truth_cfg["out_of_plane_offset_deg"]):
+    if initial == "repeat_reference" and (truth_cfg.perturbation_std_rad or
+                                          truth_cfg.shape_disturbance_m or
+                                          truth_cfg.in_plane_offset_deg or
+                                          truth_cfg.out_of_plane_offset_deg):
         raise ProblemError(f"{scenario.source}: truth.initial = 'repeat_reference' repeats the "
                            "orbit exactly; perturbations and offsets are not allowed with it")
-    x_true0 = offset_state(truth_model, x_true0, math.radians(truth_cfg["in_plane_offset_deg"]),
-                           math.radians(truth_cfg["out_of_plane_offset_deg"]))
-    x_true0 = bow_state(truth_model, x_true0, truth_cfg["shape_disturbance_m"])
-    x_true0 = x_true0 + rng.normal(0.0, 1.0, truth_model.nx) * truth_cfg["perturbation_std_rad"]
+    x_true0 = offset_state(truth_model, x_true0, math.radians(truth_cfg.in_plane_offset_deg),
+                           math.radians(truth_cfg.out_of_plane_offset_deg))
+    x_true0 = bow_state(truth_model, x_true0, truth_cfg.shape_disturbance_m)
+    x_true0 = x_true0 + rng.normal(0.0, 1.0, truth_model.nx) * truth_cfg.perturbation_std_rad
     x_est0 = resample_state(truth_model, x_true0, filter_model)
-    x_est0 = x_est0 + initial_error(filter_model, filt["initial_error_std"],
-                                    filt["initial_error"], rng)
+    x_est0 = x_est0 + initial_error(filter_model, filt.initial_error_std,
+                                    filt.initial_error, rng)
 
-    f, hy, augmented = filter_functions(filter_model, h, filt["process_noise"])
-    sigma = SigmaPoints(alpha=filt["alpha"], beta=filt["beta"], kappa=filt.get("kappa"))
+    f, hy, augmented = filter_functions(filter_model, h, filt.process_noise)
+    sigma = SigmaPoints(alpha=filt.alpha, beta=filt.beta, kappa=filt.kappa)
     ukf = SquareRootUKF(f, hy, sigma=sigma, augmented=augmented,
                         name=f"{filter_model.kind}{filter_model.n}")
     sqrt_q, sqrt_r = noise_roots(scenario, filter_model, h)
 
     controller = None
-    if ctrl["mode"] != "open":
+    if ctrl.mode != "open":
         uniform = 2 * np.pi * np.arange(REFERENCE_SAMPLES) / REFERENCE_SAMPLES
         ref_energy = ReferenceEnergy.from_states(reference.problem.model,
                                                  reference.interpolate(uniform),
-                                                 ctrl["lateral_reference"])
+                                                 ctrl.lateral_reference)
         # The limits are the tether's (its problem file), switched on by the scenario.
-        limits = scenario.problem.current.limits if ctrl["saturate"] else None
-        feedback_model = filter_model if ctrl["mode"] == "filtered" else truth_model
+        limits = scenario.problem.current.limits if ctrl.saturate else None
+        feedback_model = filter_model if ctrl.mode == "filtered" else truth_model
         controller = EnergyRateController(feedback_model, scenario.problem.current, ref_energy,
-                                          limits, lateral_reference=ctrl["lateral_reference"],
-                                          lateral_sign=ctrl["lateral_sign"])
+                                          limits, lateral_reference=ctrl.lateral_reference,
+                                          lateral_sign=ctrl.lateral_sign)
     truth = None
     if initial != "repeat_reference":
-        truth = TruthStepper(truth_model.rhs, h, rtol=truth_cfg["rtol"], atol=truth_cfg["rtol"])
+        truth = TruthStepper(truth_model.rhs, h, rtol=truth_cfg.rtol, atol=truth_cfg.rtol)
     return Experiment(
         scenario=scenario, truth_model=truth_model, filter_model=filter_model,
         reference=reference, h=h, steps=steps, measure_every=measure_every,
         record_every=record_every, ukf=ukf, sqrt_q=sqrt_q, sqrt_r=sqrt_r,
         x_true0=x_true0, x_est0=x_est0, s0=_initial_factor(scenario, filter_model),
-        controller=controller, feedback_step=int(math.ceil(ctrl["start_s"] / filt["step_s"] - 1e-9)),
-        gains=np.array([ctrl["k1"], ctrl["k2"]]), truth=truth, rng=rng,
+        controller=controller, feedback_step=int(math.ceil(ctrl.start_s / filt.step_s - 1e-9)),
+        gains=np.array([ctrl.k1, ctrl.k2]), truth=truth, rng=rng,
     )

@@ -90,18 +90,18 @@ def current_convergence_orbits(nu: np.ndarray, u: np.ndarray, u_ref: np.ndarray,
 def compute_metrics(result: RunResult) -> dict[str, float]:
     """All scalar metrics of a run (see the module notes)."""
     exp = result.experiment
-    run_cfg = exp.scenario["run"]
+    run_cfg = exp.scenario.run
     orbits = result.nu / (2 * np.pi)
     if orbits.size == 0:  # diverged before the first sample
         return {"orbits": 0.0, "metric_orbits": 0.0, "wall_seconds": float(result.wall_seconds),
                 "fallbacks": float(result.fallback_count), "updates": float(result.update_count)}
-    final = orbits >= orbits[-1] - run_cfg["metric_orbits"] - 1e-9
+    final = orbits >= orbits[-1] - run_cfg.metric_orbits - 1e-9
     pos = positions(result)
     tip_diff, mid_diff = pos["tip_est"] - pos["tip_true"], pos["mid_est"] - pos["mid_true"]
     tip_err = np.linalg.norm(tip_diff, axis=1)
     mid_err = np.linalg.norm(mid_diff, axis=1)
     out = {
-        "metric_orbits": float(min(run_cfg["metric_orbits"], orbits[-1])),
+        "metric_orbits": float(min(run_cfg.metric_orbits, orbits[-1])),
         "tip_error_mean_m": float(np.mean(tip_err[final])),
         "midpoint_error_mean_m": float(np.mean(mid_err[final])),
         "tip_error_abs_mean_m": float(np.mean(np.abs(tip_diff[final, 1:]))),

@@ -50,8 +50,8 @@ def save_run(result: RunResult, path: str | Path) -> Path:
         f.attrs["control_unit"] = unit
         f.attrs["truth_n"] = exp.truth_model.n
         f.attrs["filter_n"] = exp.filter_model.n
-        f.attrs["step_s"] = sc["filter"]["step_s"]
-        f.attrs["measurement_interval_s"] = sc["filter"]["measurement_interval_s"]
+        f.attrs["step_s"] = sc.filter.step_s
+        f.attrs["measurement_interval_s"] = sc.filter.measurement_interval_s
         g = f.create_group("time")
         g.create_dataset("nu", data=result.nu).attrs["unit"] = "rad"
         g.create_dataset("t_s", data=result.t_s).attrs["unit"] = "s"

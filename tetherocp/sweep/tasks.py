@@ -211,7 +211,7 @@ def run_one(spec: dict) -> dict:
     checked_reference(spec.get("reference_path", ""), spec.get("reference_sha256", ""))
     try:
         scenario, problem_settings = apply_settings(base, spec["settings"])
-        out["seed"] = int(scenario["run"]["seed"])
+        out["seed"] = int(scenario.run.seed)
         reference = None
         if problem_settings and scenario.reference_path is not None:
             reference = resolved_reference(scenario, problem_settings)

@@ -1,0 +1,202 @@
+"""One validator for the tables of problem, scenario and sweep files.
+
+A table is a frozen dataclass whose fields are its keys. Each field is declared with
+:func:`setting`, which holds the key's one default, what is allowed (the words an error
+shows) and its check. :func:`parse_table` turns a TOML table into an instance, or raises a
+:class:`ProblemError` that names the file, the table, the key, the value and what is
+allowed.
+
+Values are checked by type before the key's own check: a number must be a finite ``int``
+or ``float`` (never a ``bool``; an ``int`` given for a ``float`` key is converted), a
+string a ``str``, a flag a ``bool``. A key whose default is :data:`REQUIRED` must be
+given; a key whose default is ``None`` is optional and then absent.
+
+Instances read as attributes (``settings.step_s``) and, for code written against plain
+tables, as read-only mappings (``settings["step_s"]``, ``"kappa" in settings`` is true only
+for a key that has a value).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any
+
+__all__ = ["REQUIRED", "ProblemError", "Table", "finite_number", "parse_table", "replace_value",
+           "setting"]
+
+
+class ProblemError(ValueError):
+    """A problem, scenario or sweep file is missing a key, has an unknown key or a bad value.
+
+    Also available as :class:`tetherocp.problem.ProblemError`.
+    """
+
+
+class _Required:
+    def __repr__(self) -> str:
+        return "REQUIRED"
+
+
+#: Default of a key that must be given.
+REQUIRED: Any = _Required()
+
+
+def setting(default: Any, allowed: str, check: Callable[[Any], bool] | None = None):
+    """Declare one key of a :class:`Table`.
+
+    Parameters
+    ----------
+    default : object
+        The key's only default; :data:`REQUIRED` for a key that must be given, ``None``
+        for an optional key without a default.
+    allowed : str
+        What the key accepts, in the words an error message uses.
+    check : callable, optional
+        ``check(value) -> bool`` on a value that already has the field's type.
+    """
+    meta = {"allowed": allowed, "check": check, "required": default is REQUIRED}
+    return dataclasses.field(default=None if default is REQUIRED else default, metadata=meta)
+
+
+def finite_number(value: Any) -> bool:
+    """True for a finite int or float (not a bool).
+
+    Parameters
+    ----------
+    value : object
+        Anything read from a file.
+    """
+    return (isinstance(value, int | float) and not isinstance(value, bool)
+            and math.isfinite(value))
+
+
+class Table(Mapping):
+    """Base of a table's frozen dataclass: attribute access and a read-only mapping view."""
+
+    def __getitem__(self, key: str) -> Any:
+        if key not in self:
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __contains__(self, key: object) -> bool:
+        return isinstance(key, str) and key in self.keys_declared() and getattr(self, key) is not None
+
+    def __iter__(self) -> Iterator[str]:
+        return (k for k in self.keys_declared() if getattr(self, k) is not None)
+
+    def __len__(self) -> int:
+        return sum(1 for _ in self)
+
+    @classmethod
+    def keys_declared(cls) -> tuple[str, ...]:
+        """Every key the table accepts, in declaration order."""
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+
+def _kind(cls: type, name: str) -> type:
+    """The value type of a field (``float`` for ``float | None``)."""
+    hint = typing.get_type_hints(cls)[name]
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    return args[0] if args else hint
+
+
+def _checked(source: str, table: str, cls: type, f: dataclasses.Field, value: Any) -> Any:
+    kind = _kind(cls, f.name)
+    allowed = f.metadata["allowed"]
+
+    def refuse() -> ProblemError:
+        return ProblemError(f"{source}: [{table}] {f.name} = {value!r} is not allowed; "
+                             f"expected {allowed}")
+
+    if kind is float:
+        if not finite_number(value):
+            raise refuse()
+        value = float(value)
+    elif kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise refuse()
+    elif kind is bool:
+        if not isinstance(value, bool):
+            raise refuse()
+    elif kind is str:
+        if not isinstance(value, str):
+            raise refuse()
+    check = f.metadata["check"]
+    if check is not None and not check(value):
+        raise refuse()
+    return value
+
+
+def parse_table(cls: type, raw: Any, source: str, table: str, missing_ok: bool = True):
+    """Validate one TOML table into an instance of ``cls``.
+
+    Parameters
+    ----------
+    cls : type
+        A frozen dataclass deriving from :class:`Table`, its fields made with
+        :func:`setting`.
+    raw : object
+        The table as read (a dict), or None when the file has no such table.
+    source : str
+        The file, for messages.
+    table : str
+        The table's name, for messages.
+    missing_ok : bool
+        Whether a file without the table is allowed (its keys then take their defaults).
+
+    Raises
+    ------
+    ProblemError
+        On a table that is not a table, an unknown key, a missing required key or a value
+        that is not allowed.
+    """
+    if raw is None:
+        if not missing_ok:
+            raise ProblemError(f"{source}: missing table [{table}]")
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ProblemError(f"{source}: {table} = {raw!r} must be a table [{table}]")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in raw:
+        if key not in fields:
+            raise ProblemError(f"{source}: unknown key [{table}] {key}; allowed keys: "
+                                f"{', '.join(fields)}")
+    values = {}
+    for name, f in fields.items():
+        if name in raw:
+            values[name] = _checked(source, table, cls, f, raw[name])
+        elif f.metadata["required"]:
+            raise ProblemError(f"{source}: missing key [{table}] {name} "
+                                f"({f.metadata['allowed']})")
+    return cls(**values)
+
+
+def replace_value(settings, key: str, value: Any, source: str, table: str):
+    """A copy of a table instance with one key changed, checked like a file's value.
+
+    Parameters
+    ----------
+    settings : Table
+        The table instance.
+    key : str
+        The key to change.
+    value : object
+        Its new value.
+    source : str
+        Where the table came from, for messages.
+    table : str
+        The table's name, for messages.
+
+    Raises
+    ------
+    ProblemError
+        For an unknown key or a value that is not allowed.
+    """
+    fields = {f.name: f for f in dataclasses.fields(settings)}
+    if key not in fields:
+        raise ProblemError(f"unknown setting [{table}] {key}; allowed keys: {', '.join(fields)}")
+    checked = _checked(source, table, type(settings), fields[key], value)
+    return dataclasses.replace(settings, **{key: checked})
