@@ -32,11 +32,63 @@ RUN_SCHEMA = "tetherocp.run/1"
 _GZIP = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
 
 
+def run_arrays(result: RunResult) -> dict[str, np.ndarray]:
+    """Every dataset of a run file by its HDF5 path: the one definition of the layout.
+
+    Parameters
+    ----------
+    result : RunResult
+        A finished (or diverged) run.
+
+    Returns
+    -------
+    dict
+        ``{"group/name": array}`` (see the module notes for the groups).
+    """
+    exp = result.experiment
+    pos = positions(result)
+    out = {
+        "time/nu": result.nu, "time/t_s": result.t_s, "time/step": result.step,
+        "truth/x": result.x_true, "truth/tip_m": pos["tip_true"],
+        "truth/midpoint_m": pos["mid_true"],
+        "estimate/x": result.x_est, "estimate/p_diag": result.p_diag,
+        "estimate/tip_m": pos["tip_est"], "estimate/midpoint_m": pos["mid_est"],
+        "control/u": result.u, "control/u_ref": result.u_ref, "measurements/y": result.y,
+    }
+    if exp.truth_model.n == exp.filter_model.n:
+        out["estimate/state_error"] = align_aliases(result.x_est, result.x_true,
+                                                    exp.filter_model.n) - result.x_true
+        out["estimate/nees"] = result.nees
+    if exp.reference is not None:
+        ref = exp.reference
+        xr = ref.interpolate(result.nu)
+        out["reference/x"] = xr
+        out["reference/tip_m"] = mapped(ref.problem.model.tip, xr)
+        out["reference/midpoint_m"] = mapped(ref.problem.model.midpoint, xr)
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+#: Attributes of the datasets (units and notes).
+_DATASET_ATTRS = {
+    "time/nu": {"unit": "rad"},
+    "time/t_s": {"unit": "s"},
+    "estimate/state_error": {"note": "estimate - truth on the angle branch nearest the truth"},
+    "estimate/nees": {"note": "normalised estimation error squared, e^T P^-1 e (expected: nx)"},
+}
+
+
 def save_run(result: RunResult, path: str | Path) -> Path:
-    """Write ``result`` atomically to ``path``."""
+    """Write ``result`` atomically to ``path``.
+
+    Parameters
+    ----------
+    result : RunResult
+        A finished (or diverged) run; its metrics are stored as attributes of /metrics.
+    path : str or pathlib.Path
+        The run file.
+    """
     exp = result.experiment
     sc = exp.scenario
-    pos = positions(result)
     unit = "1 (eps)" if exp.filter_model.kind == "dumbbell" else "A"
     with atomic_h5(path, RUN_SCHEMA, sc.problem.text) as f:
         f.attrs["scenario"] = sc.text
@@ -52,39 +104,15 @@ def save_run(result: RunResult, path: str | Path) -> Path:
         f.attrs["filter_n"] = exp.filter_model.n
         f.attrs["step_s"] = sc.filter.step_s
         f.attrs["measurement_interval_s"] = sc.filter.measurement_interval_s
-        g = f.create_group("time")
-        g.create_dataset("nu", data=result.nu).attrs["unit"] = "rad"
-        g.create_dataset("t_s", data=result.t_s).attrs["unit"] = "s"
-        g.create_dataset("step", data=result.step)
-        g = f.create_group("truth")
-        g.create_dataset("x", data=result.x_true, **_GZIP)
-        g.attrs["state_names"] = list(exp.truth_model.state_names)
-        g.create_dataset("tip_m", data=pos["tip_true"], **_GZIP)
-        g.create_dataset("midpoint_m", data=pos["mid_true"], **_GZIP)
-        g = f.create_group("estimate")
-        g.create_dataset("x", data=result.x_est, **_GZIP)
-        g.create_dataset("p_diag", data=result.p_diag, **_GZIP)
-        g.attrs["state_names"] = list(exp.filter_model.state_names)
-        g.create_dataset("tip_m", data=pos["tip_est"], **_GZIP)
-        g.create_dataset("midpoint_m", data=pos["mid_est"], **_GZIP)
-        if exp.truth_model.n == exp.filter_model.n:
-            err = align_aliases(result.x_est, result.x_true, exp.filter_model.n) - result.x_true
-            ds = g.create_dataset("state_error", data=err, **_GZIP)
-            ds.attrs["note"] = "estimate - truth on the angle branch nearest the truth"
-            g.create_dataset("nees", data=result.nees, **_GZIP).attrs["note"] = (
-                "normalised estimation error squared, e^T P^-1 e (expected: nx)")
-        g = f.create_group("control")
-        g.create_dataset("u", data=result.u).attrs["unit"] = unit
-        g.create_dataset("u_ref", data=result.u_ref).attrs["unit"] = unit
-        f.create_group("measurements").create_dataset("y", data=result.y, **_GZIP)
+        for name, data in run_arrays(result).items():
+            # Sample series stay plain (they are short); state arrays are compressed.
+            ds = f.create_dataset(name, data=data, **(_GZIP if data.ndim > 1 else {}))
+            ds.attrs.update(_DATASET_ATTRS.get(name, {}))
+        f["truth"].attrs["state_names"] = list(exp.truth_model.state_names)
+        f["estimate"].attrs["state_names"] = list(exp.filter_model.state_names)
+        f["control/u"].attrs["unit"] = f["control/u_ref"].attrs["unit"] = unit
         if exp.reference is not None:
-            ref = exp.reference
-            xr = ref.interpolate(result.nu)
-            g = f.create_group("reference")
-            g.attrs["problem_name"] = ref.problem.name
-            g.create_dataset("x", data=xr, **_GZIP)
-            g.create_dataset("tip_m", data=mapped(ref.problem.model.tip, xr), **_GZIP)
-            g.create_dataset("midpoint_m", data=mapped(ref.problem.model.midpoint, xr), **_GZIP)
+            f["reference"].attrs["problem_name"] = exp.reference.problem.name
         g = f.create_group("metrics")
         for key, value in result.metrics.items():
             g.attrs[key] = value

@@ -149,30 +149,17 @@ def resolved_reference(scenario, problem_settings):
 
 
 def trace_arrays(result) -> dict[str, np.ndarray]:
-    """The datasets of a run file (:func:`tetherocp.simulation.runfile.save_run`) as a
-    dictionary ``{"group/name": array}``."""
-    from tetherocp.simulation.metrics import align_aliases, mapped, positions
+    """The datasets of a run file (:func:`tetherocp.simulation.runfile.run_arrays`) as a
+    dictionary ``{"group/name": array}``.
 
-    exp = result.experiment
-    pos = positions(result)
-    out = {
-        "time/nu": result.nu, "time/t_s": result.t_s, "time/step": result.step,
-        "truth/x": result.x_true, "truth/tip_m": pos["tip_true"],
-        "truth/midpoint_m": pos["mid_true"],
-        "estimate/x": result.x_est, "estimate/p_diag": result.p_diag,
-        "estimate/tip_m": pos["tip_est"], "estimate/midpoint_m": pos["mid_est"],
-        "control/u": result.u, "control/u_ref": result.u_ref, "measurements/y": result.y,
-    }
-    if exp.truth_model.n == exp.filter_model.n:
-        out["estimate/state_error"] = align_aliases(result.x_est, result.x_true,
-                                                    exp.filter_model.n) - result.x_true
-    if exp.reference is not None:
-        ref = exp.reference
-        xr = ref.interpolate(result.nu)
-        out["reference/x"] = xr
-        out["reference/tip_m"] = mapped(ref.problem.model.tip, xr)
-        out["reference/midpoint_m"] = mapped(ref.problem.model.midpoint, xr)
-    return {k: np.asarray(v) for k, v in out.items()}
+    Parameters
+    ----------
+    result : tetherocp.simulation.RunResult
+        The run.
+    """
+    from tetherocp.simulation.runfile import run_arrays
+
+    return run_arrays(result)
 
 
 def _error_text(exc: BaseException) -> str:
