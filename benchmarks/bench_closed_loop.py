@@ -97,37 +97,6 @@ def step_breakdown(exp) -> dict:
     return out
 
 
-def onboard_loop(exp, backend: str):
-    """The loop of tetherocp.simulation.loop for filtered/open control, with the filter and
-    controller advanced by one onboard-step call per step (OnboardStepper): what loop.py
-    would run with that change. Returns (estimates and controls at the record steps,
-    wall time of the loop, s); bit-identical to loop.run (tests/test_backends.py)."""
-    from tetherocp.codegen.kernel import kernel_for
-    from tetherocp.onboard.step import OnboardStepper
-
-    stepper = OnboardStepper(exp, backend)
-    measure = kernel_for(exp.truth_model.measure, backend)
-    noise_std = np.diag(exp.sqrt_r)
-    x_true, u_prev = exp.x_true0.copy(), float(exp.reference_law(0.0))
-    xs, us = [], []
-    t0 = time.perf_counter()
-    for k in range(exp.steps + 1):
-        nu = k * exp.h
-        y = None
-        if k % exp.measure_every == 0:
-            clean = measure(x_true, nu, u_prev)
-            y = clean + noise_std * exp.rng.standard_normal(clean.size)
-        u = stepper.step(k, nu, y)
-        if k % exp.record_every == 0:
-            xs.append(stepper.x)
-            us.append(u)
-        if k == exp.steps:
-            break
-        x_true = exp.truth.step(x_true, nu, u)
-        u_prev = u
-    return np.array(xs), np.array(us), time.perf_counter() - t0
-
-
 def run_timed(scenario, backend: str, orbits: float | None = None):
     from tetherocp.simulation import run_scenario
 
@@ -180,8 +149,6 @@ def main(argv=None) -> int:
               f"loaded from the cache in {t_load:.2f} s")
 
         res_c = run_timed(scenario, "c")
-        x_ob, u_ob, wall_ob = onboard_loop(build_experiment(scenario), "c")
-        same = np.abs(x_ob - res_c.x_est[: len(x_ob)]).max()
         vm_orbits = orbits if "dumbbell" in label else min(orbits, args.vm_orbits)
         res_vm = run_timed(scenario, "vm", None if vm_orbits == orbits else vm_orbits)
         vm_wall = res_vm.wall_seconds * orbits / vm_orbits
@@ -191,8 +158,6 @@ def main(argv=None) -> int:
         print(f"{'back end (loop.run)':<26}{'wall s':>10}{'us/step':>10}{'real-time x':>13}")
         print(f"{'compiled C':<26}{res_c.wall_seconds:>10.1f}{1e6 * per_step_c:>10.0f}"
               f"{sim / res_c.wall_seconds:>13.0f}")
-        print(f"{'compiled C, onboard step':<26}{wall_ob:>10.1f}{1e6 * wall_ob / exp.steps:>10.0f}"
-              f"{sim / wall_ob:>13.0f}   (one call per step; estimates differ by {same:.0e})")
         note = "" if vm_orbits == orbits else f" (extrapolated from {vm_orbits:g} orbit)"
         print(f"{'CasADi VM' + note:<26}{vm_wall:>10.1f}{1e6 * vm_wall / exp.steps:>10.0f}"
               f"{sim / vm_wall:>13.0f}")
@@ -207,13 +172,13 @@ def main(argv=None) -> int:
         m = res_c.metrics
         print(f"metrics (C run): tip error {m['tip_error_mean_m']:.2f} m, midpoint "
               f"{m['midpoint_error_mean_m']:.2f} m, fallbacks {int(m['fallbacks'])}")
-        rows.append((label, orbits, res_c.wall_seconds, wall_ob, vm_wall, t_cold, t_load))
+        rows.append((label, orbits, res_c.wall_seconds, vm_wall, t_cold, t_load))
 
     print("\nsummary")
-    print(f"{'run':<20}{'orbits':>8}{'C wall s':>10}{'C onboard s':>13}{'VM wall s':>11}"
-          f"{'compile s':>11}{'load s':>8}")
-    for label, orbits, wc, wo, wv, tc, tl in rows:
-        print(f"{label:<20}{orbits:>8g}{wc:>10.1f}{wo:>13.1f}{wv:>11.1f}{tc:>11.1f}{tl:>8.2f}")
+    print(f"{'run':<20}{'orbits':>8}{'C wall s':>10}{'VM wall s':>11}{'compile s':>11}"
+          f"{'load s':>8}")
+    for label, orbits, wc, wv, tc, tl in rows:
+        print(f"{label:<20}{orbits:>8g}{wc:>10.1f}{wv:>11.1f}{tc:>11.1f}{tl:>8.2f}")
     return 0
 
 

@@ -19,12 +19,8 @@ import pytest
 
 from tests.conftest import PROBLEMS
 from tetherocp.codegen import compiled, find_compiler
-from tetherocp.codegen.kernel import Kernel, kernel_for
-from tetherocp.onboard.step import (
-    OnboardStepper,
-    onboard_step_function,
-    onboard_steps_function,
-)
+from tetherocp.codegen.kernel import Kernel
+from tetherocp.onboard.step import onboard_step_function, onboard_steps_function
 from tetherocp.problem import load_problem
 from tetherocp.scenario import load_scenario
 from tetherocp.simulation import build_experiment, run, run_scenario
@@ -74,70 +70,29 @@ def test_flexible_n4_open_loop_vm_equals_c(tmp_path):
     assert_same_run(vm, c)
 
 
-def _replay(step: Kernel, exp, result):
-    """Feed the loop's measurements through one onboard step per filter step."""
-    ys = {int(s): result.y[i] for i, s in enumerate(result.step) if np.all(np.isfinite(result.y[i]))}
-    x, S = exp.x_est0.copy(), exp.s0.copy()
-    u_prev = float(exp.scenario.problem.current.expression(0.0))
-    xs, us = [], []
-    for k in range(exp.steps + 1):
-        y = ys.get(k, np.zeros(exp.ukf.ny))
-        x, S, u, x_upd, _, ok_u, ok_p = step(x, S, y, float(k in ys), k * exp.h, u_prev, exp.gains)
-        assert ok_u.item() == 1.0 and ok_p.item() == 1.0
-        u_prev = float(u.item())
-        xs.append(x_upd)
-        us.append(u_prev)
-    return np.array(xs)[result.step], np.array(us)[result.step]
+def test_onboard_step_equals_the_loop():
+    """update-if-measured + controller + predict in one Function = the loop's path.
 
-
-def test_onboard_step_equals_python_loop():
-    """update-if-measured + controller + predict in one Function = the loop's path."""
-    scenario = load_scenario(PROBLEMS / "simulate_dumbbell_fig8.toml").with_value("run.orbits", 0.05)
-    exp = build_experiment(scenario)
-    result = run(exp, backend="vm")
-    fresh = build_experiment(scenario)  # same seed: same initial estimate
-    step = onboard_step_function(fresh)
-    assert step.name_out()[:3] == ["x_next", "S_next", "u"]
-    for f in (step, compiled(step)):
-        x_est, u = _replay(Kernel(f), fresh, result)
-        np.testing.assert_allclose(x_est, result.x_est, rtol=RTOL, atol=ATOL)
-        np.testing.assert_allclose(u, result.u, rtol=RTOL, atol=ATOL)
-
-
-def _onboard_loop(exp, backend):
-    """loop.run's filtered path with OnboardStepper in place of FilterStepper + controller."""
-    stepper = OnboardStepper(exp, backend)
-    measure = kernel_for(exp.truth_model.measure, backend)
-    x_true, u_prev = exp.x_true0.copy(), float(exp.reference_law(0.0))
-    xs, us, ps = [], [], []
-    for k in range(exp.steps + 1):
-        nu, y = k * exp.h, None
-        if k % exp.measure_every == 0:
-            clean = measure(x_true, nu, u_prev)
-            y = clean + np.diag(exp.sqrt_r) * exp.rng.standard_normal(clean.size)
-        u = stepper.step(k, nu, y)
-        if k % exp.record_every == 0:
-            xs.append(stepper.x)
-            us.append(u)
-            ps.append(stepper.variances())
-        if k == exp.steps:
-            break
-        x_true = exp.truth.step(x_true, nu, u)
-        u_prev = u
-    return np.array(xs), np.array(us), np.array(ps), stepper
-
-
-@pytest.mark.parametrize("backend", ["vm", "c"])
-def test_onboard_stepper_is_a_drop_in_for_the_loop(backend):
-    scenario = load_scenario(PROBLEMS / "simulate_dumbbell_fig8.toml").with_value("run.orbits", 0.05)
-    result = run(build_experiment(scenario), backend=backend)
-    x, u, p, stepper = _onboard_loop(build_experiment(scenario), backend)
-    n = len(x)
-    np.testing.assert_allclose(x, result.x_est[:n], rtol=RTOL, atol=ATOL)
-    np.testing.assert_allclose(u, result.u[:n], rtol=RTOL, atol=ATOL)
-    np.testing.assert_allclose(p, result.p_diag[:n], rtol=RTOL, atol=ATOL)
-    assert len(stepper.update_steps) == result.update_count
-    assert len(stepper.fallback_steps) == result.fallback_count
+    The loop's measurements (every step recorded) are fed to the onboard step repeated
+    over the whole run in one call; the estimates and controls must be the loop's.
+    """
+    scenario = (load_scenario(PROBLEMS / "simulate_dumbbell_fig8.toml")
+                .with_value("run.orbits", 0.05).with_value("run.record_every_s", 1.0))
+    result = run(build_experiment(scenario), backend="vm")
+    exp = build_experiment(scenario)  # same seed: same initial estimate
+    n = exp.steps + 1
+    assert np.array_equal(result.step, np.arange(n))
+    has_y = np.all(np.isfinite(result.y), axis=1)
+    assert has_y.sum() > 20
+    Y = np.where(has_y[:, None], result.y, 0.0).T
+    many = onboard_steps_function(exp, n)
+    u0 = float(exp.reference_law(0.0))
+    for f in (many, compiled(many)):
+        _, _, U, X_upd, oku, okp = Kernel(f)(exp.x_est0, exp.s0, u0, Y, has_y[None, :] * 1.0,
+                                              exp.h * np.arange(n)[None, :], exp.gains)
+        assert np.all(oku == 1.0) and np.all(okp == 1.0)
+        np.testing.assert_allclose(X_upd.T, result.x_est, rtol=RTOL, atol=ATOL)
+        np.testing.assert_allclose(U.ravel(), result.u, rtol=RTOL, atol=ATOL)
 
 
 def test_onboard_mapaccum_equals_single_steps():

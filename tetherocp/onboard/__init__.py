@@ -8,7 +8,6 @@ the compiler and cache it uses are the back end in :mod:`tetherocp.codegen`.
 """
 
 from tetherocp.onboard.export import OnboardExport, export_onboard
-from tetherocp.onboard.step import OnboardStepper, onboard_step_function, onboard_steps_function
+from tetherocp.onboard.step import onboard_step_function, onboard_steps_function
 
-__all__ = ["OnboardExport", "OnboardStepper", "export_onboard", "onboard_step_function",
-           "onboard_steps_function"]
+__all__ = ["OnboardExport", "export_onboard", "onboard_step_function", "onboard_steps_function"]

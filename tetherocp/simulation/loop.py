@@ -15,10 +15,16 @@ A run that diverges is stopped at the first non-finite value or the first estima
 physical bounds (a rate above :data:`RATE_BOUND`), before the truth is driven by absurd
 currents: the result keeps every sample up to there, with ``status = "diverged"`` and the
 step, stage and reason in ``divergence``.
+
+The steps run in chunks of one Function call each (:mod:`tetherocp.simulation.chunks`),
+whose steps perform exactly the operations of the step above; the checks read each
+chunk's outputs step by step in the order above, so a diverged run reports the first bad
+step and stage, with the samples before it, as a step-by-step loop would.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -27,7 +33,7 @@ from scipy.linalg import solve_triangular
 
 from tetherocp.codegen import Backend
 from tetherocp.codegen.kernel import kernel_for
-from tetherocp.estimation import FilterStepper, NonFiniteFilterError
+from tetherocp.estimation import NonFiniteFilterError
 from tetherocp.simulation.angles import align_aliases
 from tetherocp.simulation.experiment import Experiment
 
@@ -37,25 +43,10 @@ from tetherocp.simulation.experiment import Experiment
 RATE_BOUND = 50.0
 
 
-class Divergence(Exception):
-    """Raised inside the loop to stop a diverged run (step, stage, reason)."""
-
-    def __init__(self, step: int, stage: str, reason: str) -> None:
-        super().__init__(reason)
-        self.step, self.stage, self.reason = int(step), stage, reason
-
-
 def _nees(x_est: np.ndarray, S: np.ndarray, x_true: np.ndarray, n: int) -> float:
     err = align_aliases(x_est[None, :], x_true[None, :], n)[0] - x_true
     z = solve_triangular(S, err, lower=True, check_finite=False)
     return float(z @ z)
-
-
-def _check_estimate(k: int, x: np.ndarray, n: int) -> None:
-    rates = np.abs(x[2 * n:])
-    if rates.size and float(rates.max()) > RATE_BOUND:
-        raise Divergence(k, "estimate", f"estimated rate {float(rates.max()):.3g} per unit nu "
-                         f"exceeds the bound {RATE_BOUND:g}")
 
 
 @dataclass
@@ -118,8 +109,25 @@ class RunResult:
         return self.nu / self.experiment.scenario.problem.params.omega_rad_s
 
 
+#: Steps per chunk when the controls do not depend on the filter (open loop, exact
+#: feedback, no filter): a multiple of the measurement interval near this.
+CHUNK_STEPS = 250
+
+# Stages in the order the step of the loop meets them (the first bad one stops the run):
+# the update at k and its bound check, the control at k, then (the sample at k is
+# recorded) the truth to k + 1, the prediction to k + 1 and its bound check.
+_UPDATE, _UPDATE_BOUND, _CONTROL, _TRUTH, _PREDICT, _PREDICT_BOUND = range(6)
+
+
 def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunResult:
     """Run ``exp`` to the end.
+
+    The steps run in chunks (:mod:`tetherocp.simulation.chunks`): the filter and
+    controller steps between two measurements in one call, the truth's steps in one call
+    while its adaptive step size keeps to whole intervals, with Python between chunks for
+    the measurements, the checks, the records and the progress bar. Every step performs
+    the operations of the step-by-step loop the module notes describe, so the numbers are
+    those of that loop, and a diverged run stops at its first bad step.
 
     Parameters
     ----------
@@ -137,115 +145,427 @@ def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunRe
         With ``status = "diverged"`` and the samples up to the divergence when the
         filter, the control or the truth left its bounds (see the module notes).
     """
-    truth_model, filter_model = exp.truth_model, exp.filter_model
     backend = Backend.resolve(backend)
-    measure = kernel_for(truth_model.measure, backend)
-    h, steps = exp.h, exp.steps
-    law = exp.scenario.problem.current
-    noise_std = np.diag(exp.sqrt_r)
-    if exp.truth is not None:
-        exp.truth.backend = backend
-    filtering = exp.scenario["filter"]["enabled"]
-    if exp.mode == "filtered" and not filtering:
+    if exp.mode == "filtered" and not exp.scenario["filter"]["enabled"]:
         raise ValueError("control.mode = 'filtered' needs filter.enabled = true")
-    stepper = FilterStepper(exp.ukf, exp.x_est0, exp.s0, backend=backend) if filtering else None
-    controller = kernel_for(exp.controller.function, backend) if exp.controller else None
-
-    samples = list(range(0, steps + 1, exp.record_every))
-    if samples[-1] != steps:
-        samples.append(steps)
-    n_rec = len(samples)
-    rec = {
-        "x_true": np.empty((n_rec, truth_model.nx)),
-        "x_est": np.empty((n_rec, filter_model.nx)),
-        "p_diag": np.empty((n_rec, filter_model.nx)),
-        "u": np.empty(n_rec),
-        "u_ref": np.empty(n_rec),
-        "y": np.full((n_rec, exp.ukf.ny), np.nan),
-        "nees": np.full(n_rec, np.nan),
-    }
-    same_n = truth_model.n == filter_model.n
-    slot = 0
-    x_true = exp.x_true0.copy()
-    # A repeated reference is known in advance: interpolate it once for every step.
-    repeated = exp.reference.interpolate(np.arange(steps + 1) * h) if exp.truth is None else None
-    u_prev = float(law.expression(0.0))
-
+    loop = _Loop(exp, backend)
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=steps, desc=exp.scenario.name, unit="step", mininterval=0.5)
+        bar = tqdm(total=exp.steps, desc=exp.scenario.name, unit="step", mininterval=0.5)
     start = time.perf_counter()
-    status, divergence = "ok", {}
-    step_s = exp.scenario["filter"]["step_s"]
-    n_f = filter_model.n
     try:
-        for k in range(steps + 1):
-            nu = k * h
-            if repeated is not None:
-                x_true = repeated[k]
-            y = None
-            if k % exp.measure_every == 0:
-                clean = measure(x_true, nu, u_prev)
-                y = clean + noise_std * exp.rng.standard_normal(clean.size)
-                if stepper is not None:
-                    stepper.update(k, y, [nu, u_prev], exp.sqrt_r)
-                    _check_estimate(k, stepper.x, n_f)
-            u_ref = float(law.expression(nu))
-            if controller is None or k < exp.feedback_step:
-                u = u_ref
-            else:
-                x_fb = x_true if exp.mode == "exact" else stepper.x
-                u = float(controller(x_fb, nu, exp.gains)[0])
-                if not np.isfinite(u):
-                    raise Divergence(k, "control", f"the feedback current is {u}")
-            if slot < n_rec and samples[slot] == k:
-                rec["x_true"][slot] = x_true
-                rec["x_est"][slot] = stepper.x if stepper is not None else np.nan
-                rec["p_diag"][slot] = stepper.variances() if stepper is not None else np.nan
-                rec["u"][slot], rec["u_ref"][slot] = u, u_ref
-                if y is not None:
-                    rec["y"][slot] = y
-                if stepper is not None and same_n:
-                    rec["nees"][slot] = _nees(stepper.x, stepper.S, x_true, n_f)
-                slot += 1
-            if k == steps:
-                break
-            if exp.truth is not None:
-                try:
-                    x_true = exp.truth.step(x_true, nu, u)
-                except RuntimeError as exc:  # CVODES gives up on a runaway state
-                    if "KeyboardInterrupt" in str(exc):  # Ctrl-C inside the integrator
-                        raise KeyboardInterrupt from None
-                    raise Divergence(k + 1, "truth", f"truth integrator failed (t = "
-                                     f"{(k + 1) * step_s:.0f} s, u = {u:.4g}): "
-                                     f"{str(exc).splitlines()[-1][:120]}") from None
-                if not np.all(np.isfinite(x_true)):
-                    raise Divergence(k + 1, "truth", f"truth state non-finite (t = "
-                                     f"{(k + 1) * step_s:.0f} s)")
-            if stepper is not None:
-                stepper.predict(k + 1, [nu, u], exp.sqrt_q)
-                _check_estimate(k + 1, stepper.x, n_f)
-            u_prev = u
+        k0 = 0
+        while k0 <= exp.steps and loop.divergence is None:
+            k1 = min(k0 + loop.chunk, exp.steps + 1)
+            loop.advance(k0, k1)
             if bar is not None:
-                bar.update(1)
-    except NonFiniteFilterError as exc:
-        status = "diverged"
-        divergence = {"step": exc.step, "stage": exc.stage, "reason": str(exc)}
-    except Divergence as exc:
-        status = "diverged"
-        divergence = {"step": exc.step, "stage": exc.stage, "reason": exc.reason}
+                bar.update(min(k1, exp.steps) - min(k0, exp.steps))
+            k0 = k1
     finally:
         if bar is not None:
             bar.close()
-    if status != "ok":
-        rec = {key: value[:slot] for key, value in rec.items()}
-        samples = samples[:slot]
     wall = time.perf_counter() - start
+    rec, samples = loop.rec, loop.samples
+    status, divergence = "ok", {}
+    if loop.divergence is not None:
+        status, divergence = "diverged", loop.divergence
+        rec = {key: value[:loop.slot] for key, value in rec.items()}
+        samples = samples[:loop.slot]
     return RunResult(
-        experiment=exp, step=np.asarray(samples), nu=np.asarray(samples) * h, **rec,
-        fallback_count=len(stepper.fallback_steps) if stepper is not None else 0,
-        update_count=len(stepper.update_steps) if stepper is not None else 0,
+        experiment=exp, step=np.asarray(samples), nu=np.asarray(samples) * exp.h, **rec,
+        fallback_count=loop.fallbacks, update_count=loop.updates,
         wall_seconds=wall, backend=backend, status=status, divergence=divergence,
     )
+
+
+def _first(bad: np.ndarray) -> int | None:
+    """Index of the first True, or None."""
+    hits = np.flatnonzero(bad)
+    return int(hits[0]) if hits.size else None
+
+
+def _unfinite(**arrays) -> str | None:
+    """Name of the first array (in the order given) with a non-finite entry."""
+    for name, a in arrays.items():
+        if not np.all(np.isfinite(a)):
+            return name
+    return None
+
+
+class _Loop:
+    """The state of a run between chunks, and the chunk step (see :func:`run`)."""
+
+    def __init__(self, exp: Experiment, backend: str) -> None:
+        from tetherocp.simulation.chunks import filter_steps_function, truth_steps_function
+
+        self.exp = exp
+        h, steps, me = exp.h, exp.steps, exp.measure_every
+        self.filtering = exp.scenario["filter"]["enabled"]
+        self.feedback_on_truth = exp.mode == "exact"
+        # The filtered feedback needs the measurement of each chunk before the chunk; the
+        # other modes know their controls step by step, so a chunk may span many.
+        self.chunk = me if exp.mode == "filtered" else me * max(1, round(CHUNK_STEPS / me))
+        self.n_meas = self.chunk // me
+        ny, nx_f = exp.ukf.ny, exp.filter_model.nx
+        self.measure = kernel_for(exp.truth_model.measure.map(
+            f"{exp.truth_model.measure.name()}_x{self.n_meas}", "serial", self.n_meas, [], []),
+            backend)
+        self.noise_std = np.diag(exp.sqrt_r)
+        # The reference law at every step, from the law's own Function (its operations are
+        # those of the law evaluated at a float).
+        nus = np.arange(steps + 1) * h
+        law = exp.scenario.problem.current.function
+        self.u_ref = np.asarray(law.map(nus.size)(nus[None, :])).reshape(-1)
+        self.use_law = (np.arange(steps + 1) >= exp.feedback_step).astype(float) \
+            if exp.controller is not None else np.zeros(steps + 1)
+        self.nus = nus
+        if exp.truth is not None:
+            exp.truth.backend = backend
+        self.truth = exp.truth
+        self.truth_chunk = None
+        if exp.truth is not None and exp.truth.method == "dop853":
+            ctrl = exp.controller.function if self.feedback_on_truth else None
+            self.truth_chunk = kernel_for(truth_steps_function(exp.truth, self.chunk, ctrl),
+                                          backend)
+        self.controller = (kernel_for(exp.controller.function, backend)
+                           if self.feedback_on_truth else None)
+        self.filter = kernel_for(filter_steps_function(exp, self.chunk), backend) \
+            if self.filtering else None
+        # A repeated reference is known in advance: interpolate it once for every step.
+        self.repeated = exp.reference.interpolate(nus) if exp.truth is None else None
+
+        self.x_true = exp.x_true0.copy()
+        self.u_prev = float(self.u_ref[0])
+        if self.filtering:
+            x0 = np.asarray(exp.x_est0, dtype=float).reshape(-1)
+            S0 = np.tril(np.asarray(exp.s0, dtype=float))
+            if x0.shape != (nx_f,) or S0.shape != (nx_f, nx_f):
+                raise ValueError(f"filter: x0 must have shape ({nx_f},) and S0 ({nx_f}, "
+                                 f"{nx_f}), got {x0.shape} and {S0.shape}")
+            bad = _unfinite(x0=x0, S0=S0)
+            if bad is not None:
+                raise NonFiniteFilterError(0, "initial", f"{bad} is not finite")
+            self.x_est, self.S = x0, S0
+        self.sqrt_q_finite = bool(np.all(np.isfinite(exp.sqrt_q)))
+
+        samples = list(range(0, steps + 1, exp.record_every))
+        if samples[-1] != steps:
+            samples.append(steps)
+        self.samples = samples
+        self.is_sample = np.zeros(steps + 1, dtype=bool)
+        self.is_sample[samples] = True
+        n_rec = len(samples)
+        self.rec = {
+            "x_true": np.empty((n_rec, exp.truth_model.nx)),
+            "x_est": np.empty((n_rec, nx_f)),
+            "p_diag": np.empty((n_rec, nx_f)),
+            "u": np.empty(n_rec),
+            "u_ref": np.empty(n_rec),
+            "y": np.full((n_rec, ny), np.nan),
+            "nees": np.full(n_rec, np.nan),
+        }
+        self.same_n = exp.truth_model.n == exp.filter_model.n
+        self.slot = 0
+        self.fallbacks = self.updates = 0
+        self.divergence: dict | None = None
+
+    # ------------------------------------------------------------------ pieces
+    def _measurements(self, k0: int, k1: int, X: np.ndarray, U_prev: np.ndarray):
+        """Noisy measurements at the measurement steps in [k0, k1) (truth ``X[k - k0]``,
+        control ``U_prev[k - k0]`` applied up to k), drawn in step order."""
+        exp, me = self.exp, self.exp.measure_every
+        ks = np.arange(k0 + (-k0) % me, k1, me)
+        if ks.size == 0:
+            return ks, None
+        M = self.n_meas
+        xs = np.zeros((X.shape[1], M))
+        nus, ups = np.zeros((1, M)), np.zeros((1, M))
+        xs[:, :ks.size] = X[ks - k0].T
+        nus[0, :ks.size] = self.nus[ks]
+        ups[0, :ks.size] = U_prev[ks - k0]
+        clean = np.reshape(self.measure(xs, nus, ups), (-1, M))[:, :ks.size].T
+        noise = exp.rng.standard_normal((ks.size, clean.shape[1]))
+        return ks, clean + self.noise_std * noise
+
+    def _truth_python(self, k: int, x, u: float):
+        """One interval of the truth by :meth:`TruthStepper.step`; (state, failure)."""
+        step_s = self.exp.scenario["filter"]["step_s"]
+        try:
+            x_new = self.truth.step(x, self.nus[k], u)
+        except RuntimeError as exc:  # CVODES gives up on a runaway state
+            if "KeyboardInterrupt" in str(exc):  # Ctrl-C inside the integrator
+                raise KeyboardInterrupt from None
+            return None, f"truth integrator failed (t = {(k + 1) * step_s:.0f} s, u = " \
+                         f"{u:.4g}): {str(exc).splitlines()[-1][:120]}"
+        if not np.all(np.isfinite(x_new)):
+            return None, f"truth state non-finite (t = {(k + 1) * step_s:.0f} s)"
+        return x_new, None
+
+    def _control_failure(self, k: int, u: float) -> dict:
+        return {"step": k, "stage": "control", "reason": f"the feedback current is {u}"}
+
+    def _advance_truth(self, k0: int, count: int, U: np.ndarray | None):
+        """Truth through the steps k0 ... k0 + count - 1.
+
+        ``U`` holds the controls (None: exact feedback, computed here from the truth).
+        Returns the states at k0 ... k0 + count (rows; fewer after a failure), the controls
+        used, and the first failure as ``(k, stage, reason)`` or None.
+        """
+        exp = self.exp
+        X = np.empty((count + 1, self.x_true.size))
+        X[0] = self.x_true
+        U_used = np.empty(count) if U is None else U[:count].copy()
+        if self.repeated is not None:
+            X[:] = self.repeated[k0:k0 + count + 1]
+            if U is None:  # exact feedback on a repeated truth
+                for j in range(count):
+                    k = k0 + j
+                    u = self._feedback(k, X[j])
+                    if not math.isfinite(u):
+                        return X[:j + 1], U_used[:j], (k, _CONTROL, self._control_failure(k, u))
+                    U_used[j] = u
+            return X, U_used, None
+        j = 0
+        while j < count:
+            if self.truth_chunk is not None and self.truth.whole_step_ready():
+                # whole-interval steps, as many as are accepted; the first rejected one is
+                # redone below by the adaptive loop
+                N, m = self.chunk, count - j
+                ks = np.arange(k0 + j, k0 + j + N).clip(max=exp.steps)
+                u_given = np.zeros((1, N))
+                if U is None:
+                    u_given[0] = self.u_ref[ks]
+                else:
+                    u_given[0, :m] = U[j:count]
+                Xc, err, uc = self.truth_chunk(X[j], self.nus[ks][None, :], u_given,
+                                               (self.use_law[ks] if U is None
+                                                else np.zeros(N))[None, :], exp.gains)
+                Xc = np.reshape(Xc, (-1, N))[:, :m].T
+                err, uc = np.ravel(err)[:m], np.ravel(uc)[:m]
+                ok = np.isfinite(err) & (err <= 1.0) & np.all(np.isfinite(Xc), axis=1)
+                if U is None:
+                    fb = self.use_law[k0 + j:k0 + count] > 0
+                    bad_u = _first(fb & ~np.isfinite(uc))
+                    if bad_u is not None:
+                        ok[bad_u:] = False
+                good = m if np.all(ok) else int(np.argmin(ok))
+                X[j + 1:j + 1 + good] = Xc[:good]
+                U_used[j:j + good] = uc[:good]
+                self.truth.count_whole_steps(good)
+                j += good
+                if j == count:
+                    break
+                u = float(uc[good])
+            else:
+                k = k0 + j
+                u = self._feedback(k, X[j]) if U is None else float(U[j])
+            k = k0 + j
+            if U is None and self.use_law[k] and not math.isfinite(u):
+                return X[:j + 1], U_used[:j], (k, _CONTROL, self._control_failure(k, u))
+            x_new, reason = self._truth_python(k, X[j], u)
+            if x_new is None:
+                return X[:j + 1], U_used[:j + 1], (k, _TRUTH, {"step": k + 1, "stage": "truth",
+                                                               "reason": reason})
+            X[j + 1], U_used[j] = x_new, u
+            j += 1
+        return X, U_used, None
+
+    def _feedback(self, k: int, x) -> float:
+        """The control at step k: the truth feedback from the feedback step on."""
+        if not self.use_law[k]:
+            return float(self.u_ref[k])
+        return float(self.controller(x, self.nus[k], self.exp.gains)[0])
+
+    def _run_filter(self, k0: int, m: int, ks, Y, U: np.ndarray | None):
+        """The filter (and, in filtered mode, the controller) over the steps k0 ... k0+m-1.
+
+        Returns the chunk's outputs as per-step arrays and the first failure as
+        ``(k, stage, divergence)`` or None.
+        """
+        exp, N, n = self.exp, self.chunk, self.exp.filter_model.n
+        nx, ny = exp.ukf.nx, exp.ukf.ny
+        kk = np.arange(k0, k0 + N).clip(max=exp.steps)
+        Yc, has = np.zeros((ny, N)), np.zeros((1, N))
+        if ks.size:
+            Yc[:, ks - k0] = Y.T
+            has[0, ks - k0] = 1.0
+        u_given = np.zeros((1, N))
+        u_given[0] = self.u_ref[kk]
+        use = self.use_law[kk][None, :] if exp.mode == "filtered" else np.zeros((1, N))
+        if U is not None:
+            u_given[0, :U.size] = U
+        out = self.filter(self.x_est, self.S, self.u_prev, Yc, has, self.nus[kk][None, :],
+                          u_given, use, exp.gains)
+        X_next, S_next, u, X_upd, S_upd, ok_u, ok_p, innov, Sy = out
+        f = {
+            "x_next": np.reshape(X_next, (nx, N))[:, :m].T,
+            "S_next": np.reshape(S_next, (nx, N * nx)).reshape(nx, N, nx)[:, :m].transpose(1, 0, 2),
+            "u": np.ravel(u)[:m],
+            "x_upd": np.reshape(X_upd, (nx, N))[:, :m].T,
+            "S_upd": np.reshape(S_upd, (nx, N * nx)).reshape(nx, N, nx)[:, :m].transpose(1, 0, 2),
+            "ok_u": np.ravel(ok_u)[:m], "ok_p": np.ravel(ok_p)[:m],
+            "innov": np.reshape(innov, (ny, N))[:, :m].T,
+            "Sy": np.reshape(Sy, (ny, N * ny)).reshape(ny, N, ny)[:, :m].transpose(1, 0, 2),
+            "has": has[0, :m] > 0,
+        }
+        # the first bad stage, in the order the step meets them: flag the steps with any
+        # bad value at once, then read the first of them stage by stage
+        finite = lambda a: np.isfinite(a.reshape(m, -1)).all(axis=1)  # noqa: E731
+        rate = lambda a: np.abs(a[:, 2 * n:]).max(axis=1, initial=0.0) > RATE_BOUND  # noqa: E731
+        kk = kk[:m]
+        bad = f["has"] & ~(finite(f["x_upd"]) & finite(f["S_upd"]) & finite(f["innov"])
+                           & finite(f["Sy"]))
+        bad |= f["has"] & rate(f["x_upd"])
+        if exp.mode == "filtered":
+            bad |= (use[0, :m] > 0) & ~np.isfinite(f["u"])
+        bad |= (np.arange(k0, k0 + m) < exp.steps) & (
+            ~(np.isfinite(self.nus[kk]) & np.isfinite(f["u"]) & self.sqrt_q_finite
+              & finite(f["x_next"]) & finite(f["S_next"])) | rate(f["x_next"]))
+        j = _first(bad)
+        first = None if j is None else self._filter_stage(k0 + j, j, f, use[0, j] > 0)
+        return f, first
+
+    def _filter_stage(self, k: int, j: int, f: dict, feedback: bool):
+        """The first bad stage of filter step ``j`` of a chunk (step k of the run)."""
+        exp, n = self.exp, self.exp.filter_model.n
+        if f["has"][j]:
+            bad = _unfinite(x=f["x_upd"][j], S=f["S_upd"][j], innovation=f["innov"][j],
+                            Sy=f["Sy"][j])
+            if bad is not None:
+                return k, _UPDATE, self._filter_failure(k, "update", bad)
+            rate = self._rate(f["x_upd"][j], n)
+            if rate is not None:
+                return k, _UPDATE_BOUND, self._bound_failure(k, rate)
+        if exp.mode == "filtered" and feedback and not math.isfinite(f["u"][j]):
+            return k, _CONTROL, self._control_failure(k, float(f["u"][j]))
+        if not (math.isfinite(self.nus[k]) and math.isfinite(f["u"][j])):
+            return k, _PREDICT, self._filter_failure(k + 1, "predict", "p_f")
+        if not self.sqrt_q_finite:
+            return k, _PREDICT, self._filter_failure(k + 1, "predict", "sqrtQ")
+        bad = _unfinite(x=f["x_next"][j], S=f["S_next"][j])
+        if bad is not None:
+            return k, _PREDICT, self._filter_failure(k + 1, "predict", bad)
+        return k, _PREDICT_BOUND, self._bound_failure(k + 1, self._rate(f["x_next"][j], n))
+
+    @staticmethod
+    def _rate(x: np.ndarray, n: int) -> float | None:
+        rates = np.abs(x[2 * n:])
+        if rates.size and float(rates.max()) > RATE_BOUND:
+            return float(rates.max())
+        return None
+
+    @staticmethod
+    def _filter_failure(k: int, stage: str, what: str) -> dict:
+        return {"step": k, "stage": stage,
+                "reason": str(NonFiniteFilterError(k, stage, f"{what} is not finite"))}
+
+    @staticmethod
+    def _bound_failure(k: int, rate: float) -> dict:
+        return {"step": k, "stage": "estimate",
+                "reason": f"estimated rate {rate:.3g} per unit nu exceeds the bound "
+                          f"{RATE_BOUND:g}"}
+
+    # ------------------------------------------------------------------- chunk
+    def advance(self, k0: int, k1: int) -> None:
+        """The steps k0 ... k1 - 1 (the last of the run has no truth step or prediction)."""
+        exp = self.exp
+        m = k1 - k0
+        n_adv = m - 1 if k1 == exp.steps + 1 else m  # steps with a truth step and a predict
+        f = None
+        if exp.mode == "filtered":
+            # the measurement at k0 (the chunk ends before the next one), then the filter
+            # and controller, then the truth under their controls
+            ks, Y = self._measurements(k0, k0 + 1, self.x_true[None, :],
+                                       np.array([self.u_prev]))
+            first_f = None
+            if ks.size and not np.all(np.isfinite(Y)):
+                first_f = (k0, _UPDATE, {"step": k0, "stage": "update", "reason": str(
+                    NonFiniteFilterError(k0, "update", f"measurement y = {Y[0]} is not "
+                                         "finite"))})
+                f = None
+            else:
+                f, first_f = self._run_filter(k0, m, ks, Y, None)
+            # the truth runs through the last step whose control is sound
+            limit = n_adv
+            if first_f is not None:
+                limit = min(limit, first_f[0] - k0 + (first_f[1] > _CONTROL))
+            X, U, first_t = self._advance_truth(k0, limit, f["u"] if f is not None else None)
+        else:
+            # the truth first (its controls are known, or fed back from it), then the
+            # measurements it gives, then the filter following the same controls
+            X, U, first_t = self._advance_truth(k0, n_adv, None if self.feedback_on_truth
+                                                else self.u_ref[k0:k0 + n_adv])
+            if k1 == exp.steps + 1 and first_t is None:
+                U = np.append(U, self._feedback(exp.steps, X[-1]) if self.feedback_on_truth
+                              else self.u_ref[exp.steps])
+                if self.feedback_on_truth and self.use_law[exp.steps] and \
+                        not math.isfinite(U[-1]):
+                    first_t = (exp.steps, _CONTROL, self._control_failure(exp.steps, U[-1]))
+            valid = X.shape[0]  # steps whose truth is known
+            U_prev = np.concatenate([[self.u_prev], U])
+            ks, Y = self._measurements(k0, k0 + min(valid, m), X, U_prev)
+            first_f = None
+            if self.filtering:
+                Uf = np.zeros(m)
+                Uf[:U.size] = U
+                f, first_f = self._run_filter(k0, m, ks, Y, Uf)
+        events = [e for e in (first_f, first_t) if e is not None]
+        first = min(events, key=lambda e: (e[0], e[1])) if events else None
+        # the steps that completed, and whether the sample of the last one was recorded
+        end = m if first is None else first[0] - k0
+        recorded = end + (first is not None and first[1] > _CONTROL)
+        if exp.mode == "filtered":
+            u_steps = f["u"] if f is not None else np.zeros(0)
+        else:
+            u_steps = U
+        self._record(k0, recorded, X, u_steps, ks, Y, f)
+        self._count(k0, end, first, f)
+        if first is not None:
+            self.divergence = first[2]
+            return
+        self.x_true = X[n_adv]
+        self.u_prev = float(u_steps[m - 1])
+        if f is not None:
+            self.x_est, self.S = f["x_next"][m - 1].copy(), f["S_next"][m - 1].copy()
+
+    def _record(self, k0, count, X, U, ks, Y, f) -> None:
+        """The samples at the steps k0 ... k0 + count - 1."""
+        rec, exp = self.rec, self.exp
+        n_f = exp.filter_model.n
+        ys = {int(k): Y[i] for i, k in enumerate(ks)} if Y is not None else {}
+        for j in np.flatnonzero(self.is_sample[k0:k0 + count]):
+            k, slot = k0 + int(j), self.slot
+            rec["x_true"][slot] = X[j]
+            rec["u"][slot], rec["u_ref"][slot] = U[j], self.u_ref[k]
+            if k in ys:
+                rec["y"][slot] = ys[k]
+            if f is not None:
+                x, S = f["x_upd"][j], np.ascontiguousarray(f["S_upd"][j])
+                rec["x_est"][slot] = x
+                rec["p_diag"][slot] = np.einsum("ij,ij->i", S, S)
+                if self.same_n:
+                    rec["nees"][slot] = _nees(x, S, X[j], n_f)
+            else:
+                rec["x_est"][slot] = np.nan
+                rec["p_diag"][slot] = np.nan
+            self.slot += 1
+
+    def _count(self, k0, end, first, f) -> None:
+        """Updates and factorisation fallbacks of the steps that completed."""
+        if f is None:
+            return
+        m = f["u"].size
+        upd = np.zeros(m, dtype=bool)
+        prd = np.zeros(m, dtype=bool)
+        upd[:end] = True
+        prd[:end] = True
+        if first is not None and first[0] - k0 < m:
+            j = first[0] - k0
+            upd[j] = first[1] > _UPDATE
+            prd[j] = first[1] > _PREDICT
+        prd &= np.arange(k0, k0 + m) < self.exp.steps
+        upd &= f["has"]
+        self.updates += int(upd.sum())
+        self.fallbacks += int(np.sum(upd & (f["ok_u"] == 0.0)) + np.sum(prd & (f["ok_p"] == 0.0)))

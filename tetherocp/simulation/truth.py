@@ -184,6 +184,30 @@ class TruthStepper:
             f = compiled(f)
         return Kernel(f)
 
+    # ------------------------------------------------------- whole-interval steps
+    def whole_step_ready(self) -> bool:
+        """Whether the next interval starts with one DOP853 step of the whole interval.
+
+        The step-size loop of :meth:`step` tries ``dt = h`` first when the planned step
+        is at least the interval, and it keeps planning at least that while every step
+        is accepted (an interval ended by an accepted step plans
+        ``max(proposal, planned)``); below the interval, only a rejection lowers the
+        plan. So while this holds, a sequence of intervals integrated by single accepted
+        steps (:func:`tetherocp.simulation.chunks.truth_steps_function`) is what
+        :meth:`step` computes, bit for bit; from the first rejected step on, :meth:`step`
+        takes over.
+
+        Returns
+        -------
+        bool
+        """
+        return self.method == "dop853" and self._dt >= self.h * (1.0 - 1e-12)
+
+    def count_whole_steps(self, count: int) -> None:
+        """Count ``count`` intervals integrated outside :meth:`step` by single accepted
+        whole-interval steps (see :meth:`whole_step_ready`)."""
+        self.steps_taken += int(count)
+
     # --------------------------------------------------------------------- step
     def step(self, x, nu0: float, u) -> np.ndarray:
         """State at ν0 + h from ``x`` at ν0 under the constant control ``u``.
