@@ -46,7 +46,8 @@ as the orbit solver: see :mod:`tetherocp.collocation.transcription`); I_min ≤ 
 I_max at the nodes (the ``[current]`` limits; a Fourier law may exceed them slightly
 between nodes); optionally the mean current (1/2π) ∫ I dν ≤ or = a budget; |θ_k| ≤ θ_max
 and |φ_k| ≤ φ_max on the tip line; and for the flexible model the midpoint's distance from
-the tip line, |r_mid × r_tip| / |r_tip| ≤ d_max.
+the tip line, |r_mid × r_tip| / |r_tip| ≤ d_max (imposed squared, in m², which is how
+its value, bound and multiplier are stored).
 
 Parametrisation (``[optimize] parametrization``)
 -----------------------------------------------
@@ -358,7 +359,9 @@ class _Transcription:
         outputs = [lib[0], lib[1], force[1]]
         if settings.deflection_max_m is not None:
             r_mid, r_tip = model.midpoint(xs), model.tip(xs)[0]
-            outputs.append(ca.norm_2(ca.cross(r_mid, r_tip)) / ca.norm_2(r_tip))
+            # Squared: the distance itself has no derivative at a straight chain (the start
+            # from a dumbbell orbit), its square is smooth.
+            outputs.append(ca.sumsqr(ca.cross(r_mid, r_tip)) / ca.sumsqr(r_tip))
         path = ca.Function("opt_path", [xs, ns, us], [ca.vertcat(*outputs)]).map(n, "serial")
 
         z = ca.MX.sym("X", nx, n)
@@ -402,7 +405,7 @@ class _Transcription:
                            np.full(n, settings.phi_max)))
         if settings.deflection_max_m is not None:
             groups.append(("midpoint_deflection_max", out[3, :].T, np.zeros(n),
-                           np.full(n, settings.deflection_max_m)))
+                           np.full(n, settings.deflection_max_m ** 2)))
         if settings.mean_max is not None:
             groups.append(("mean_current_max", mean_u, [-np.inf], [settings.mean_max]))
         if settings.mean_eq is not None:
