@@ -198,3 +198,12 @@ def test_default_start_never_leaves_its_bounds_on_short_loops(seed):
         sc = sc.with_value("run.orbits", orbits).with_value("run.metric_orbits", orbits)
         r = run_scenario(sc)
         assert r.status == "ok", (name, seed, r.divergence)
+
+
+def test_overrides_of_problem_keys_change_the_problem_and_are_listed():
+    sc = load_scenario(PROBLEMS / "estimate_case1.toml")
+    changed = sc.with_values([("current.mean_A", 4.0), ("run.seed", 3)])
+    assert changed.problem.current.mean == 4.0 and sc.problem.current.mean == 5.0
+    assert changed.run.seed == 3
+    assert changed.overrides == ("current.mean_A=4.0", "run.seed=3")
+    assert "mean_A = 4.0" in changed.problem.text

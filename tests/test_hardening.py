@@ -500,13 +500,13 @@ def test_no_compiler_warns_once_on_one_line(tmp_path):
 
 
 def test_metric_window_words():
-    class Sc(dict):
-        pass
+    from tetherocp.scenario import load_scenario
 
-    sc = Sc(run={"metric_orbits": 5.0, "orbits": 3.0})
-    assert _metric_window(sc, {"orbits": 3.0}) == "over the whole run (3.00 orbits)"
-    sc = Sc(run={"metric_orbits": 4.0, "orbits": 10.0})
-    assert _metric_window(sc, {"orbits": 10.0}) == "over the final 4 orbits"
+    sc = load_scenario(PROBLEMS / "estimate_case1.toml")
+    short = sc.with_values({"run.orbits": 3.0, "run.metric_orbits": 5.0})
+    assert _metric_window(short, {"orbits": 3.0}) == "over the whole run (3.00 orbits)"
+    long = sc.with_values({"run.orbits": 10.0, "run.metric_orbits": 4.0})
+    assert _metric_window(long, {"orbits": 10.0}) == "over the final 4 orbits"
 
 
 # --------------------------------------------------------------------------- family 7

@@ -56,8 +56,7 @@ def run_scenario(scenario, progress: bool = False, reference=None, backend: str 
 
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
-    for key, value in (overrides or {}).items():
-        scenario = scenario.with_value(key, value)
+    scenario = scenario.with_values(overrides or {})
     return _run_scenario(scenario, progress=progress, reference=reference, backend=backend)
 
 

@@ -320,10 +320,10 @@ def _cmd_run(args) -> int:
     from tetherocp.simulation.runfile import save_run
 
     scenario = load_scenario(args.scenario)
-    for item in args.set or []:
-        key, _, value = item.partition("=")
-        scenario = scenario.with_value(key.strip(), _parse_value(value))
-    if args.command == "estimate" and scenario["control"]["mode"] != "open":
+    scenario = scenario.with_values(
+        (key.strip(), _parse_value(value))
+        for key, _, value in (item.partition("=") for item in args.set or []))
+    if args.command == "estimate" and scenario.control.mode != "open":
         raise ProblemError(f"{args.scenario}: control.mode = {scenario['control']['mode']!r}; "
                            "'tetherocp estimate' runs open-loop scenarios (use 'simulate')")
     check_output(args.output, _scenario_inputs(scenario))
@@ -362,8 +362,8 @@ def _metric_window(scenario, metrics) -> str:
     The metrics average over the final ``run.metric_orbits`` orbits, or over the whole run
     when it is shorter than that.
     """
-    window = scenario["run"]["metric_orbits"]
-    ran = float(metrics.get("orbits", scenario["run"]["orbits"]))
+    window = scenario.run.metric_orbits
+    ran = float(metrics.get("orbits", scenario.run.orbits))
     if window >= ran - 1e-9:
         return f"over the whole run ({ran:.2f} orbits)"
     return f"over the final {window:g} orbit{'s' if window != 1 else ''}"

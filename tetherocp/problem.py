@@ -162,6 +162,8 @@ OPTIMIZE_KEYS = {
 }
 _TOP = {"name": str, "description": str}
 _TABLES = {"tether": _TETHER, "orbit": _ORBIT, "current": _CURRENT}
+#: The tables of a problem file whose keys an override (``--set``, a sweep axis) may change.
+PROBLEM_TABLES = tuple(_TABLES)
 #: Tables a problem may leave out.
 _OPTIONAL_TABLES = {"optimize": OPTIMIZE_KEYS}
 _ALL_TABLES = {**_TABLES, **_OPTIONAL_TABLES}

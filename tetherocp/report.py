@@ -67,9 +67,7 @@ class Report:
         if self.quick:
             sc = sc.with_value("run.orbits", min(sc.run.orbits, 1.0))
             sc = sc.with_value("run.metric_orbits", min(sc.run.metric_orbits, 1.0))
-        for key, value in overrides.items():
-            sc = sc.with_value(key, value)
-        return sc
+        return sc.with_values(overrides)
 
     def run(self, name: str, tag: str | None = None, **overrides):
         sc = self.scenario(name, **{k.replace("__", "."): v for k, v in overrides.items()})

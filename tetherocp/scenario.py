@@ -61,11 +61,12 @@ allowed (:class:`~tetherocp.problem.ProblemError`).
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 from tetherocp.data import resolve, resolve_reference
-from tetherocp.problem import Problem, ProblemError, load_problem, to_toml
+from tetherocp.problem import PROBLEM_TABLES, Problem, ProblemError, load_problem, to_toml
 from tetherocp.settings import Table, parse_table, replace_value, setting
 
 
@@ -287,6 +288,31 @@ class Scenario:
         _check_together(self.problem, tables, self.reference_path, self.source)
         return replace(self, **{table: changed}, text=to_toml(data),
                        overrides=(*self.overrides, f"{key}={value!r}"))
+
+    def with_values(self, items) -> Scenario:
+        """A copy with every ``table.key`` setting applied in order.
+
+        The one way overrides are applied (``--set``, sweeps, :func:`tetherocp.run_scenario`):
+        keys of a problem table (``tether``, ``orbit``, ``current``) change the scenario's
+        problem, the others the scenario's own tables; each is checked like a file's value
+        and listed in :attr:`overrides`.
+
+        Parameters
+        ----------
+        items : mapping or iterable of (str, object)
+            ``{"sensors.tension_std_N": 4.0}`` or ``[("orbit.inclination_deg", 30.0)]``.
+        """
+        scenario = self
+        for key, value in (items.items() if isinstance(items, Mapping) else items):
+            if key.partition(".")[0] in PROBLEM_TABLES:
+                problem = scenario.problem.with_value(key, value)
+                tables = {t: getattr(scenario, t) for t in TABLES}
+                _check_together(problem, tables, scenario.reference_path, scenario.source)
+                scenario = replace(scenario, problem=problem,
+                                   overrides=(*scenario.overrides, f"{key}={value!r}"))
+            else:
+                scenario = scenario.with_value(key, value)
+        return scenario
 
     def truth_problem(self) -> Problem:
         """The truth model's problem (``truth.segments`` applied)."""

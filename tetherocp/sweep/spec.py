@@ -12,10 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tetherocp.problem import Problem, ProblemError, load_problem
+from tetherocp.problem import PROBLEM_TABLES, Problem, ProblemError, load_problem
 
-#: Tables of a problem file; a key ``table.name`` in one of them changes the problem.
-PROBLEM_TABLES = ("tether", "orbit", "current")
 #: Tables of a scenario file.
 SCENARIO_TABLES = ("run", "truth", "sensors", "filter", "control")
 

@@ -20,8 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tetherocp.problem import Problem, ProblemError, load_problem
-from tetherocp.sweep.spec import PROBLEM_TABLES
+from tetherocp.problem import PROBLEM_TABLES, Problem, ProblemError, load_problem
 
 _BASES: dict[tuple[str, str], object] = {}
 _REFERENCES: dict[tuple[str, str], object] = {}
@@ -99,19 +98,8 @@ def apply_settings(scenario, settings):
     problem_settings : list of (str, value)
         The settings that changed the problem.
     """
-    from dataclasses import replace
-
-    problem_settings = []
-    problem = scenario.problem
-    for key, value in settings:
-        if key.partition(".")[0] in PROBLEM_TABLES:
-            problem = problem.with_value(key, value)
-            problem_settings.append((key, value))
-        else:
-            scenario = scenario.with_value(key, value)
-    if problem_settings:
-        scenario = replace(scenario, problem=problem)
-    return scenario, problem_settings
+    problem_settings = [(k, v) for k, v in settings if k.partition(".")[0] in PROBLEM_TABLES]
+    return scenario.with_values(settings), problem_settings
 
 
 def resolved_reference(scenario, problem_settings):
