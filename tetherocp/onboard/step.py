@@ -60,7 +60,8 @@ def _build(experiment, name: str, form) -> ca.Function:
                                                              experiment.ukf.nx)
     y, has_y = ca.MX.sym("y", experiment.ukf.ny), ca.MX.sym("has_y")
     nu, u_prev, gains = ca.MX.sym("nu"), ca.MX.sym("u_prev"), ca.MX.sym("gains", 2)
-    outs = core(x, S, u_prev, y, has_y, nu, 0.0, 1.0, gains)
+    outs = core(x, S, u_prev, y, has_y, nu, 0.0, 1.0, gains, ca.DM(experiment.sqrt_q),
+                ca.DM(experiment.sqrt_r))
     return ca.Function(name, [x, S, y, has_y, nu, u_prev, gains], outs[:7], _NAMES_IN,
                        _NAMES_OUT)
 

@@ -34,7 +34,8 @@ __all__ = ["filter_step_graph", "filter_steps_function", "truth_steps_function"]
 
 #: Inputs and outputs of one filter step, accumulators (estimate, factor, last control)
 #: first as ``mapaccum`` wants them.
-FILTER_IN = ["x_hat", "S", "u_prev", "y", "has_y", "nu", "u_given", "use_law", "gains"]
+FILTER_IN = ["x_hat", "S", "u_prev", "y", "has_y", "nu", "u_given", "use_law", "gains",
+             "sqrtQ", "sqrtR"]
 FILTER_OUT = ["x_next", "S_next", "u", "x_upd", "S_upd", "ok_update", "ok_predict",
               "innovation", "Sy"]
 
@@ -58,28 +59,32 @@ def filter_step_graph(experiment, name: str, form, law) -> ca.Function:
     Returns
     -------
     casadi.Function
-        ``(x_hat[nx], S[nx,nx], u_prev, y[ny], has_y, nu, u_given, use_law, gains[2]) ->
+        ``(x_hat[nx], S[nx,nx], u_prev, y[ny], has_y, nu, u_given, use_law, gains[2],
+        sqrtQ, sqrtR) ->
         (x_next[nx], S_next[nx,nx], u, x_upd[nx], S_upd[nx,nx], ok_update, ok_predict,
         innovation[ny], Sy[ny,ny])``. ``nu`` is the step's true anomaly (rad); ``u``,
         ``u_prev`` and ``u_given`` are in the control's unit (ε̄ or A); factors are
         lower-triangular (upper triangles zero); the update is a lazy branch, taken when
         ``has_y`` is non-zero (without it ``ok_update`` is 1 and the innovation and ``Sy``
-        are zero).
+        are zero). The noise roots are inputs (as in the filter's own Functions), so runs
+        that differ only in their noise levels share one compiled library.
     """
     ukf = experiment.ukf
     nx, ny = ukf.nx, ukf.ny
     predict, update = form(ukf.predict), form(ukf.update)
-    sqrt_q, sqrt_r = ca.DM(experiment.sqrt_q), ca.DM(experiment.sqrt_r)
+    sqrt_q = ca.MX.sym("sqrtQ", *experiment.sqrt_q.shape)
+    sqrt_r = ca.MX.sym("sqrtR", *experiment.sqrt_r.shape)
 
     # lazy measurement update: a Switch evaluates only the branch taken; both branches
     # return dense outputs, since their sparsity must agree
     xs, Ss = ca.MX.sym("x", nx), ca.MX.sym("S", nx, nx)
     ys, nus, ups = ca.MX.sym("y", ny), ca.MX.sym("nu"), ca.MX.sym("u_prev")
-    xu, Su, oku, inn, Sy = update(xs, Ss, ys, ca.vertcat(nus, ups), sqrt_r)
-    f_upd = ca.Function(f"{name}_update", [xs, Ss, ys, nus, ups],
+    srs = ca.MX.sym("sqrtR", *experiment.sqrt_r.shape)
+    xu, Su, oku, inn, Sy = update(xs, Ss, ys, ca.vertcat(nus, ups), srs)
+    f_upd = ca.Function(f"{name}_update", [xs, Ss, ys, nus, ups, srs],
                         [xu, ca.densify(ca.tril(Su)), ca.densify(oku), ca.densify(inn),
                          ca.densify(ca.tril(Sy))])
-    f_keep = ca.Function(f"{name}_no_update", [xs, Ss, ys, nus, ups],
+    f_keep = ca.Function(f"{name}_no_update", [xs, Ss, ys, nus, ups, srs],
                          [xs, ca.densify(ca.tril(Ss)), ca.densify(ca.MX(1)),
                           ca.MX.zeros(ny, 1), ca.MX.zeros(ny, ny)])
     maybe_update = ca.Function.if_else(f"{name}_measure", f_upd, f_keep)
@@ -87,10 +92,11 @@ def filter_step_graph(experiment, name: str, form, law) -> ca.Function:
     x, S, u_prev = ca.MX.sym("x_hat", nx), ca.MX.sym("S", nx, nx), ca.MX.sym("u_prev")
     y, has_y, nu = ca.MX.sym("y", ny), ca.MX.sym("has_y"), ca.MX.sym("nu")
     u_given, use_law, gains = ca.MX.sym("u_given"), ca.MX.sym("use_law"), ca.MX.sym("gains", 2)
-    x_upd, S_upd, ok_u, innov, Sy_upd = maybe_update.call([has_y, x, S, y, nu, u_prev])
+    x_upd, S_upd, ok_u, innov, Sy_upd = maybe_update.call([has_y, x, S, y, nu, u_prev, sqrt_r])
     u = law(x_upd, nu, gains, u_given, use_law)
     x_next, S_next, ok_p = predict(x_upd, S_upd, ca.vertcat(nu, u), sqrt_q)
-    return ca.Function(name, [x, S, u_prev, y, has_y, nu, u_given, use_law, gains],
+    return ca.Function(name, [x, S, u_prev, y, has_y, nu, u_given, use_law, gains, sqrt_q,
+                              sqrt_r],
                        [x_next, ca.densify(ca.tril(S_next)), u, x_upd, S_upd, ok_u, ok_p,
                         innov, Sy_upd], FILTER_IN, FILTER_OUT)
 
@@ -141,7 +147,7 @@ def filter_steps_function(experiment, steps: int, name: str | None = None) -> ca
         The step of :func:`filter_step_graph` with the loop's control (the feedback on the
         updated estimate where ``use_law`` is non-zero in ``filtered`` mode, else the
         given control), mapped: ``(x_hat[nx], S[nx,nx], u_prev, Y[ny,N], has_y[1,N],
-        nu[1,N], u_given[1,N], use_law[1,N], gains[2])`` to the outputs of
+        nu[1,N], u_given[1,N], use_law[1,N], gains[2], sqrtQ, sqrtR)`` to the outputs of
         :func:`filter_step_graph` side by side, column (or block) k being step k.
     """
     steps = int(steps)
@@ -149,7 +155,7 @@ def filter_steps_function(experiment, steps: int, name: str | None = None) -> ca
 
     def build(form):
         step = filter_step_graph(experiment, f"{name}_step", form, _loop_law(experiment, form))
-        return _mapaccum(step, name, steps, 3, FILTER_IN, FILTER_OUT, repeated=(8,))
+        return _mapaccum(step, name, steps, 3, FILTER_IN, FILTER_OUT, repeated=(8, 9, 10))
 
     return StructuredFunction(build(lambda f: f), build(codegen_form))
 

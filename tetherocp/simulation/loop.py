@@ -119,6 +119,20 @@ CHUNK_STEPS = 250
 _UPDATE, _UPDATE_BOUND, _CONTROL, _TRUTH, _PREDICT, _PREDICT_BOUND = range(6)
 
 
+def compile_kernels(exp: Experiment, backend: str = "auto") -> None:
+    """Build (or load from the cache) every Function :func:`run` calls for ``exp``.
+
+    Parameters
+    ----------
+    exp : Experiment
+        What is to be run; the Functions depend on its models, modes, steps and chunk
+        sizes, not on its seed or noise levels.
+    backend : str
+        As for :func:`run`; nothing is compiled for ``"vm"``.
+    """
+    _Loop(exp, Backend.resolve(backend))
+
+
 def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunResult:
     """Run ``exp`` to the end.
 
@@ -397,7 +411,7 @@ class _Loop:
         if U is not None:
             u_given[0, :U.size] = U
         out = self.filter(self.x_est, self.S, self.u_prev, Yc, has, self.nus[kk][None, :],
-                          u_given, use, exp.gains)
+                          u_given, use, exp.gains, exp.sqrt_q, exp.sqrt_r)
         X_next, S_next, u, X_upd, S_upd, ok_u, ok_p, innov, Sy = out
         f = {
             "x_next": np.reshape(X_next, (nx, N))[:, :m].T,

@@ -15,7 +15,14 @@ from pathlib import Path
 from tetherocp.problem import ProblemError
 from tetherocp.sweep.spec import Sweep
 from tetherocp.sweep.store import SweepStore
-from tetherocp.sweep.tasks import run_one, solve_row
+from tetherocp.sweep.tasks import (
+    apply_settings,
+    base_scenario,
+    checked_reference,
+    resolved_reference,
+    run_one,
+    solve_row,
+)
 
 
 @dataclass
@@ -78,6 +85,29 @@ def _tasks(sweep: Sweep, done: set[int]) -> list[tuple[Callable, dict, int]]:
         if not all(i in done for i in indices):
             out.append((solve_row, sweep.row_spec(r), len(indices)))
     return out
+
+
+def _compile_once(spec: dict) -> None:
+    """Build the kernels of a sweep's runs here, once, before any worker starts.
+
+    The workers then load them from the kernel cache (on this machine, or wherever
+    ``$TETHEROCP_CACHE`` points for all of them) instead of each compiling the same
+    libraries at the same time; runs that differ in seed or noise level share them.
+    """
+    from tetherocp.codegen import Backend
+    from tetherocp.simulation import build_experiment
+    from tetherocp.simulation.loop import compile_kernels
+
+    backend = Backend.resolve(spec.get("backend", "auto"))
+    if backend != "c":
+        return
+    base = base_scenario(spec["scenario_path"], spec["scenario_sha256"])
+    checked_reference(spec.get("reference_path", ""), spec.get("reference_sha256", ""))
+    scenario, problem_settings = apply_settings(base, spec["settings"])
+    reference = None
+    if problem_settings and scenario.reference_path is not None:
+        reference = resolved_reference(scenario, problem_settings)
+    compile_kernels(build_experiment(scenario, reference), backend)
 
 
 def _records(value) -> list[dict]:
@@ -148,6 +178,8 @@ def run_sweep(sweep: Sweep, output: str | Path, workers: int | None = None,
         done = store.done()
         summary.skipped = len(done)
         tasks = _tasks(sweep, done)
+        if tasks and sweep.kind == "runs":
+            _compile_once(tasks[0][1])
         bar = _progress_bar(sweep, summary, progress)
         try:
             def record(value, client):

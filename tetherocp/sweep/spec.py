@@ -106,8 +106,9 @@ class Sweep:
     nodes : int
         Polynomial degree N of the chart's collocation (stability only).
     backend : str
-        Per-step kernels: ``"vm"``, ``"c"`` or ``"auto"`` (runs only; not part of the
-        definition, since it does not change the results beyond rounding).
+        Per-step kernels: ``"auto"`` (default: compiled C when a compiler is found, as for
+        every other command), ``"c"`` or ``"vm"`` (runs only; not part of the definition,
+        since the back ends give the same results).
     """
 
     name: str
@@ -126,7 +127,7 @@ class Sweep:
     overrides: tuple = ()
     stable_threshold_m: float = 5000.0
     nodes: int = 80
-    backend: str = "vm"
+    backend: str = "auto"
     description: str = ""
     reference_path: Path | None = None
     reference_sha256: str = ""
@@ -439,7 +440,7 @@ def parse_sweep(text: str, path: str | Path) -> Sweep:
     if combine not in ("grid", "zip"):
         raise ProblemError(f"{src}: combine = {combine!r} is not allowed; expected 'grid' "
                            "(every combination) or 'zip' (the i-th values together)")
-    backend = data.get("backend", "vm")
+    backend = data.get("backend", "auto")
     if backend not in ("vm", "c", "auto"):
         raise ProblemError(f"{src}: backend = {backend!r} is not allowed; expected 'vm', 'c' "
                            "or 'auto'")
