@@ -272,3 +272,15 @@ def test_every_scenario_key_is_documented_once_in_the_scenario_module():
     missing = [f"[{table}] {key}" for table, cls in scenario.TABLES.items()
                for key in cls.keys_declared() if f"\n    {key} = " not in scenario.__doc__]
     assert not missing, missing
+
+
+def test_the_readme_settings_reference_is_the_generated_one():
+    from tetherocp.scenario import settings_reference
+
+    text = README.read_text(encoding="utf-8")
+    begin, end = "<!-- settings reference: begin -->\n", "<!-- settings reference: end -->"
+    assert begin in text and end in text
+    stored = text[text.index(begin) + len(begin):text.index(end)]
+    assert stored == settings_reference(), (
+        "README's key reference is stale: regenerate it with "
+        "python -c \"import tetherocp.scenario as s; print(s.settings_reference())\"")

@@ -26,7 +26,7 @@ A ``fourier`` law is u(ν) = mean + Σ_{k=1}^{K} (a_k cos kν + b_k sin kν), wi
 ``cos_A = [a_1, …, a_K]`` and ``sin_A = [b_1, …, b_K]`` (``cos_eps``/``sin_eps`` for the
 dimensionless dumbbell current; a shorter list is padded with zeros); ``tetherocp
 optimize`` writes its optimal law in this form. An optional ``[optimize]`` table states an
-optimal-current problem (:data:`OPTIMIZE_KEYS`, :mod:`tetherocp.periodic.optimal`).
+optimal-current problem (:class:`OptimizeSettings`, :mod:`tetherocp.periodic.optimal`).
 
 The dumbbell may give the dimensionless current directly (``mean_eps``,
 ``amplitude_eps``) or in amperes, converted with ε̄ = f_e I μ_m / (μ (m_s + m_t/3)),
@@ -51,33 +51,19 @@ from tetherocp.constants import DIPOLE_T_M3, F_E_UNIFORM, MU_EARTH_M3_S2
 from tetherocp.data import resolve
 from tetherocp.fourier import FourierSeries
 from tetherocp.models import TetherModel, TetherParameters, build_model
-from tetherocp.settings import ProblemError
-
-# Each key: (type, check, explanation of what is allowed, default or _REQUIRED).
-_REQUIRED = object()
+from tetherocp.settings import REQUIRED, ProblemError, Table, parse_table, setting
 
 
-# Every check also requires a finite value: TOML reads ``inf`` and ``nan`` as floats, and
-# an infinite length or mass passes "> 0" only to give a solver nonsense it calls converged.
-def _positive(v):
-    return math.isfinite(v) and v > 0
-
-
-def _nonnegative(v):
-    return math.isfinite(v) and v >= 0
-
-
+# Every check also requires a finite value (the validator refuses inf and nan, which TOML
+# reads as floats): an infinite length or mass passes "> 0" only to give a solver nonsense
+# it calls converged.
 def _within(lo, hi, lo_open=False):
-    """A check of lo <= v <= hi (lo < v with ``lo_open``); NaN fails every comparison."""
+    """A check of lo <= v <= hi (lo < v with ``lo_open``)."""
     return lambda v: (lo < v if lo_open else lo <= v) and v <= hi
 
 
-def _finite(v):
-    return math.isfinite(v)
-
-
-def _inclination(v):
-    return 0 <= v <= 180
+def _one_of(*options):
+    return lambda v: v in options
 
 
 #: Most harmonics a ``fourier`` current law may have (far more than a periodic orbit at
@@ -86,86 +72,110 @@ MAX_HARMONICS = 100
 
 
 def _coefficients(v):
-    """Fourier coefficients: a list of at most MAX_HARMONICS finite numbers."""
-    return len(v) <= MAX_HARMONICS and all(math.isfinite(c) for c in v)
+    """Fourier coefficients: at most MAX_HARMONICS of them."""
+    return len(v) <= MAX_HARMONICS
 
 
-_TETHER = {
-    "model": (str, lambda v: v in ("dumbbell", "flexible"), "'dumbbell' or 'flexible'", _REQUIRED),
-    "segments": (int, lambda v: 1 <= v <= 200, "an integer from 1 to 200", None),
+@dataclass(frozen=True)
+class TetherSettings(Table):
+    """``[tether]``: the model and the tether's physical parameters."""
+
+    model: str = setting(REQUIRED, "'dumbbell' or 'flexible'", _one_of("dumbbell", "flexible"))
+    segments: int | None = setting(None, "an integer from 1 to 200", _within(1, 200))
     # Physical bounds: space tethers are at most a few hundred km long (the models assume
     # L << R) and no end mass exceeds a space station's.
-    "length_m": (float, _within(0.0, 1e6, lo_open=True), "a length > 0 m and <= 1e6 m",
-                 _REQUIRED),
-    "subsatellite_mass_kg": (float, _within(0.0, 1e7, lo_open=True),
-                             "a mass > 0 kg and <= 1e7 kg", _REQUIRED),
-    "tether_mass_kg": (float, _within(0.0, 1e7), "a mass >= 0 kg and <= 1e7 kg", _REQUIRED),
-}
-_ORBIT = {
-    "radius_m": (float, _within(6.4e6, 1e9, lo_open=True),
-                 "an orbit radius > 6.4e6 m (above the Earth) and <= 1e9 m", _REQUIRED),
-    "inclination_deg": (float, _inclination, "an angle in [0, 180] deg", _REQUIRED),
-    "perigee_deg": (float, _finite, "a finite angle in deg", 0.0),
+    length_m: float = setting(REQUIRED, "a length > 0 m and <= 1e6 m",
+                              _within(0.0, 1e6, lo_open=True))
+    subsatellite_mass_kg: float = setting(REQUIRED, "a mass > 0 kg and <= 1e7 kg",
+                                          _within(0.0, 1e7, lo_open=True))
+    tether_mass_kg: float = setting(REQUIRED, "a mass >= 0 kg and <= 1e7 kg", _within(0.0, 1e7))
+
+
+@dataclass(frozen=True)
+class OrbitSettings(Table):
+    """``[orbit]``: the circular orbit and the field."""
+
+    radius_m: float = setting(REQUIRED, "an orbit radius > 6.4e6 m (above the Earth) and <= "
+                              "1e9 m", _within(6.4e6, 1e9, lo_open=True))
+    inclination_deg: float = setting(REQUIRED, "an angle in [0, 180] deg", _within(0.0, 180.0))
+    perigee_deg: float = setting(0.0, "a finite angle in deg")
     # From a small moon to the Sun: below, an orbit lasts so long that a run's step count
     # explodes; the Earth's is 3.986e14.
-    "mu_m3_s2": (float, _within(1e9, 1e21), "a gravitational parameter from 1e9 to 1e21 "
-                 "m^3/s^2", MU_EARTH_M3_S2),
-    "dipole_T_m3": (float, _finite, "a finite dipole strength in T m^3", DIPOLE_T_M3),
-}
-_CURRENT = {
-    "law": (str, lambda v: v in ("constant", "harmonic", "fourier"),
-            "'constant', 'harmonic' or 'fourier'", _REQUIRED),
-    "mean_A": (float, _finite, "a finite current in A", None),
-    "amplitude_A": (float, _finite, "a finite current amplitude in A", None),
-    "mean_eps": (float, _finite, "a finite dimensionless current", None),
-    "amplitude_eps": (float, _finite, "a finite dimensionless amplitude", None),
-    "harmonic": (int, lambda v: 0 <= v <= 100, "an integer from 0 to 100", 2),
+    mu_m3_s2: float = setting(MU_EARTH_M3_S2, "a gravitational parameter from 1e9 to 1e21 "
+                              "m^3/s^2", _within(1e9, 1e21))
+    dipole_T_m3: float = setting(DIPOLE_T_M3, "a finite dipole strength in T m^3")
+
+
+_COEFF_A = f"a list of at most {MAX_HARMONICS} finite currents in A"
+_COEFF_EPS = f"a list of at most {MAX_HARMONICS} finite dimensionless currents"
+
+
+@dataclass(frozen=True)
+class CurrentSettings(Table):
+    """``[current]``: the open-loop current law and the tether's current limits."""
+
+    law: str = setting(REQUIRED, "'constant', 'harmonic' or 'fourier'",
+                       _one_of("constant", "harmonic", "fourier"))
+    mean_A: float | None = setting(None, "a finite current in A")
+    amplitude_A: float | None = setting(None, "a finite current amplitude in A")
+    mean_eps: float | None = setting(None, "a finite dimensionless current")
+    amplitude_eps: float | None = setting(None, "a finite dimensionless amplitude")
+    harmonic: int = setting(2, "an integer from 0 to 100", _within(0, 100))
     # law = "fourier": a_1 … a_K and b_1 … b_K of mean + Σ a_k cos kν + b_k sin kν.
-    "cos_A": (list, _coefficients, f"a list of at most {MAX_HARMONICS} finite currents in A",
-              None),
-    "sin_A": (list, _coefficients, f"a list of at most {MAX_HARMONICS} finite currents in A",
-              None),
-    "cos_eps": (list, _coefficients, f"a list of at most {MAX_HARMONICS} finite dimensionless "
-                "currents", None),
-    "sin_eps": (list, _coefficients, f"a list of at most {MAX_HARMONICS} finite dimensionless "
-                "currents", None),
-    "current_factor": (float, lambda v: 0 < v <= 1, "a factor in (0, 1]", F_E_UNIFORM),
+    cos_A: list[float] | None = setting(None, _COEFF_A, _coefficients)
+    sin_A: list[float] | None = setting(None, _COEFF_A, _coefficients)
+    cos_eps: list[float] | None = setting(None, _COEFF_EPS, _coefficients)
+    sin_eps: list[float] | None = setting(None, _COEFF_EPS, _coefficients)
+    current_factor: float = setting(F_E_UNIFORM, "a factor in (0, 1]",
+                                    _within(0.0, 1.0, lo_open=True))
     # The tether's own limits: a bare tether cannot reverse its current (min 0 by default)
     # and collects only so much. Applied when a scenario sets control.saturate = true.
-    "min_A": (float, _finite, "a finite current in A", None),
-    "max_A": (float, _finite, "a finite current in A", None),
-    "min_eps": (float, _finite, "a finite dimensionless current", None),
-    "max_eps": (float, _finite, "a finite dimensionless current", None),
-}
-#: The optional ``[optimize]`` table: an optimal-current problem on the periodic orbit
-#: (:mod:`tetherocp.periodic.optimal`). I_max is the ``[current]`` table's max_A / max_eps.
-OPTIMIZE_KEYS = {
+    min_A: float | None = setting(None, "a finite current in A")
+    max_A: float | None = setting(None, "a finite current in A")
+    min_eps: float | None = setting(None, "a finite dimensionless current")
+    max_eps: float | None = setting(None, "a finite dimensionless current")
+
+
+@dataclass(frozen=True)
+class OptimizeSettings(Table):
+    """The optional ``[optimize]`` table: an optimal-current problem on the periodic orbit
+    (:mod:`tetherocp.periodic.optimal`). I_max is the ``[current]`` table's max_A / max_eps.
+    """
+
     # "drag": maximise the orbit-averaged deorbit (along-track, −y) force; "thrust": the
     # +y force; "libration": minimise the tip-line amplitude max(|θ|, |φ|) at the nodes
     # subject to a mean drag of at least min_drag_N.
-    "objective": (str, lambda v: v in ("drag", "thrust", "libration"),
-                  "'drag', 'thrust' or 'libration'", _REQUIRED),
-    "parametrization": (str, lambda v: v in ("fourier", "nodes"), "'fourier' (coefficients of "
-                        "a Fourier series) or 'nodes' (free current at every node)", "fourier"),
-    "harmonics": (int, lambda v: 0 <= v <= 50, "an integer from 0 to 50", 4),
-    "nodes": (int, lambda v: 10 <= v <= 1000, "an integer from 10 to 1000", 150),
-    "theta_max_deg": (float, _within(0.0, 90.0, lo_open=True), "an angle in (0, 90] deg", None),
-    "phi_max_deg": (float, _within(0.0, 90.0, lo_open=True), "an angle in (0, 90] deg", None),
-    "midpoint_deflection_max_m": (float, _positive, "a finite distance > 0 m", None),
-    "mean_current_max_A": (float, _positive, "a finite current > 0 A", None),
-    "mean_current_max_eps": (float, _positive, "a finite dimensionless current > 0", None),
-    "mean_current_A": (float, _nonnegative, "a finite current >= 0 A", None),
-    "mean_current_eps": (float, _nonnegative, "a finite dimensionless current >= 0", None),
-    "min_drag_N": (float, _finite, "a finite force in N", None),
-    "tol": (float, _within(1e-14, 1e-2), "a tolerance from 1e-14 to 1e-2", 1e-9),
-    "max_iter": (int, lambda v: 1 <= v <= 100_000, "an integer from 1 to 100000", 1000),
-}
+    objective: str = setting(REQUIRED, "'drag', 'thrust' or 'libration'",
+                             _one_of("drag", "thrust", "libration"))
+    parametrization: str = setting("fourier", "'fourier' (coefficients of a Fourier series) "
+                                   "or 'nodes' (free current at every node)",
+                                   _one_of("fourier", "nodes"))
+    harmonics: int = setting(4, "an integer from 0 to 50", _within(0, 50))
+    nodes: int = setting(150, "an integer from 10 to 1000", _within(10, 1000))
+    theta_max_deg: float | None = setting(None, "an angle in (0, 90] deg",
+                                          _within(0.0, 90.0, lo_open=True))
+    phi_max_deg: float | None = setting(None, "an angle in (0, 90] deg",
+                                        _within(0.0, 90.0, lo_open=True))
+    midpoint_deflection_max_m: float | None = setting(None, "a finite distance > 0 m",
+                                                      lambda v: v > 0)
+    mean_current_max_A: float | None = setting(None, "a finite current > 0 A", lambda v: v > 0)
+    mean_current_max_eps: float | None = setting(None, "a finite dimensionless current > 0",
+                                                 lambda v: v > 0)
+    mean_current_A: float | None = setting(None, "a finite current >= 0 A", lambda v: v >= 0)
+    mean_current_eps: float | None = setting(None, "a finite dimensionless current >= 0",
+                                             lambda v: v >= 0)
+    min_drag_N: float | None = setting(None, "a finite force in N")
+    tol: float = setting(1e-9, "a tolerance from 1e-14 to 1e-2", _within(1e-14, 1e-2))
+    max_iter: int = setting(1000, "an integer from 1 to 100000", _within(1, 100_000))
+
+
 _TOP = {"name": str, "description": str}
-_TABLES = {"tether": _TETHER, "orbit": _ORBIT, "current": _CURRENT}
+#: The tables every problem file has.
+_TABLES = {"tether": TetherSettings, "orbit": OrbitSettings, "current": CurrentSettings}
 #: The tables of a problem file whose keys an override (``--set``, a sweep axis) may change.
 PROBLEM_TABLES = tuple(_TABLES)
 #: Tables a problem may leave out.
-_OPTIONAL_TABLES = {"optimize": OPTIMIZE_KEYS}
+_OPTIONAL_TABLES = {"optimize": OptimizeSettings}
 _ALL_TABLES = {**_TABLES, **_OPTIONAL_TABLES}
 
 
@@ -306,8 +316,9 @@ class Problem:
             The new value.
         """
         table, _, name = key.partition(".")
-        if table not in _ALL_TABLES or name not in _ALL_TABLES[table]:
-            allowed = ", ".join(f"{t}.{k}" for t, spec in _ALL_TABLES.items() for k in spec)
+        if table not in _ALL_TABLES or name not in _ALL_TABLES[table].keys_declared():
+            allowed = ", ".join(f"{t}.{k}" for t, cls in _ALL_TABLES.items()
+                                for k in cls.keys_declared())
             raise ProblemError(f"unknown parameter {key!r}; allowed: {allowed}")
         data = copy.deepcopy(self.data)
         data.setdefault(table, {})[name] = value
@@ -377,55 +388,10 @@ def parse_problem(text: str, source: str = "<string>") -> Problem:
     return _from_data(data, text, source)
 
 
-def _check(source: str, where: str, key: str, value, spec):
-    kind, ok, allowed, _ = spec
-    if kind is list:
-        if not isinstance(value, list) or any(
-                isinstance(c, bool) or not isinstance(c, int | float) for c in value):
-            raise ProblemError(f"{source}: [{where}] {key} = {value!r} is not allowed; "
-                               f"expected {allowed}")
-        try:
-            value = [float(c) for c in value]
-        except OverflowError:
-            raise ProblemError(f"{source}: [{where}] {key} = {value!r} is out of range; "
-                               f"expected {allowed}") from None
-    if kind is float and isinstance(value, int) and not isinstance(value, bool):
-        try:
-            value = float(value)
-        except OverflowError:
-            raise ProblemError(f"{source}: [{where}] {key} = {value!r} is out of range; "
-                               f"expected {allowed}") from None
-    if not isinstance(value, kind) or isinstance(value, bool):
-        raise ProblemError(
-            f"{source}: [{where}] {key} = {value!r} has type {type(value).__name__}; "
-            f"expected {allowed}"
-        )
-    if not ok(value):
-        raise ProblemError(f"{source}: [{where}] {key} = {value!r} is not allowed; expected {allowed}")
-    return value
-
-
 def _table(source: str, data: dict, name: str) -> dict:
-    spec = _ALL_TABLES[name]
-    raw = data.get(name)
-    if raw is None:
-        raise ProblemError(f"{source}: missing table [{name}]")
-    if not isinstance(raw, dict):
-        raise ProblemError(f"{source}: {name} = {raw!r} must be a table [{name}]")
-    for key in raw:
-        if key not in spec:
-            raise ProblemError(
-                f"{source}: unknown key [{name}] {key}; allowed keys: {', '.join(spec)}"
-            )
-    out = {}
-    for key, entry in spec.items():
-        if key in raw:
-            out[key] = _check(source, name, key, raw[key], entry)
-        elif entry[3] is _REQUIRED:
-            raise ProblemError(f"{source}: missing key [{name}] {key} ({entry[2]})")
-        elif entry[3] is not None:
-            out[key] = entry[3]
-    return out
+    """One validated table as a plain dict of the keys that have values."""
+    return dict(parse_table(_ALL_TABLES[name], data.get(name), source, name,
+                            missing_ok=name in _OPTIONAL_TABLES))
 
 
 def _from_data(data: dict, text: str, source: str) -> Problem:

@@ -67,7 +67,7 @@ from pathlib import Path
 
 from tetherocp.data import resolve, resolve_reference
 from tetherocp.problem import PROBLEM_TABLES, Problem, ProblemError, load_problem, to_toml
-from tetherocp.settings import Table, parse_table, replace_value, setting
+from tetherocp.settings import Table, describe, parse_table, replace_value, setting
 
 
 def _noise_model(value: str) -> str:
@@ -377,3 +377,21 @@ def load_scenario(path: str | Path) -> Scenario:
         description=data.get("description", ""),
         **tables,
     )
+
+
+def settings_reference() -> str:
+    """Every key of problem and scenario files as markdown tables (the README's reference).
+
+    Generated from the settings classes, which hold each key's one default and what it
+    allows; the README's copy is tested against it.
+    """
+    from tetherocp.problem import _ALL_TABLES
+
+    lines = []
+    for kind, tables in (("problem", _ALL_TABLES), ("scenario", TABLES)):
+        for table, cls in tables.items():
+            lines += [f"**{kind} `[{table}]`**", "", "| key | type | default | allowed |",
+                      "| --- | --- | --- | --- |"]
+            lines += [f"| `{k}` | {t} | {d} | {a} |" for k, t, d, a in describe(cls)]
+            lines.append("")
+    return "\n".join(lines).rstrip() + "\n"

@@ -7,8 +7,9 @@ shows) and its check. :func:`parse_table` turns a TOML table into an instance, o
 allowed.
 
 Values are checked by type before the key's own check: a number must be a finite ``int``
-or ``float`` (never a ``bool``; an ``int`` given for a ``float`` key is converted), a
-string a ``str``, a flag a ``bool``. A key whose default is :data:`REQUIRED` must be
+or ``float`` (never a ``bool``; an ``int`` given for a ``float`` key is converted), a list
+of numbers a list of finite numbers (converted to floats), a string a ``str``, a flag a
+``bool``. A key whose default is :data:`REQUIRED` must be
 given; a key whose default is ``None`` is optional and then absent.
 
 Instances read as attributes (``settings.step_s``) and, for code written against plain
@@ -20,12 +21,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 import typing
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
-__all__ = ["REQUIRED", "ProblemError", "Table", "finite_number", "parse_table", "replace_value",
-           "setting"]
+__all__ = ["REQUIRED", "ProblemError", "Table", "describe", "finite_number", "parse_table",
+           "replace_value", "setting"]
 
 
 class ProblemError(ValueError):
@@ -97,37 +99,78 @@ class Table(Mapping):
 
 
 def _kind(cls: type, name: str) -> type:
-    """The value type of a field (``float`` for ``float | None``)."""
+    """The value type of a field: ``float`` for ``float | None``, ``list`` for
+    ``list[float]``."""
     hint = typing.get_type_hints(cls)[name]
-    args = [a for a in typing.get_args(hint) if a is not type(None)]
-    return args[0] if args else hint
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        hint = next(a for a in typing.get_args(hint) if a is not type(None))
+    return typing.get_origin(hint) or hint
 
 
 def _checked(source: str, table: str, cls: type, f: dataclasses.Field, value: Any) -> Any:
     kind = _kind(cls, f.name)
     allowed = f.metadata["allowed"]
+    where = f"{source}: [{table}] {f.name} = {value!r}"
 
-    def refuse() -> ProblemError:
-        return ProblemError(f"{source}: [{table}] {f.name} = {value!r} is not allowed; "
-                             f"expected {allowed}")
+    def wrong_type() -> ProblemError:
+        return ProblemError(f"{where} has type {type(value).__name__}; expected {allowed}")
+
+    def to_float(v):
+        try:
+            return float(v)
+        except OverflowError:  # an integer beyond the float range
+            raise ProblemError(f"{where} is out of range; expected {allowed}") from None
 
     if kind is float:
-        if not finite_number(value):
-            raise refuse()
-        value = float(value)
-    elif kind is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise refuse()
-    elif kind is bool:
-        if not isinstance(value, bool):
-            raise refuse()
-    elif kind is str:
-        if not isinstance(value, str):
-            raise refuse()
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise wrong_type()
+        value = to_float(value)
+        if not math.isfinite(value):
+            raise ProblemError(f"{where} is not allowed; expected {allowed}")
+    elif kind is list:
+        if not isinstance(value, list) or any(isinstance(c, bool) or not isinstance(c, int | float)
+                                              for c in value):
+            raise ProblemError(f"{where} is not allowed; expected {allowed}")
+        value = [to_float(c) for c in value]
+        if not all(math.isfinite(c) for c in value):
+            raise ProblemError(f"{where} is not allowed; expected {allowed}")
+    elif kind in (int, bool, str):
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise wrong_type()
     check = f.metadata["check"]
     if check is not None and not check(value):
-        raise refuse()
+        # The value as converted (an integer given for a float key reads as that float).
+        raise ProblemError(f"{source}: [{table}] {f.name} = {value!r} is not allowed; "
+                           f"expected {allowed}")
     return value
+
+
+def describe(cls: type) -> list[tuple[str, str, str, str]]:
+    """Rows (key, type, default, allowed) of a table class, in declaration order.
+
+    Parameters
+    ----------
+    cls : type
+        A :class:`Table` dataclass.
+    """
+    rows = []
+    for f in dataclasses.fields(cls):
+        kind = _kind(cls, f.name)
+        if f.metadata["required"]:
+            default = "required"
+        elif f.default is None:
+            default = "—"
+        else:
+            default = f.default
+            if isinstance(default, bool):
+                default = "true" if default else "false"
+            elif isinstance(default, float):
+                default = f"{default:.10g}"
+            else:
+                default = repr(default) if isinstance(default, str) else str(default)
+        rows.append((f.name, {list: "list of numbers"}.get(kind, kind.__name__), default,
+                     f.metadata["allowed"]))
+    return rows
 
 
 def parse_table(cls: type, raw: Any, source: str, table: str, missing_ok: bool = True):

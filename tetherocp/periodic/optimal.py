@@ -3,7 +3,7 @@
 ``optimize(problem)`` finds the current law I(ν) and the 2π-periodic libration orbit
 together, on the same LGL nodes, models and differentiation matrix as
 :func:`tetherocp.periodic.solve`, as one NLP solved by IPOPT with exact CasADi derivatives.
-The problem file's ``[optimize]`` table (:data:`tetherocp.problem.OPTIMIZE_KEYS`) states
+The problem file's ``[optimize]`` table (:class:`tetherocp.problem.OptimizeSettings`) states
 the objective and the constraints.
 
 Electrodynamic force on the system
