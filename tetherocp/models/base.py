@@ -115,7 +115,7 @@ class TetherModel:
 
 
 def state_names(n: int) -> tuple[str, ...]:
-    """State names in DESIGN order: θ_j, φ_j, then their ν-rates."""
+    """State names in the models' order: θ_1 … θ_n, φ_1 … φ_n, then their ν-rates."""
     if n == 1:
         return ("theta", "phi", "theta_rate", "phi_rate")
     q = [f"theta_{j}" for j in range(1, n + 1)] + [f"phi_{j}" for j in range(1, n + 1)]
