@@ -280,3 +280,15 @@ def test_optimize_without_table_raises():
 
 def test_optimize_error_is_a_runtime_error():
     assert issubclass(OptimizeError, RuntimeError)
+
+
+def test_onboard_export_refuses_a_fourier_law(tmp_path, capsys):
+    # The C tables hold mean + amplitude sin(harmonic nu) only: exporting a fourier law
+    # would drop its terms, so the export refuses it as bad input.
+    src = tmp_path / "fourier.toml"
+    src.write_text(_dumbbell('objective = "drag"', current='law = "fourier"\nmean_eps = 1.0\n'
+                             'sin_eps = [0.0, 0.3]\nmax_eps = 2.0'), encoding="utf-8")
+    out = tmp_path / "c"
+    assert main(["codegen", str(src), "--onboard", "-o", str(out)]) == 2
+    assert "fourier" in capsys.readouterr().err
+    assert not (out / "onboard_data.c").exists()

@@ -601,8 +601,8 @@ def export_onboard(scenario_or_problem, out_dir, truth_substeps: int = TRUTH_SUB
     Raises
     ------
     tetherocp.problem.ProblemError
-        For an unreadable or invalid file, a missing reference orbit, or a scenario whose
-        control mode needs the truth (``exact``).
+        For an unreadable or invalid file, a missing reference orbit, a scenario whose
+        control mode needs the truth (``exact``), or a ``fourier`` current law.
     """
     from tetherocp.simulation import build_experiment
 
@@ -610,6 +610,12 @@ def export_onboard(scenario_or_problem, out_dir, truth_substeps: int = TRUTH_SUB
     with tempfile.TemporaryDirectory(prefix="tetherocp-onboard-") as tmpname:
         tmp = Path(tmpname)
         scenario = _as_scenario(scenario_or_problem, tmp)
+        if scenario.problem.current.is_fourier:
+            # onboard_data.c tabulates only mean + amplitude sin(harmonic nu): refuse rather
+            # than export a law without its Fourier terms.
+            raise ProblemError(f"{scenario.source}: current.law = 'fourier' cannot be "
+                               "exported onboard (the C tables hold only the constant and "
+                               "harmonic laws)")
         exp = build_experiment(scenario, reference)
         if exp.mode == "exact":
             raise ProblemError(f"{scenario.source}: control.mode = 'exact' feeds back the truth; "
