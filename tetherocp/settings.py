@@ -107,10 +107,15 @@ def _kind(cls: type, name: str) -> type:
     return typing.get_origin(hint) or hint
 
 
+def _label(table: str, name: str) -> str:
+    """How a key is named in messages: ``[table] name``, or ``name`` at a file's top level."""
+    return f"[{table}] {name}" if table else name
+
+
 def _checked(source: str, table: str, cls: type, f: dataclasses.Field, value: Any) -> Any:
     kind = _kind(cls, f.name)
     allowed = f.metadata["allowed"]
-    where = f"{source}: [{table}] {f.name} = {value!r}"
+    where = f"{source}: {_label(table, f.name)} = {value!r}"
 
     def wrong_type() -> ProblemError:
         return ProblemError(f"{where} has type {type(value).__name__}; expected {allowed}")
@@ -140,7 +145,7 @@ def _checked(source: str, table: str, cls: type, f: dataclasses.Field, value: An
     check = f.metadata["check"]
     if check is not None and not check(value):
         # The value as converted (an integer given for a float key reads as that float).
-        raise ProblemError(f"{source}: [{table}] {f.name} = {value!r} is not allowed; "
+        raise ProblemError(f"{source}: {_label(table, f.name)} = {value!r} is not allowed; "
                            f"expected {allowed}")
     return value
 
@@ -186,7 +191,7 @@ def parse_table(cls: type, raw: Any, source: str, table: str, missing_ok: bool =
     source : str
         The file, for messages.
     table : str
-        The table's name, for messages.
+        The table's name, for messages; ``""`` for the keys at a file's top level.
     missing_ok : bool
         Whether a file without the table is allowed (its keys then take their defaults).
 
@@ -205,15 +210,16 @@ def parse_table(cls: type, raw: Any, source: str, table: str, missing_ok: bool =
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for key in raw:
         if key not in fields:
-            raise ProblemError(f"{source}: unknown key [{table}] {key}; allowed keys: "
-                                f"{', '.join(fields)}")
+            what = f"[{table}] {key}" if table else repr(key)
+            raise ProblemError(f"{source}: unknown key {what}; allowed keys: "
+                               f"{', '.join(fields)}")
     values = {}
     for name, f in fields.items():
         if name in raw:
             values[name] = _checked(source, table, cls, f, raw[name])
         elif f.metadata["required"]:
-            raise ProblemError(f"{source}: missing key [{table}] {name} "
-                                f"({f.metadata['allowed']})")
+            what = f"[{table}] {name}" if table else repr(name)
+            raise ProblemError(f"{source}: missing key {what} ({f.metadata['allowed']})")
     return cls(**values)
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from tetherocp.problem import PROBLEM_TABLES, Problem, ProblemError, load_problem
+from tetherocp.settings import Table, parse_table, setting
 
 #: Tables of a scenario file.
 SCENARIO_TABLES = ("run", "truth", "sensors", "filter", "control")
@@ -32,12 +33,29 @@ MAX_RUNS = 1_000_000
 #: Integers an axis or seed may hold: they are stored as int64.
 _INT64 = (-(2**63), 2**63 - 1)
 
-_TOP = {
-    "name": str, "description": str, "scenario": str, "problem": str, "kind": str,
-    "combine": str, "seed": int, "seed_runs": bool, "traces": bool,
-    "stable_threshold_m": (int, float), "nodes": int, "backend": str,
-    "axes": dict, "overrides": dict,
-}
+@dataclass(frozen=True)
+class SweepFileSettings(Table):
+    """The keys at a sweep file's top level (the tables ``[axes]`` and ``[overrides]`` are
+    read on their own)."""
+
+    name: str | None = setting(None, "a string")
+    description: str = setting("", "a string")
+    scenario: str | None = setting(None, "a scenario file, relative to the sweep file")
+    problem: str | None = setting(None, "a problem file, relative to the sweep file")
+    kind: str = setting("runs", "'runs' or 'stability'", lambda v: v in ("runs", "stability"))
+    combine: str = setting("grid", "'grid' (every combination) or 'zip' (the i-th values "
+                           "together)", lambda v: v in ("grid", "zip"))
+    seed: int = setting(0, f"an integer from 0 to {_INT64[1]}", lambda v: 0 <= v <= _INT64[1])
+    seed_runs: bool = setting(True, "true or false")
+    traces: bool = setting(False, "true or false")
+    # Default: STABLE_FRACTION_OF_LENGTH times the tether length (it needs the problem).
+    stable_threshold_m: float | None = setting(None, "a distance > 0 m", lambda v: v > 0)
+    nodes: int = setting(80, "an integer from 10 to 400 (the collocation degree N)",
+                         lambda v: 10 <= v <= 400)
+    backend: str = setting("auto", "'vm', 'c' or 'auto'", lambda v: v in ("vm", "c", "auto"))
+
+
+_TABLES_READ_APART = ("axes", "overrides")
 
 
 @dataclass(frozen=True)
@@ -119,20 +137,21 @@ class Sweep:
     base_text: str
     problem_text: str
     scenario_text: str
+    # Built only by parse_sweep: the defaults live in SweepFileSettings, once.
     axes: tuple[Axis, ...]
-    combine: str = "grid"
-    seed: int = 0
-    seed_runs: bool = True
-    traces: bool = False
-    overrides: tuple = ()
-    stable_threshold_m: float = 5000.0
-    nodes: int = 80
-    backend: str = "auto"
-    description: str = ""
-    reference_path: Path | None = None
-    reference_sha256: str = ""
-    inputs: tuple = ()
-    _points: tuple = field(default=(), repr=False, compare=False)
+    combine: str
+    seed: int
+    seed_runs: bool
+    traces: bool
+    overrides: tuple
+    stable_threshold_m: float
+    nodes: int
+    backend: str
+    description: str
+    reference_path: Path | None
+    reference_sha256: str
+    inputs: tuple
+    _points: tuple = field(repr=False, compare=False)
 
     # -- expansion -----------------------------------------------------------------------
     @property
@@ -422,40 +441,12 @@ def parse_sweep(text: str, path: str | Path) -> Sweep:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(f"{src}: not valid TOML ({exc})") from None
-    for key, value in data.items():
-        if key not in _TOP:
-            raise ProblemError(f"{src}: unknown key {key!r}; allowed: {', '.join(_TOP)}")
-        kind_ok = isinstance(value, _TOP[key]) and not (
-            isinstance(value, bool) and _TOP[key] in (int, (int, float)))
-        if not kind_ok:
-            expected = {str: "a string", int: "an integer", bool: "true or false",
-                        dict: "a table", (int, float): "a number"}[_TOP[key]]
-            raise ProblemError(f"{src}: {key} = {value!r} must be {expected}")
-
-    kind = data.get("kind", "runs")
-    if kind not in ("runs", "stability"):
-        raise ProblemError(f"{src}: kind = {kind!r} is not allowed; expected 'runs' or "
-                           "'stability'")
-    combine = data.get("combine", "grid")
-    if combine not in ("grid", "zip"):
-        raise ProblemError(f"{src}: combine = {combine!r} is not allowed; expected 'grid' "
-                           "(every combination) or 'zip' (the i-th values together)")
-    backend = data.get("backend", "auto")
-    if backend not in ("vm", "c", "auto"):
-        raise ProblemError(f"{src}: backend = {backend!r} is not allowed; expected 'vm', 'c' "
-                           "or 'auto'")
-    seed = data.get("seed", 0)
-    if not 0 <= seed <= _INT64[1]:
-        raise ProblemError(f"{src}: seed = {seed!r} is not allowed; expected an integer from 0 "
-                           f"to {_INT64[1]}")
-    nodes = data.get("nodes", 80)
-    if not 10 <= nodes <= 400:
-        raise ProblemError(f"{src}: nodes = {nodes!r} is not allowed; expected an integer "
-                           "from 10 to 400 (the collocation degree N)")
-    threshold = float(data.get("stable_threshold_m", 1.0))
-    if not (math.isfinite(threshold) and threshold > 0):
-        raise ProblemError(f"{src}: stable_threshold_m = {threshold!r} must be a distance "
-                           "> 0 m")
+    for table in _TABLES_READ_APART:
+        if table in data and not isinstance(data[table], dict):
+            raise ProblemError(f"{src}: {table} = {data[table]!r} must be a table [{table}]")
+    top = parse_table(SweepFileSettings,
+                      {k: v for k, v in data.items() if k not in _TABLES_READ_APART}, src, "")
+    kind, combine, backend, seed, nodes = top.kind, top.combine, top.backend, top.seed, top.nodes
 
     # The base: a scenario for runs, a problem for a chart.
     base_key = "scenario" if kind == "runs" else "problem"
@@ -478,7 +469,8 @@ def parse_sweep(text: str, path: str | Path) -> Sweep:
         problem = load_problem(base_path)
     base_text = base_path.read_text(encoding="utf-8")
     problem_text = problem.text  # as written in its file; the overrides are stored apart
-    if "stable_threshold_m" not in data:
+    threshold = top.stable_threshold_m
+    if threshold is None:
         threshold = STABLE_FRACTION_OF_LENGTH * problem.params.length_m
 
     # Overrides, applied in file order (they are validated like axis values).
@@ -516,7 +508,7 @@ def parse_sweep(text: str, path: str | Path) -> Sweep:
                 _apply(scenario, problem, a.target, a.key, value)
             except ProblemError as exc:
                 raise ProblemError(f"{src}: [axes] {a.key!r} value {value!r}: {exc}") from None
-    if kind == "runs" and "run.seed" in dict(overrides) and data.get("seed_runs", True):
+    if kind == "runs" and "run.seed" in dict(overrides) and top.seed_runs:
         raise ProblemError(f"{src}: [overrides] 'run.seed' conflicts with seed_runs = true "
                            "(which derives every run's seed); set seed_runs = false")
 
@@ -554,7 +546,7 @@ def parse_sweep(text: str, path: str | Path) -> Sweep:
               ("problem file", Path(problem.source)), ("reference orbit", reference_path))
 
     return Sweep(
-        name=data.get("name", path.stem),
+        name=top.name or path.stem,
         kind=kind,
         source=path,
         text=text,
@@ -565,13 +557,13 @@ def parse_sweep(text: str, path: str | Path) -> Sweep:
         axes=tuple(axes),
         combine=combine,
         seed=seed,
-        seed_runs=data.get("seed_runs", True),
-        traces=data.get("traces", False),
+        seed_runs=top.seed_runs,
+        traces=top.traces,
         overrides=tuple(overrides),
         stable_threshold_m=threshold,
         nodes=nodes,
         backend=backend,
-        description=data.get("description", ""),
+        description=top.description,
         reference_path=reference_path,
         reference_sha256=reference_sha,
         inputs=tuple((k, v) for k, v in inputs if v is not None),
