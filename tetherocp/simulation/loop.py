@@ -29,7 +29,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import solve_triangular
+from scipy.linalg import get_lapack_funcs
 
 from tetherocp.codegen import Backend
 from tetherocp.codegen.kernel import kernel_for
@@ -42,11 +42,26 @@ from tetherocp.simulation.experiment import Experiment
 #: paper's tethers ring at 65-125 ω with amplitudes of milliradians, far below it.
 RATE_BOUND = 50.0
 
+(_TRTRS,) = get_lapack_funcs(("trtrs",), (np.eye(2),))
 
-def _nees(x_est: np.ndarray, S: np.ndarray, x_true: np.ndarray, n: int) -> float:
-    err = align_aliases(x_est[None, :], x_true[None, :], n)[0] - x_true
-    z = solve_triangular(S, err, lower=True, check_finite=False)
-    return float(z @ z)
+
+def _nees(x_est: np.ndarray, S: np.ndarray, x_true: np.ndarray, n: int) -> np.ndarray:
+    """eᵀ (S Sᵀ)⁻¹ e of each row (e on the angle branch nearest the truth).
+
+    Each row's triangular solve is LAPACK's ``trtrs`` called as
+    ``scipy.linalg.solve_triangular(S, e, lower=True)`` calls it for a C-ordered ``S``
+    (the transposed upper system), without that wrapper's per-call checks.
+    """
+    err = align_aliases(x_est, x_true, n) - x_true
+    out = np.empty(len(err))
+    for i, (e, Si) in enumerate(zip(err, S, strict=True)):
+        Si = np.ascontiguousarray(Si)
+        z, info = _TRTRS(Si.T, e, lower=0, trans=1, unitdiag=0)
+        if info > 0:
+            raise np.linalg.LinAlgError(f"singular matrix: resolution failed at diagonal "
+                                        f"{info - 1}")
+        out[i] = float(z @ z)
+    return out
 
 
 @dataclass
@@ -111,7 +126,7 @@ class RunResult:
 
 #: Steps per chunk when the controls do not depend on the filter (open loop, exact
 #: feedback, no filter): a multiple of the measurement interval near this.
-CHUNK_STEPS = 250
+CHUNK_STEPS = 1000
 
 # Stages in the order the step of the loop meets them (the first bad one stops the run):
 # the update at k and its bound check, the control at k, then (the sample at k is
@@ -549,22 +564,24 @@ class _Loop:
         rec, exp = self.rec, self.exp
         n_f = exp.filter_model.n
         ys = {int(k): Y[i] for i, k in enumerate(ks)} if Y is not None else {}
-        for j in np.flatnonzero(self.is_sample[k0:k0 + count]):
-            k, slot = k0 + int(j), self.slot
-            rec["x_true"][slot] = X[j]
-            rec["u"][slot], rec["u_ref"][slot] = U[j], self.u_ref[k]
-            if k in ys:
-                rec["y"][slot] = ys[k]
-            if f is not None:
-                x, S = f["x_upd"][j], np.ascontiguousarray(f["S_upd"][j])
-                rec["x_est"][slot] = x
+        js = np.flatnonzero(self.is_sample[k0:k0 + count])
+        slots = np.arange(self.slot, self.slot + js.size)
+        rec["x_true"][slots] = X[js]
+        rec["u"][slots], rec["u_ref"][slots] = U[js], self.u_ref[k0 + js]
+        for slot, j in zip(slots, js, strict=True):
+            if k0 + j in ys:
+                rec["y"][slot] = ys[k0 + j]
+        if f is not None:
+            rec["x_est"][slots] = f["x_upd"][js]
+            for slot, j in zip(slots, js, strict=True):
+                S = np.ascontiguousarray(f["S_upd"][j])
                 rec["p_diag"][slot] = np.einsum("ij,ij->i", S, S)
-                if self.same_n:
-                    rec["nees"][slot] = _nees(x, S, X[j], n_f)
-            else:
-                rec["x_est"][slot] = np.nan
-                rec["p_diag"][slot] = np.nan
-            self.slot += 1
+            if self.same_n and js.size:
+                rec["nees"][slots] = _nees(f["x_upd"][js], f["S_upd"][js], X[js], n_f)
+        else:
+            rec["x_est"][slots] = np.nan
+            rec["p_diag"][slots] = np.nan
+        self.slot += js.size
 
     def _count(self, k0, end, first, f) -> None:
         """Updates and factorisation fallbacks of the steps that completed."""
