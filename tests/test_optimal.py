@@ -4,7 +4,9 @@ Oracles: the force formula F = I (μ_m/R³) r_tip × b against a segment-by-segm
 integration of I dl × B over the chain; with no libration bound and a constant current the
 drag optimum must sit at I_max (the drag of a near-vertical tether grows with I); the KKT
 multipliers of active inequality bounds are non-negative; the stored Fourier law, re-solved
-by the fixed-law orbit solver, reproduces the optimal orbit. Bad input: a malformed
+by the fixed-law orbit solver, reproduces the optimal orbit; restricted to the paper's
+family m + a sin 2ν the optimum is the best of a brute-force grid of fixed-law orbits, and
+the free-form law is no worse. Bad input: a malformed
 [optimize] table exits 2 naming the key, an infeasible one exits 1 naming the constraint,
 and neither leaves a file.
 """
@@ -25,6 +27,7 @@ from tetherocp.periodic.optimal import (
     along_track_force,
     amperes_per_unit,
     load_optimum,
+    mean_force,
     optimize,
 )
 
@@ -292,3 +295,43 @@ def test_onboard_export_refuses_a_fourier_law(tmp_path, capsys):
     assert main(["codegen", str(src), "--onboard", "-o", str(out)]) == 2
     assert "fourier" in capsys.readouterr().err
     assert not (out / "onboard_data.c").exists()
+
+
+@pytest.mark.slow
+def test_paper_family_optimum_matches_a_brute_force_grid_and_free_form_is_no_worse():
+    # The issue's oracle: restricted to the paper's family ε = m + a sin 2ν, the optimiser
+    # must find the best feasible point (0 <= m ± a <= I_max) of a grid of fixed-law
+    # periodic solves to within the grid's spacing, and the free-form law (every term up
+    # to the same order) must be at least as good. The grid's laws meet the limits
+    # exactly, the optimiser's at the nodes only, so it may do marginally better.
+    problem = tetherocp.parse_problem(_dumbbell(
+        'objective = "drag"\nharmonics = 2\nnodes = 60', name="family",
+        current='law = "harmonic"\nmean_eps = 1.0\namplitude_eps = 0.0\nharmonic = 2\n'
+                'min_eps = 0.0\nmax_eps = 2.0'))
+    family = optimize(problem, terms=("sin2",), stability=())
+    law = family.problem.current
+    assert law.cos == (0.0, 0.0) and law.sin[0] == 0.0
+    m_opt, a_opt = law.mean, law.sin[1]
+    step = 0.05
+    best, best_at = -np.inf, None
+    for a in np.arange(-1.0, 1.0 + 1e-9, step):
+        guess = None
+        for m in np.arange(0.8, 1.3 + 1e-9, step):
+            if m - abs(a) < -1e-12 or m + abs(a) > 2.0 + 1e-12:
+                continue
+            fixed = problem.with_value("current.mean_eps", float(m)).with_value(
+                "current.amplitude_eps", float(a))
+            try:
+                orbit = tetherocp.periodic.solve(fixed, nodes=60, guess=guess, stability=())
+            except RuntimeError:
+                guess = None
+                continue
+            guess = orbit
+            drag = -mean_force(orbit)
+            if drag > best:
+                best, best_at = drag, (m, a)
+    assert best_at is not None and 0.8 < best_at[0] < 1.3, "the grid must bracket the mean"
+    assert abs(m_opt - best_at[0]) <= step + 1e-3 and abs(a_opt - best_at[1]) <= step + 1e-3
+    assert -mean_force(family) >= best - 1e-9 * best
+    free = optimize(problem, guess=family, stability=())
+    assert -mean_force(free) >= -mean_force(family) - 1e-9 * best

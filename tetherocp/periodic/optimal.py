@@ -55,7 +55,13 @@ Parametrisation (``[optimize] parametrization``)
 ``harmonics`` = K: the stored law is exactly the optimised one. ``"nodes"``: the current
 at every node is free (the polynomial through them is the law); the stored Fourier law is a
 least-squares fit of order ``harmonics`` (or 40) to it, and a bang-bang optimum is then
-approximated with Gibbs ripples.
+approximated with Gibbs ripples. From Python, ``optimize(..., terms=("sin2",))`` keeps only
+the mean and the named terms: the paper's family mean + amplitude sin 2ν.
+
+Trade-off
+---------
+:func:`bound_continuation` solves a sequence of tip-line bounds, each optimum started from
+the previous one (continuation), and returns the mean force of each.
 
 Numerics
 --------
@@ -94,7 +100,7 @@ from tetherocp.periodic.orbit import (
 from tetherocp.problem import Problem, ProblemError, parse_problem, to_toml
 
 __all__ = ["OptimalOrbit", "OptimizeError", "Optimum", "along_track_force", "amperes_per_unit",
-           "load_optimum", "optimize"]
+           "bound_continuation", "load_optimum", "mean_force", "optimize", "with_bounds"]
 
 #: IPOPT options unless the [optimize] table overrides tol / max_iter.
 IPOPT_OPTIONS = {
@@ -267,9 +273,24 @@ class _Settings:
     min_drag_N: float | None
     tol: float
     max_iter: int
+    terms: tuple[int, ...] | None = None  # columns of the full Fourier basis kept, 0 first
 
 
-def _settings(problem: Problem, nodes: int | None) -> _Settings:
+def _terms(terms, harmonics: int) -> tuple[int, ...] | None:
+    """Columns of the basis (1, cos ν … cos Kν, sin ν … sin Kν) that ``terms`` keeps."""
+    if terms is None:
+        return None
+    cols = [0]
+    for term in terms:
+        kind, k = str(term)[:3], str(term)[3:]
+        if kind not in ("cos", "sin") or not k.isdigit() or not 1 <= int(k) <= harmonics:
+            raise ValueError(f"term {term!r}: expected 'cos<k>' or 'sin<k>' with 1 <= k <= "
+                             f"harmonics = {harmonics}")
+        cols.append(int(k) if kind == "cos" else harmonics + int(k))
+    return tuple(sorted(set(cols)))
+
+
+def _settings(problem: Problem, nodes: int | None, terms=None) -> _Settings:
     opt = problem.optimize
     if opt is None:
         raise ProblemError(f"{problem.source}: no [optimize] table; 'tetherocp optimize' needs "
@@ -296,7 +317,15 @@ def _settings(problem: Problem, nodes: int | None) -> _Settings:
         deflection_max_m=opt.get("midpoint_deflection_max_m"),
         mean_max=budget("mean_current_max"), mean_eq=budget("mean_current"),
         min_drag_N=opt.get("min_drag_N"), tol=opt["tol"], max_iter=opt["max_iter"],
+        terms=_terms(terms, opt["harmonics"]) if opt["parametrization"] == "fourier"
+        else _no_terms(terms),
     )
+
+
+def _no_terms(terms):
+    if terms is not None:
+        raise ValueError("terms restrict a Fourier law: they need parametrization = 'fourier'")
+    return None
 
 
 def _check_consistent(problem: Problem, s: _Settings) -> None:
@@ -342,6 +371,10 @@ class _Transcription:
         nu_k = self.nu[1:]
         if settings.parametrization == "fourier":
             basis = _basis(settings, nu_k)
+            # c_full = expand @ c: the law's full coefficient vector from the free ones.
+            cols = settings.terms or tuple(range(basis.shape[1]))
+            self.expand = np.eye(basis.shape[1])[:, cols]
+            basis = basis[:, cols]
         else:
             basis = np.eye(n)
         self.basis = basis
@@ -503,7 +536,8 @@ def _has_optimum(path) -> bool:
 
 # --------------------------------------------------------------------------- solve
 def optimize(problem: Problem, nodes: int | None = None, guess=None,
-             stability: tuple[str, ...] = ("collocation", "integration")) -> OptimalOrbit:
+             stability: tuple[str, ...] = ("collocation", "integration"),
+             terms=None) -> OptimalOrbit:
     """Optimal periodic current and its orbit for a problem with an ``[optimize]`` table.
 
     Parameters
@@ -519,6 +553,10 @@ def optimize(problem: Problem, nodes: int | None = None, guess=None,
         amperes).
     stability : tuple of str
         Monodromy methods for the Floquet multipliers (as :func:`tetherocp.periodic.solve`).
+    terms : sequence of str, optional
+        Restrict the Fourier law to the mean and these terms, ``"cos<k>"`` or ``"sin<k>"``
+        (k ≤ ``harmonics``): ``("sin2",)`` is the paper's family mean + amplitude sin 2ν.
+        Default: every term up to ``harmonics``.
 
     Returns
     -------
@@ -534,7 +572,7 @@ def optimize(problem: Problem, nodes: int | None = None, guess=None,
     ProblemError
         If the problem has no ``[optimize]`` table.
     """
-    settings = _settings(problem, nodes)
+    settings = _settings(problem, nodes, terms)
     _check_consistent(problem, settings)
     start = time.perf_counter()
     tr = _Transcription(problem, settings)
@@ -664,6 +702,7 @@ def _law_problem(problem: Problem, tr: _Transcription, c: np.ndarray, u_nodes: n
     s = tr.s
     if s.parametrization == "fourier":
         k = s.harmonics
+        c = tr.expand @ c
         a0, a, b = c[0], c[1: k + 1], c[k + 1:]
     else:
         k = s.harmonics or NODES_FIT_HARMONICS
@@ -802,3 +841,100 @@ def load_optimum(path: str | Path) -> OptimalOrbit:
         )
     fields = {k: getattr(orbit, k) for k in PeriodicOrbit.__dataclass_fields__}
     return OptimalOrbit(**fields, optimum=optimum)
+
+
+# --------------------------------------------------------------------------- trade-off
+def mean_force(orbit: PeriodicOrbit, samples: int = 512) -> float:
+    """Orbit-averaged along-track force F̄_y of an orbit under its own law, N.
+
+    By the trapezoid rule on a uniform grid of the interpolated orbit (spectrally accurate
+    for a smooth periodic integrand), so it does not share the NLP's LGL quadrature: the
+    same number for a fixed-law orbit and an optimum.
+
+    Parameters
+    ----------
+    orbit : PeriodicOrbit
+        Any orbit (fixed-law or optimal); its problem's law gives the current.
+    samples : int
+        Points of the uniform grid over one period.
+
+    Returns
+    -------
+    float
+        F̄_y, N (negative: drag, deorbit).
+    """
+    nu = 2 * np.pi * np.arange(samples) / samples
+    force = along_track_force(orbit.problem, orbit.interpolate(nu), nu,
+                              orbit.problem.current.values(nu))
+    return float(np.mean(force[:, 1]))
+
+
+def with_bounds(problem: Problem, **keys) -> Problem:
+    """The problem with ``[optimize]`` keys set (e.g. ``theta_max_deg=10.0``), re-validated.
+
+    Parameters
+    ----------
+    problem : Problem
+        A problem with an ``[optimize]`` table.
+    **keys
+        ``[optimize]`` keys and their values (units as in the key names).
+
+    Returns
+    -------
+    Problem
+        Parsed again from its TOML text, so every value is checked like a file's.
+    """
+    data = copy.deepcopy(problem.data)
+    data.setdefault("optimize", {}).update(keys)
+    out = parse_problem(to_toml(data), source=problem.source)
+    return replace(out, name=problem.name)
+
+
+def bound_continuation(text: str, bounds_deg, nodes: int | None = None,
+                       out_dir: str | None = None) -> list[dict]:
+    """Optimal orbits along a sequence of tip-line bounds, each started from the previous.
+
+    Parameters
+    ----------
+    text : str
+        A problem file's TOML text with an ``[optimize]`` table (text, so the call can be
+        shipped to another process).
+    bounds_deg : sequence of float
+        The bound b imposed as |θ| ≤ b and |φ| ≤ b, deg, in continuation order.
+    nodes : int, optional
+        N (default: the table's).
+    out_dir : str, optional
+        If given, each optimum is written there as ``bound_<b>.h5``.
+
+    Returns
+    -------
+    list of dict
+        One per bound: ``bound_deg``, ``status``, ``mean_force_N`` (F̄_y, :func:`mean_force`),
+        ``mean_current_A``, ``in_plane_deg``, ``out_of_plane_deg``, ``max_mu``
+        (collocation), ``iterations``, ``seconds`` (the NLP's wall time), ``path``. A point
+        IPOPT could not solve has status ``"failed: ..."`` and NaN values; the next point
+        starts from the last solved one.
+    """
+    base = parse_problem(text)
+    guess, rows = None, []
+    for bound in bounds_deg:
+        problem = with_bounds(base, theta_max_deg=float(bound), phi_max_deg=float(bound))
+        row = {"bound_deg": float(bound), "path": ""}
+        try:
+            orbit = optimize(problem, nodes=nodes, guess=guess, stability=("collocation",))
+        except OptimizeError as exc:
+            nan = float("nan")
+            row.update(status=f"failed: {exc}", mean_force_N=nan, mean_current_A=nan,
+                       in_plane_deg=nan, out_of_plane_deg=nan, max_mu=nan, iterations=0,
+                       seconds=nan)
+            rows.append(row)
+            continue
+        guess = orbit
+        row.update(status=orbit.status, mean_force_N=mean_force(orbit),
+                   mean_current_A=orbit.optimum.mean_current_A, **orbit.amplitudes_deg(),
+                   max_mu=orbit.max_multiplier, iterations=orbit.optimum.iterations,
+                   seconds=orbit.optimum.solve_seconds)
+        if out_dir is not None:
+            row["path"] = str(orbit.save(Path(out_dir) / f"bound_{bound:g}.h5"))
+        rows.append(row)
+    return rows
