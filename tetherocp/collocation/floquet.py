@@ -13,6 +13,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from tetherocp.codegen.kernel import Kernel
+from tetherocp.integrators import cvodes_options
 
 __all__ = ["floquet_exponents", "floquet_multipliers", "monodromy_by_integration"]
 
@@ -170,10 +171,7 @@ def monodromy_by_integration(
         fm, am = fa(xm, num, pm)
         ode = ca.vertcat(fm, ca.vec(ca.mtimes(am, phi)))
         dae = {"x": ca.vertcat(xm, ca.vec(phi)), "p": pm, "t": num, "ode": ode}
-        opts = {
-            "abstol": atol, "reltol": rtol, "max_num_steps": 1_000_000,
-            "linear_multistep_method": "adams", "nonlinear_solver_iteration": "functional",
-        }
+        opts = cvodes_options(rtol, atol, 1_000_000)
         integ = ca.integrator("variational", "cvodes", dae, 0.0, float(period), opts)
         out = integ(x0=np.concatenate([x0, np.eye(nx).ravel(order="F")]), p=p)
         y_end = np.asarray(out["xf"]).ravel()

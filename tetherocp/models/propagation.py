@@ -7,6 +7,8 @@ from collections.abc import Callable
 import casadi as ca
 import numpy as np
 
+from tetherocp.integrators import cvodes_options
+
 
 def rk4_step(rhs: ca.Function, substeps: int = 1, name: str = "rk4") -> ca.Function:
     """Fixed-step fourth-order Runge–Kutta step of ``rhs`` with the control held.
@@ -87,13 +89,7 @@ def propagate(
     x = ca.SX.sym("x", nx)
     t = ca.SX.sym("t")
     ode = rhs(x, t, _law_expression(control, t))
-    opts = {
-        "abstol": atol,
-        "reltol": rtol,
-        "max_num_steps": 10**7,
-        "linear_multistep_method": "adams",
-        "nonlinear_solver_iteration": "functional",
-    }
+    opts = cvodes_options(rtol, atol, 10**7)
     integ = ca.integrator("truth", "cvodes", {"x": x, "t": t, "ode": ode}, grid[0], grid[1:], opts)
     out = integ(x0=ca.DM(np.asarray(x0, dtype=float)))
     xf = np.array(out["xf"]).T

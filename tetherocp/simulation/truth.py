@@ -26,6 +26,7 @@ import casadi as ca
 import numpy as np
 
 from tetherocp.codegen.kernel import Kernel
+from tetherocp.integrators import cvodes_options
 
 __all__ = ["TruthStepper"]
 
@@ -147,13 +148,7 @@ class TruthStepper:
         t = ca.SX.sym("t")
         p = ca.SX.sym("p", 1 + nu_dim)
         ode = rhs(x, p[0] + t, p[1:])
-        opts = {
-            "abstol": self.atol,
-            "reltol": self.rtol,
-            "max_num_steps": 10**6,
-            "linear_multistep_method": "adams",
-            "nonlinear_solver_iteration": "functional",
-        }
+        opts = cvodes_options(self.rtol, self.atol, 10**6)
         integrator = ca.integrator(
             "truth_step", "cvodes", {"x": x, "p": p, "t": t, "ode": ode}, 0.0, self.h, opts
         )
