@@ -476,6 +476,235 @@ def fig7_evidence(rep: Report) -> None:
               rows)
 
 
+#: The paper's laws beside the optimum at the same mean current and libration bound: (case,
+#: the paper's orbit in solutions/, the optimisation problem, start from the paper's orbit).
+OPTIMAL_CASES = (
+    ("Fig. 4: dumbbell 45°, ε = 1.5", "dumbbell_i45_eps1.5", "optimize_dumbbell_fig4", True),
+    ("Figs. 7-8: dumbbell 25°, ε = 1.2 (1 + 0.5 sin 2ν)", "dumbbell_i25_eps1.2_var",
+     "optimize_dumbbell_fig8", True),
+    ("Fig. 9: flexible n = 8, I = 1 + 0.25 sin 2ν A", "flexible_n8_fig9",
+     "optimize_flexible_fig9", False),
+)
+#: Libration bounds of the trade-off curve, deg: two continuation chains out of the middle.
+TRADEOFF_BOUNDS = ((25.0, 20.0, 15.0, 10.0, 5.0), (30.0, 35.0, 40.0, 45.0, 50.0))
+
+
+def _optimum(rep: Report, stem: str, guess):
+    """The optimum of problems/<stem>.toml, solved or (with --reuse) read from runs/."""
+    from tetherocp.periodic.optimal import load_optimum, optimize
+    from tetherocp.problem import load_problem
+
+    path = rep.runs / f"{stem}.h5"
+    if rep.reuse and path.exists():
+        print(f"  {stem}: reused {path}", flush=True)
+        return load_optimum(path), path
+    orbit = optimize(load_problem(PROBLEMS / f"{stem}.toml"), guess=guess)
+    orbit.save(path)
+    print(f"  {stem}: {orbit.optimum.solve_seconds:.1f} s", flush=True)
+    return orbit, path
+
+
+def _tracking_scenario(rep: Report, orbit, orbit_path: Path) -> Path:
+    """A scenario (in runs/) that tracks the optimum as simulate_dumbbell_fig8 tracks Fig. 7:
+    the optimal law as its problem's [current], the optimum as its reference orbit."""
+    import json
+    import re
+
+    problem_path = rep.runs / "track_optimal_fig8_problem.toml"
+    problem_path.write_text(orbit.problem.text, encoding="utf-8")
+    text = (PROBLEMS / "simulate_dumbbell_fig8.toml").read_text(encoding="utf-8")
+    for key, value in (("name", "track_optimal_fig8"),
+                       ("description", "Dumbbell closed loop (filtered energy-rate feedback, "
+                        "the paper's Figs. 7-8 settings) around the drag-optimal orbit of "
+                        "optimize_dumbbell_fig8"),
+                       ("problem", problem_path.name), ("reference", orbit_path.name)):
+        # A JSON string is a TOML basic string.
+        text = re.sub(rf'(?m)^{key} = ".*"$', lambda _, k=key, v=value: f"{k} = {json.dumps(v)}",
+                      text)
+    path = rep.runs / "track_optimal_fig8.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def _tradeoff(rep: Report) -> list[dict]:
+    """Mean drag against the bound |θ|, |φ| ≤ b: two continuation chains on Dask workers.
+
+    Continuation makes each point depend on its neighbour, so the grid is not a set of
+    independent tasks (what ``tetherocp sweep`` schedules): it is split into two chains
+    leaving the middle in both directions, one Dask task each.
+    """
+    import json
+
+    from tetherocp.periodic.optimal import bound_continuation
+
+    cache = rep.runs / "tradeoff_optimal.json"
+    if rep.reuse and cache.exists():
+        print(f"  trade-off: reused {cache}", flush=True)
+        return json.loads(cache.read_text(encoding="utf-8"))
+    text = (PROBLEMS / "optimize_dumbbell_drag.toml").read_text(encoding="utf-8")
+    folder = rep.runs / "tradeoff"
+    folder.mkdir(exist_ok=True)
+    start = time.perf_counter()
+    try:
+        import dask
+        from distributed import Client, LocalCluster
+
+        # As in tetherocp.sweep: single-threaded worker processes, no dashboard, no spilling.
+        with dask.config.set({"distributed.worker.memory.target": False,
+                              "distributed.worker.memory.spill": False}), \
+                LocalCluster(n_workers=len(TRADEOFF_BOUNDS), threads_per_worker=1,
+                             processes=True, dashboard_address=None, host="127.0.0.1") as cl, \
+                Client(cl) as client:
+            futures = [client.submit(bound_continuation, text, list(chain), None, str(folder),
+                                     pure=False) for chain in TRADEOFF_BOUNDS]
+            chains = client.gather(futures)
+    except ImportError:
+        chains = [bound_continuation(text, list(chain), None, str(folder))
+                  for chain in TRADEOFF_BOUNDS]
+    print(f"  trade-off: {time.perf_counter() - start:.1f} s", flush=True)
+    rows = sorted((row for chain in chains for row in chain), key=lambda r: r["bound_deg"])
+    cache.write_text(json.dumps(rows, indent=1), encoding="utf-8")
+    return rows
+
+
+def optimal_current(rep: Report) -> None:
+    """The paper's current laws against the optimal periodic current (``tetherocp optimize``).
+
+    Each optimum has the paper's mean current and, as its libration bound, the paper orbit's
+    own tip-line amplitude (|θ|, |φ| at the nodes), so the paper's law is a feasible point;
+    0 ≤ I ≤ 2 × the mean. The mean along-track force F̄_y (negative: drag, deorbit) is the
+    trapezoid rule on the interpolated orbit for both. Then: a filtered energy-rate closed
+    loop around the Figs. 7-8 optimum (the paper's Fig. 7 settings and disturbance), and the
+    trade-off of mean drag against the libration bound.
+    """
+    from tetherocp.periodic.optimal import amperes_per_unit, mean_force
+
+    print("optimal periodic current (issue 13)", flush=True)
+    rows, laws = [], []
+    optima = {}
+    for label, paper_stem, stem, from_paper in OPTIMAL_CASES:
+        paper = load_orbit(ROOT / "solutions" / f"{paper_stem}.h5")
+        orbit, path = _optimum(rep, stem, paper if from_paper else None)
+        optima[stem] = (orbit, path)
+        guess = f" --guess {paper_stem}" if from_paper else ""
+        for what, o, cmd in (
+                ("paper's law", paper, f"tetherocp periodic {paper_stem} -o {paper_stem}.h5"),
+                (f"optimum ({orbit.optimum.harmonics} harmonics)", orbit,
+                 f"tetherocp optimize {stem} -o {stem}.h5{guess}")):
+            amp = o.amplitudes_deg()
+            mu = " / ".join(f"{s.max_modulus:.4f}" for s in o.stability.values())
+            nu = np.linspace(0, 2 * np.pi, 513)[:-1]
+            mean_a = float(np.mean(o.problem.current.values(nu))) * amperes_per_unit(o.problem)
+            rows.append([label, what, f"{mean_a:.4g}", f"{mean_force(o):.4f}",
+                         f"{amp['in_plane_deg']:.3f}", f"{amp['out_of_plane_deg']:.3f}",
+                         mu, o.nodes - 1, f"`{cmd}`"])
+        laws.append((label, paper, orbit))
+    rep.table("Optimal periodic current against the paper's laws (same mean current, the "
+              "paper orbit's amplitude as the bound)",
+              ["case", "law", "mean I, A", "F̄_y, N (− = drag)", "max \\|θ\\|, deg",
+               "max \\|φ\\|, deg", "max \\|μ\\| (collocation / integration)", "N", "command"],
+              rows)
+    fig, axes = plt.subplots(1, len(laws), figsize=(4.2 * len(laws), 3.4))
+    nu = np.linspace(0, 2 * np.pi, 400)
+    for ax, (label, paper, orbit) in zip(axes, laws, strict=True):
+        for o, name in ((paper, "paper"), (orbit, "optimum")):
+            ax.plot(nu, o.problem.current.values(nu) * amperes_per_unit(o.problem), label=name)
+        ax.set_title(label, fontsize=8)
+        ax.set_xlabel("ν, rad")
+        ax.set_ylabel("I, A")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    png = save(fig, rep.out / "optimal_current_laws.png")
+    rep.figure(png, "Optimal periodic current (drag, same mean and libration bound) against "
+               "the paper's laws")
+
+    # Trackable: the Figs. 7-8 optimum in the paper's Fig. 7 closed loop.
+    orbit, path = optima["optimize_dumbbell_fig8"]
+    scenario_path = _tracking_scenario(rep, orbit, path)
+    # The filtered loop as shipped, and the same loop fed the exact states: what the filter
+    # noise (σ = 4 N) adds to the deviation floor.
+    loops = (("filtered", {}, ""),
+             ("exact states", {"control.mode": "exact", "filter.enabled": False},
+              " --set control.mode=exact --set filter.enabled=false"))
+    runs = {}
+    for label, overrides, flags in loops:
+        run_path = rep.runs / f"track_optimal_fig8{'_exact' if overrides else ''}.h5"
+        if rep.reuse and run_path.exists():
+            print(f"  {run_path.stem}: reused {run_path}", flush=True)
+        else:
+            start = time.perf_counter()
+            sc = load_scenario(scenario_path).with_values(overrides)
+            save_run(run_scenario(sc, backend=rep.backend), run_path)
+            print(f"  {run_path.stem}: {time.perf_counter() - start:.1f} s", flush=True)
+        runs[label] = (load_run(run_path),
+                       f"`tetherocp simulate {_shown(scenario_path)}{flags} -o track.h5`")
+    _, paper_run = rep.run("simulate_dumbbell_fig8", tag="fig7_sigma4")
+    runs["paper's law, filtered (Fig. 7)"] = (
+        load_run(paper_run), "`tetherocp simulate simulate_dumbbell_fig8 -o fig7.h5`")
+    track = runs["filtered"][0]
+    rows, fig, axes = [], *plt.subplots(1, 2, figsize=(11, 4))
+    for label, (run, cmd) in runs.items():
+        dev = _per_orbit(run, "tip")
+        pick = [k for k in (0, 1, 4, 9) if k < dev.size] + [dev.size - 1]
+        mu = (laws[1][1] if label.startswith("paper") else orbit).max_multiplier
+        rows.append([f"{label if label.startswith('paper') else 'optimum, ' + label} "
+                     f"(open-loop max \\|μ\\| {mu:.3f})",
+                     " / ".join(f"{dev[k]:.0f}" for k in pick),
+                     f"{np.median(dev[-10:]):.0f}", f"{np.max(np.abs(run['control/u'])):.3g}",
+                     run.attrs.get("status", "ok"), cmd])
+        axes[0].semilogy(np.arange(1, dev.size + 1), dev, marker=".", label=label)
+    rep.table("Closed loop around the Figs. 7-8 optimum (energy-rate feedback k1 = 3, the "
+              "paper's Fig. 7 settings: σ = 4 N, N(0, 0.1 rad) on the initial state, 30 "
+              "orbits): largest tip deviation from the reference per orbit",
+              ["loop", "orbits 1 / 2 / 5 / 10 / last, m", "median of the last 10, m",
+               "peak ε", "status", "command"], rows)
+    axes[0].set_xlabel("orbit")
+    axes[0].set_ylabel("largest tip deviation from the reference, m")
+    axes[0].legend(fontsize=7)
+    orbits = track["time/nu"] / (2 * np.pi)
+    first = orbits <= 3
+    axes[1].plot(orbits[first], track["control/u"][first], lw=0.7, label="applied")
+    axes[1].plot(orbits[first], track["control/u_ref"][first], lw=0.9, label="optimal law")
+    axes[1].set_xlabel("orbits")
+    axes[1].set_ylabel("ε (dimensionless current)")
+    axes[1].legend(fontsize=7)
+    for a in axes:
+        a.grid(alpha=0.3)
+    png = save(fig, rep.out / "optimal_current_tracking.png")
+    rep.figure(png, "Closed loop around the Figs. 7-8 drag optimum: tip deviation per orbit "
+               "(a), applied current and the optimal law (b)")
+
+    # The trade-off curve.
+    curve = _tradeoff(rep)
+    rep.table("Trade-off: the most mean drag with |θ|, |φ| ≤ b (45° dumbbell, 0 ≤ ε ≤ 2, "
+              "4 harmonics, N = 150; continuation from b = 25° down and from 30° up)",
+              ["b, deg", "F̄_y, N", "mean I, A", "max \\|θ\\|, deg", "max \\|φ\\|, deg",
+               "max \\|μ\\|", "IPOPT iterations", "status"],
+              [[r["bound_deg"], f"{r['mean_force_N']:.4f}", f"{r['mean_current_A']:.4g}",
+                f"{r['in_plane_deg']:.2f}", f"{r['out_of_plane_deg']:.2f}",
+                f"{r['max_mu']:.4g}", r["iterations"], r["status"]] for r in curve])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ok = [r for r in curve if not r["status"].startswith("failed")]
+    ax.plot([r["bound_deg"] for r in ok], [-r["mean_force_N"] for r in ok], marker="o")
+    ax.set_xlabel("libration bound b on |θ|, |φ|, deg")
+    ax.set_ylabel("mean deorbit drag −F̄_y, N")
+    ax.grid(alpha=0.3)
+    png = save(fig, rep.out / "optimal_current_tradeoff.png")
+    rep.figure(png, "Most mean drag against the libration bound (45° dumbbell, 0 ≤ ε ≤ 2)")
+    rep.notes.append("Optimal current: the optimum's libration bound is the paper orbit's "
+                     "own amplitude at its nodes (rounded up), its mean current the paper's, "
+                     "0 ≤ I ≤ twice the mean; Fig. 9 at N = 80 (the flexible KKT cost, see "
+                     "README). The tracking scenario and its problem file are written to "
+                     "runs/ from the optimum, so no stale copy ships.")
+
+
+def _shown(path: Path) -> str:
+    """A path as a command would name it: relative to the working folder when inside it."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd()))
+    except ValueError:
+        return str(path)
+
 SECTIONS = {
     "orbits": orbits_section,
     "dumbbell-estimation": dumbbell_estimation,
@@ -489,6 +718,7 @@ SECTIONS = {
     "closed-loop-multipliers": closed_loop_multipliers,
     "fig10-disturbance": libration_only_disturbance,
     "fig7-evidence": fig7_evidence,
+    "optimal-current": optimal_current,
 }
 
 
