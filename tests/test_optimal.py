@@ -335,3 +335,20 @@ def test_paper_family_optimum_matches_a_brute_force_grid_and_free_form_is_no_wor
     assert -mean_force(family) >= best - 1e-9 * best
     free = optimize(problem, guess=family, stability=())
     assert -mean_force(free) >= -mean_force(family) - 1e-9 * best
+
+
+@pytest.mark.slow
+def test_nlp_reused_across_bounds_gives_what_a_fresh_build_gives():
+    # Only lbg/ubg change with a bound's value: the cached NLP must solve the new bound,
+    # not the old one.
+    import tetherocp.periodic.optimal as optimal
+
+    problem = tetherocp.parse_problem(_dumbbell(
+        'objective = "drag"\nharmonics = 2\nnodes = 40\ntheta_max_deg = 25.0\n'
+        'phi_max_deg = 25.0', name="cache"))
+    optimize(problem, stability=())
+    tighter = optimal.with_bounds(problem, theta_max_deg=15.0, phi_max_deg=15.0)
+    reused = optimize(tighter, stability=()).optimum.objective_value
+    optimal._CACHE.clear()
+    fresh = optimize(tighter, stability=()).optimum.objective_value
+    assert reused == pytest.approx(fresh, rel=1e-8)

@@ -274,6 +274,7 @@ class _Settings:
     tol: float
     max_iter: int
     terms: tuple[int, ...] | None = None  # columns of the full Fourier basis kept, 0 first
+    ipopt: tuple = ()  # (option, value) pairs over IPOPT_OPTIONS
 
 
 def _terms(terms, harmonics: int) -> tuple[int, ...] | None:
@@ -290,7 +291,7 @@ def _terms(terms, harmonics: int) -> tuple[int, ...] | None:
     return tuple(sorted(set(cols)))
 
 
-def _settings(problem: Problem, nodes: int | None, terms=None) -> _Settings:
+def _settings(problem: Problem, nodes: int | None, terms=None, ipopt=None) -> _Settings:
     opt = problem.optimize
     if opt is None:
         raise ProblemError(f"{problem.source}: no [optimize] table; 'tetherocp optimize' needs "
@@ -318,7 +319,7 @@ def _settings(problem: Problem, nodes: int | None, terms=None) -> _Settings:
         mean_max=budget("mean_current_max"), mean_eq=budget("mean_current"),
         min_drag_N=opt.get("min_drag_N"), tol=opt["tol"], max_iter=opt["max_iter"],
         terms=_terms(terms, opt["harmonics"]) if opt["parametrization"] == "fourier"
-        else _no_terms(terms),
+        else _no_terms(terms), ipopt=tuple(sorted((ipopt or {}).items())),
     )
 
 
@@ -470,8 +471,8 @@ class _Transcription:
             obj = extra
         nlp = {"x": zc, "f": obj, "g": g}
         opts = {"print_time": False, "error_on_fail": False}
-        for key, val in {**IPOPT_OPTIONS, "tol": settings.tol,
-                         "max_iter": settings.max_iter}.items():
+        for key, val in {**IPOPT_OPTIONS, "tol": settings.tol, "max_iter": settings.max_iter,
+                         **dict(settings.ipopt)}.items():
             opts["ipopt." + key] = val
         self.solver = ca.nlpsol("optimal_current", "ipopt", nlp, opts)
         self.diag = ca.Function("opt_diag", [zc], [mean_fy, mean_u, u_nodes, g])
@@ -483,6 +484,25 @@ class _Transcription:
         if libration:
             self.lbx[-1] = 0.0
 
+    def rebound(self, settings: _Settings) -> None:
+        """Take the bound values of ``settings`` (same structure): only lbg/ubg change."""
+        values = {
+            "current_limits": (settings.u_min, settings.u_max),
+            "theta_max": (-(settings.theta_max or 0.0), settings.theta_max),
+            "phi_max": (-(settings.phi_max or 0.0), settings.phi_max),
+            "midpoint_deflection_max": (0.0, (settings.deflection_max_m or 0.0) ** 2),
+            "mean_current_max": (-np.inf, settings.mean_max),
+            "mean_current": (settings.mean_eq, settings.mean_eq),
+            "min_drag": (settings.min_drag_N, np.inf),
+        }
+        i = 0
+        for name, size in self.groups:
+            if name in values:
+                lo, hi = values[name]
+                self.lbg[i: i + size], self.ubg[i: i + size] = lo, hi
+            i += size
+        self.s = settings
+
     def coefficients_from(self, u_values: np.ndarray) -> np.ndarray:
         """Least-squares current parameters c from the current at nodes 1..N."""
         c, *_ = np.linalg.lstsq(self.basis, u_values, rcond=None)
@@ -491,6 +511,35 @@ class _Transcription:
     def g_names(self) -> list[str]:
         """The group name of every constraint row."""
         return [name for name, size in self.groups for _ in range(size)]
+
+
+#: Keys of [optimize] whose values enter only the constraint bounds (lbg/ubg), not the NLP.
+_BOUND_KEYS = ("theta_max_deg", "phi_max_deg", "midpoint_deflection_max_m", "mean_current_max_A",
+               "mean_current_max_eps", "mean_current_A", "mean_current_eps", "min_drag_N")
+#: Transcriptions built, by structure (most recent last): a continuation or a grid of bounds
+#: builds the NLP and its derivatives once.
+_CACHE: dict = {}
+_CACHE_SIZE = 2
+
+
+def _transcription(problem: Problem, settings: _Settings) -> _Transcription:
+    """The NLP for this problem's structure, built once; its bounds set from ``settings``."""
+    data = copy.deepcopy(problem.data)
+    opt = data.get("optimize", {})
+    for key in _BOUND_KEYS:
+        if key in opt:
+            opt[key] = "present"  # which groups exist is structure, their values are not
+    key = (to_toml(data), settings.nodes, settings.terms, settings.ipopt)
+    tr = _CACHE.pop(key, None)
+    if tr is None:
+        tr = _Transcription(problem, settings)
+    else:
+        tr.problem = problem
+        tr.rebound(settings)
+    _CACHE[key] = tr
+    while len(_CACHE) > _CACHE_SIZE:
+        _CACHE.pop(next(iter(_CACHE)))
+    return tr
 
 
 # --------------------------------------------------------------------------- start
@@ -537,7 +586,7 @@ def _has_optimum(path) -> bool:
 # --------------------------------------------------------------------------- solve
 def optimize(problem: Problem, nodes: int | None = None, guess=None,
              stability: tuple[str, ...] = ("collocation", "integration"),
-             terms=None) -> OptimalOrbit:
+             terms=None, ipopt_options: dict | None = None) -> OptimalOrbit:
     """Optimal periodic current and its orbit for a problem with an ``[optimize]`` table.
 
     Parameters
@@ -557,6 +606,9 @@ def optimize(problem: Problem, nodes: int | None = None, guess=None,
         Restrict the Fourier law to the mean and these terms, ``"cos<k>"`` or ``"sin<k>"``
         (k ≤ ``harmonics``): ``("sin2",)`` is the paper's family mean + amplitude sin 2ν.
         Default: every term up to ``harmonics``.
+    ipopt_options : dict, optional
+        IPOPT options over :data:`IPOPT_OPTIONS` and the table's ``tol``/``max_iter``, e.g.
+        ``{"hessian_approximation": "limited-memory"}`` (see the README's benchmark).
 
     Returns
     -------
@@ -572,10 +624,10 @@ def optimize(problem: Problem, nodes: int | None = None, guess=None,
     ProblemError
         If the problem has no ``[optimize]`` table.
     """
-    settings = _settings(problem, nodes, terms)
+    settings = _settings(problem, nodes, terms, ipopt_options)
     _check_consistent(problem, settings)
     start = time.perf_counter()
-    tr = _Transcription(problem, settings)
+    tr = _transcription(problem, settings)
     x0, u0 = _start(problem, tr, guess)
     z0 = x0[1:].copy()
     z0[-1] = 0.5 * (x0[0] + x0[-1])
