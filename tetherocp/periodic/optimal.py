@@ -9,8 +9,8 @@ the objective and the constraints.
 Electrodynamic force on the system
 ----------------------------------
 A tether element dl carrying the current I (flowing along dl, i.e. away from the main
-satellite: DESIGN's sign) feels dF = I dl × B. The models take the dipole field uniform
-over the tether (L ≪ R) and equal to its value at the main satellite,
+satellite, the sign of the models' electrodynamic force) feels dF = I dl × B. The
+models take the dipole field uniform over the tether (L ≪ R) and equal to its value at the main satellite,
 B = (μ_m / R³) b(ν), b = (−2 sin(ϖ+ν) sin i, cos(ϖ+ν) sin i, cos i) in the orbital frame
 (x radial, y along-track, z orbit normal; :func:`tetherocp.models.geometry.dipole_direction`).
 With a uniform current the integral over the tether is that of dl alone:

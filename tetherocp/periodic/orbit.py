@@ -74,7 +74,7 @@ class PeriodicOrbit:
     tau : numpy.ndarray
         LGL nodes on [−1, 1].
     x : numpy.ndarray
-        States at the nodes, shape (N+1, nx), DESIGN order; x[0] = x[N].
+        States at the nodes, shape (N+1, nx), in the models' order; x[0] = x[N].
     current : numpy.ndarray
         Control at the nodes (ε̄ for the dumbbell, A for the flexible tether).
     status : str
