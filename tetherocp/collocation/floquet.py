@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from tetherocp.codegen.kernel import Kernel
 from tetherocp.integrators import cvodes_options
@@ -153,6 +152,10 @@ def monodromy_by_integration(
             return out
 
         y0 = np.concatenate([x0, np.eye(nx).ravel()])
+        # Imported here: scipy.integrate costs a third of a second to import, and most
+        # runs that load an orbit never integrate its variational equations.
+        from scipy.integrate import solve_ivp
+
         sol = solve_ivp(ode, (0.0, float(period)), y0, method="DOP853", rtol=rtol, atol=atol)
         if not sol.success:
             raise RuntimeError(f"variational integration failed: {sol.message}")

@@ -7,7 +7,18 @@ command. This layer sits above :mod:`tetherocp.simulation` (it needs a built exp
 the compiler and cache it uses are the back end in :mod:`tetherocp.codegen`.
 """
 
-from tetherocp.onboard.export import OnboardExport, export_onboard
-from tetherocp.onboard.step import onboard_step_function, onboard_steps_function
+import importlib
 
 __all__ = ["OnboardExport", "export_onboard", "onboard_step_function", "onboard_steps_function"]
+
+#: Where each public name lives. They load on first use: the command line registers
+#: ``tetherocp codegen`` from :mod:`tetherocp.onboard.cli` on every start, and the export
+#: pulls in the whole simulation layer.
+_HOMES = {"OnboardExport": "export", "export_onboard": "export",
+          "onboard_step_function": "step", "onboard_steps_function": "step"}
+
+
+def __getattr__(name: str):
+    if name in _HOMES:
+        return getattr(importlib.import_module(f"tetherocp.onboard.{_HOMES[name]}"), name)
+    raise AttributeError(f"module 'tetherocp.onboard' has no attribute {name!r}")
