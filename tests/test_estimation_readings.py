@@ -125,6 +125,7 @@ def test_with_error_p0_adds_the_draws_covariance():
         wit.filter_model, 0.1, sc.filter.initial_error), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_feedback_waits_for_the_warm_up():
     sc = load_scenario(PROBLEMS / "simulate_dumbbell_fig8.toml")
     sc = sc.with_value("run.orbits", 0.05).with_value("control.start_s", 120.0)
@@ -173,6 +174,7 @@ def test_a_diverged_run_is_written_with_its_status_and_exits_1(tmp_path, capsys)
     assert main(["plot", str(out), "-o", str(tmp_path / "d.png")]) == 0
 
 
+@pytest.mark.slow
 def test_overrides_are_recorded_in_the_run_file(tmp_path):
     out = tmp_path / "r.h5"
     assert main(["estimate", str(PROBLEMS / "estimate_dumbbell_fig6.toml"), "-o", str(out),

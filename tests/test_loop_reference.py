@@ -29,8 +29,14 @@ def reference():
         return {key: data[key] for key in data.files}
 
 
+#: Runs that build the n = 8 filter or an exact-feedback truth: slow (a fresh kernel cache
+#: compiles them); the fast suite keeps the others.
+_SLOW = ("case4", "diverged_estimate", "diverged_exact", "exact", "open")
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("name", sorted(CASES))
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n.startswith(_SLOW)
+                                  else n for n in sorted(CASES)])
 def test_run_equals_recorded_loop(reference, name, backend):
     if name.startswith(("case4", "diverged_estimate")) and backend == "vm":
         pytest.skip("the flexible n = 8 filter in the VM: covered by the C run and the "

@@ -766,6 +766,7 @@ def test_fallback_branches_agree_in_every_form(kind):
                                 np.array([[0.1]]))
 
 
+@pytest.mark.slow
 def test_compiled_large_filter_equals_vm(tmp_path, monkeypatch):
     if shutil.which("cc") is None and shutil.which("gcc") is None:
         pytest.skip("no C compiler")

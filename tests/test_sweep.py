@@ -268,6 +268,7 @@ def test_killed_worker_loses_no_finished_run(tmp_path):
         psutil.Process(killed["pid"]).status() == psutil.STATUS_ZOMBIE
 
 
+@pytest.mark.slow
 def test_interrupted_sweep_resumes_without_redoing_runs(tmp_path):
     pytest.importorskip("distributed")
     sweep = load_sweep(_tiny(tmp_path, seeds=3))

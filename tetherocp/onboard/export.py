@@ -620,7 +620,7 @@ def export_onboard(scenario_or_problem, out_dir, truth_substeps: int = TRUTH_SUB
         if exp.mode == "exact":
             raise ProblemError(f"{scenario.source}: control.mode = 'exact' feeds back the truth; "
                                "an onboard export needs 'filtered' or 'open'")
-        if not exp.scenario["filter"].get("enabled", True):
+        if not exp.scenario.filter.enabled:
             raise ProblemError(f"{scenario.source}: filter.enabled = false; the onboard "
                                "export is the filter and controller")
         fns = _functions(exp, int(truth_substeps))

@@ -175,7 +175,7 @@ def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunRe
         filter, the control or the truth left its bounds (see the module notes).
     """
     backend = Backend.resolve(backend)
-    if exp.mode == "filtered" and not exp.scenario["filter"]["enabled"]:
+    if exp.mode == "filtered" and not exp.scenario.filter.enabled:
         raise ValueError("control.mode = 'filtered' needs filter.enabled = true")
     loop = _Loop(exp, backend)
     bar = None
@@ -231,7 +231,7 @@ class _Loop:
 
         self.exp = exp
         h, steps, me = exp.h, exp.steps, exp.measure_every
-        self.filtering = exp.scenario["filter"]["enabled"]
+        self.filtering = exp.scenario.filter.enabled
         self.feedback_on_truth = exp.mode == "exact"
         # The filtered feedback needs the measurement of each chunk before the chunk; the
         # other modes know their controls step by step, so a chunk may span many.
@@ -320,7 +320,7 @@ class _Loop:
 
     def _truth_python(self, k: int, x, u: float):
         """One interval of the truth by :meth:`TruthStepper.step`; (state, failure)."""
-        step_s = self.exp.scenario["filter"]["step_s"]
+        step_s = self.exp.scenario.filter.step_s
         try:
             x_new = self.truth.step(x, self.nus[k], u)
         except RuntimeError as exc:  # CVODES gives up on a runaway state
