@@ -111,11 +111,11 @@ def monodromy_by_integration(
     method : {"dop853", "cvodes"}, optional
         ``"dop853"``: SciPy's explicit 8th-order Dormand–Prince with ``f`` and ``A``
         evaluated by one buffer-bound CasADi Function per stage and ``A Phi`` in NumPy
-        (cheap per step even for 1056 states: about 2 s for the 32-state Fig. 9 orbit,
-        22,700 stages, multipliers accurate to 1e-10). ``"cvodes"``: CasADi's CVODES
-        (Adams, functional iteration: the variational system is not stiff for these
-        models, and a Newton iteration on 1056 states would dominate the cost); about as
-        fast on the Fig. 9 orbit but 5x less accurate at the same tolerances.
+        (cheap per step even for 1056 states; multipliers of the 32-state Fig. 9 orbit
+        accurate to 1e-10). ``"cvodes"``: CasADi's CVODES (Adams, functional iteration:
+        the variational system is not stiff for these models, and a Newton iteration on
+        1056 states would dominate the cost); less accurate at the same tolerances (the
+        README's multiplier tables compare the two).
     return_final_state : bool, optional
         Also return ``x(T)`` (equal to ``x0`` on a periodic orbit).
 
@@ -165,7 +165,7 @@ def monodromy_by_integration(
     elif method == "cvodes":
         # f and A in one (SX) Function, A Phi as an MX product of dense matrices: CasADi
         # then multiplies with a compiled dense loop, instead of running nx^3
-        # multiply-adds of an SX expression through the virtual machine (2x faster).
+        # multiply-adds of an SX expression through the virtual machine.
         fa = ca.Function("f_and_A", [x, nu, ps], [f, ca.densify(a)])
         xm = ca.MX.sym("x", nx)
         num = ca.MX.sym("nu")

@@ -66,9 +66,10 @@ Two back ends solve the square system:
 ``"newton"``
     A damped Newton iteration (Armijo backtracking on ``||r||_2``) on the same residual
     with the same assembled Jacobian. The Newton systems are solved either by dense
-    LAPACK LU (``scipy.linalg.lu_factor``; ``O((N nx)^3)``: about 1 s per step for
-    ``N nx = 4800``) or by right-preconditioned GMRES whose preconditioner is the exact
-    inverse of the Jacobian with every ``A_k`` replaced by their node average ``A_bar``:
+    LAPACK LU (``scipy.linalg.lu_factor``; ``O((N nx)^3)``, which grows too costly for
+    the flexible models' ``N nx`` in the thousands) or by right-preconditioned GMRES
+    whose preconditioner is the exact inverse of the Jacobian with every ``A_k``
+    replaced by their node average ``A_bar``:
     ``kron(D, I) - (T/2) kron(I, A_bar)`` is a Kronecker sum, inverted by one Sylvester
     solve on precomputed Schur forms (``O(nx N (nx + N))``). The remainder
     ``(T/2) blockdiag(A_k - A_bar)`` is a compact (smoothing) perturbation after
