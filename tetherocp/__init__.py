@@ -13,9 +13,8 @@ The short API::
 """
 
 from tetherocp.problem import CurrentLaw, Problem, ProblemError, load_problem, parse_problem
+from tetherocp.provenance import __version__
 from tetherocp.scenario import Scenario, load_scenario
-
-__version__ = "0.1.0"
 
 __all__ = ["CurrentLaw", "Problem", "ProblemError", "Scenario", "__version__", "load_problem",
            "load_scenario", "parse_problem", "periodic", "run_scenario"]

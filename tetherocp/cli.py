@@ -15,9 +15,9 @@ import sys
 import warnings
 from pathlib import Path
 
-from tetherocp import __version__
 from tetherocp.constants import NODES_RANGE
 from tetherocp.problem import ProblemError, load_problem
+from tetherocp.provenance import __version__
 
 EXIT_FAILURE = 1
 EXIT_BAD_INPUT = 2

@@ -13,7 +13,9 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from tetherocp import __version__
+#: The package version (as in pyproject.toml); kept here, at the bottom of the package, so
+#: that every file writer can record it without importing the package's upper layers.
+__version__ = "0.1.0"
 
 #: The checkout the package runs from, if it runs from one (not from an installed wheel).
 _CHECKOUT = Path(__file__).resolve().parent.parent
