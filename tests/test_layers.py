@@ -107,7 +107,7 @@ def _graph():
     edges = {}
     for module, path in sources.items():
         for target, line in _imports(path, module, known):
-            if target.startswith("tetherocp.") and target != module:
+            if (target == "tetherocp" or target.startswith("tetherocp.")) and target != module:
                 edges.setdefault((module, target), f"{path.relative_to(ROOT)}:{line}")
     return sources, edges
 
@@ -184,3 +184,12 @@ def test_the_layer_reader_sees_relative_and_function_level_imports(tmp_path):
              "tetherocp.cli", "tetherocp.report"}
     found = {t for t, _ in _imports(pkg / "mod.py", "tetherocp.sub.mod", known)}
     assert found == {"typing", "tetherocp.sub.other", "tetherocp.io", "tetherocp.cli"}
+
+
+def test_no_module_of_the_package_imports_its_root():
+    # The root (tetherocp/__init__.py) is the public facade: it imports the settings and,
+    # on first use, every upper layer, so a module that imports it reaches above itself.
+    _, edges = _graph()
+    into_root = sorted(f"{m} at {w}" for (m, t), w in edges.items()
+                       if t == "tetherocp" and m != "tetherocp")
+    assert not into_root, "imports of the package root: " + "; ".join(into_root)
