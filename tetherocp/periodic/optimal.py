@@ -87,15 +87,13 @@ import scipy.sparse as sps
 
 from tetherocp.collocation.lgl import lgl
 from tetherocp.fourier import FourierSeries
-from tetherocp.io import FileFormatError, atomic_h5, ipopt_version, open_h5, read_array
+from tetherocp.io import FileFormatError, open_h5, read_array
 from tetherocp.models.geometry import dipole_direction
 from tetherocp.periodic.orbit import (
-    ORBIT_SCHEMA,
     PeriodicOrbit,
     compute_stability,
     load,
-    write_orbit_group,
-    write_stability_group,
+    orbit_file,
 )
 from tetherocp.problem import Problem, ProblemError, parse_problem, to_toml
 
@@ -806,12 +804,7 @@ def save_optimum(orbit: OptimalOrbit, path: str | Path) -> Path:
     """
     path = Path(path)
     opt = orbit.optimum
-    with atomic_h5(path, ORBIT_SCHEMA, orbit.problem.text) as f:
-        f.attrs["ipopt_version"] = ipopt_version()
-        f.attrs["problem_name"] = orbit.problem.name
-        write_orbit_group(f.create_group("orbit"), orbit)
-        if orbit.stability:
-            write_stability_group(f.create_group("stability"), orbit.stability)
+    with orbit_file(orbit, path) as f:
         g = f.create_group("optimum")
         for key in ("objective", "parametrization", "current_table", "status", "source_text"):
             g.attrs[key] = getattr(opt, key)

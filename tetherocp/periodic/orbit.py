@@ -9,7 +9,9 @@ in a self-describing HDF5 file (README, "HDF5 format").
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -297,16 +299,42 @@ def compute_stability(orbit: PeriodicOrbit, colloc: PeriodicCollocation | None =
     return out
 
 
-def save(orbit: PeriodicOrbit, path: str | Path) -> Path:
-    """Write ``orbit`` to an HDF5 file atomically (schema ``tetherocp.orbit/1``)."""
-    path = Path(path)
-    with atomic_h5(path, ORBIT_SCHEMA, orbit.problem.text) as f:
+@contextlib.contextmanager
+def orbit_file(orbit: PeriodicOrbit, path: str | Path) -> Iterator[h5py.File]:
+    """An orbit file being written atomically, with its orbit and stability groups.
+
+    The one writer of the orbit layout: :func:`save` closes it at once, other file kinds
+    of the orbit schema (the optimum) add their groups before it is renamed into place.
+
+    Parameters
+    ----------
+    orbit : PeriodicOrbit
+        The orbit.
+    path : str or pathlib.Path
+        Output HDF5 file.
+    """
+    with atomic_h5(Path(path), ORBIT_SCHEMA, orbit.problem.text) as f:
         f.attrs["ipopt_version"] = ipopt_version()
         f.attrs["problem_name"] = orbit.problem.name
         write_orbit_group(f.create_group("orbit"), orbit)
         if orbit.stability:
             write_stability_group(f.create_group("stability"), orbit.stability)
-    return path
+        yield f
+
+
+def save(orbit: PeriodicOrbit, path: str | Path) -> Path:
+    """Write ``orbit`` to an HDF5 file atomically (schema ``tetherocp.orbit/1``).
+
+    Parameters
+    ----------
+    orbit : PeriodicOrbit
+        The orbit.
+    path : str or pathlib.Path
+        Output HDF5 file.
+    """
+    with orbit_file(orbit, path):
+        pass
+    return Path(path)
 
 
 def write_orbit_group(g, orbit: PeriodicOrbit) -> None:
