@@ -177,13 +177,13 @@ def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunRe
     backend = Backend.resolve(backend)
     if exp.mode == "filtered" and not exp.scenario.filter.enabled:
         raise ValueError("control.mode = 'filtered' needs filter.enabled = true")
+    start = time.perf_counter()
     loop = _Loop(exp, backend)
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=exp.steps, desc=exp.scenario.name, unit="step", mininterval=0.5)
-    start = time.perf_counter()
     try:
         k0 = 0
         while k0 <= exp.steps and loop.divergence is None:
@@ -262,8 +262,9 @@ class _Loop:
                            if self.feedback_on_truth else None)
         self.filter = kernel_for(filter_steps_function(exp, self.chunk), backend) \
             if self.filtering else None
-        # A repeated reference is known in advance: interpolate it once for every step.
-        self.repeated = exp.reference.interpolate(nus) if exp.truth is None else None
+        # A repeated reference is interpolated chunk by chunk: one matrix for the whole run
+        # would hold steps x nodes entries (150 MB for 20 dumbbell orbits).
+        self.repeated = exp.reference if exp.truth is None else None
 
         self.x_true = exp.x_true0.copy()
         self.u_prev = float(self.u_ref[0])
@@ -347,8 +348,17 @@ class _Loop:
         X[0] = self.x_true
         U_used = np.empty(count) if U is None else U[:count].copy()
         if self.repeated is not None:
-            X[:] = self.repeated[k0:k0 + count + 1]
-            if U is None:  # exact feedback on a repeated truth
+            if U is None:  # exact feedback on a repeated truth reads it at every step
+                X[:] = self.repeated.interpolate(self.nus[k0:k0 + count + 1])
+            else:
+                # only the rows a measurement, a sample or the next chunk reads; the others
+                # stay NaN, so a read of one would show
+                ks = np.arange(k0, k0 + count + 1)
+                need = self.is_sample[ks] | (ks % exp.measure_every == 0)
+                need[-1] = True
+                X[:] = np.nan
+                X[need] = self.repeated.interpolate(self.nus[ks[need]])
+            if U is None:
                 for j in range(count):
                     k = k0 + j
                     u = self._feedback(k, X[j])
@@ -563,19 +573,20 @@ class _Loop:
         """The samples at the steps k0 ... k0 + count - 1."""
         rec, exp = self.rec, self.exp
         n_f = exp.filter_model.n
-        ys = {int(k): Y[i] for i, k in enumerate(ks)} if Y is not None else {}
         js = np.flatnonzero(self.is_sample[k0:k0 + count])
         slots = np.arange(self.slot, self.slot + js.size)
         rec["x_true"][slots] = X[js]
         rec["u"][slots], rec["u_ref"][slots] = U[js], self.u_ref[k0 + js]
-        for slot, j in zip(slots, js, strict=True):
-            if k0 + j in ys:
-                rec["y"][slot] = ys[k0 + j]
+        if Y is not None and len(ks):
+            # the measurements that fall on samples, into those samples' slots
+            at = np.searchsorted(k0 + js, ks)
+            hit = at < js.size
+            hit[hit] = k0 + js[at[hit]] == ks[hit]
+            rec["y"][slots[at[hit]]] = Y[hit]
         if f is not None:
             rec["x_est"][slots] = f["x_upd"][js]
-            for slot, j in zip(slots, js, strict=True):
-                S = np.ascontiguousarray(f["S_upd"][j])
-                rec["p_diag"][slot] = np.einsum("ij,ij->i", S, S)
+            S = np.ascontiguousarray(f["S_upd"][js])
+            rec["p_diag"][slots] = np.einsum("sij,sij->si", S, S)
             if self.same_n and js.size:
                 rec["nees"][slots] = _nees(f["x_upd"][js], f["S_upd"][js], X[js], n_f)
         else:
