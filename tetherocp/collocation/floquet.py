@@ -11,7 +11,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from tetherocp.codegen.kernel import Kernel
+from tetherocp.codegen.kernel import kernel_for
 from tetherocp.integrators import cvodes_options
 
 __all__ = ["floquet_exponents", "floquet_multipliers", "monodromy_by_integration"]
@@ -89,6 +89,7 @@ def monodromy_by_integration(
     atol: float = 1e-12,
     method: str = "dop853",
     return_final_state: bool = False,
+    backend: str = "auto",
 ):
     """Monodromy matrix by integrating the variational equations along the orbit.
 
@@ -118,6 +119,12 @@ def monodromy_by_integration(
         README's multiplier tables compare the two).
     return_final_state : bool, optional
         Also return ``x(T)`` (equal to ``x0`` on a periodic orbit).
+    backend : {"auto", "c", "vm"}, optional
+        ``"dop853"`` only: where ``f`` and ``A`` are evaluated (see
+        :func:`tetherocp.codegen.kernel_for`). Compiled C evaluates the 32-state
+        flexible model's ``A`` about 4.5 times faster than CasADi's virtual machine
+        (8 us against 37 us, ~23 000 evaluations per period for the Fig. 9 orbit); it is
+        compiled once per model structure and kept in the kernel cache.
 
     Returns
     -------
@@ -142,7 +149,7 @@ def monodromy_by_integration(
     if method == "dop853":
         # Buffer-bound evaluation: the DM <-> NumPy conversions of a plain call cost
         # about as much as evaluating f and A.
-        fa = Kernel(ca.Function("f_and_A", [x, nu, ps], [f, ca.densify(a)]))
+        fa = kernel_for(ca.Function("f_and_A", [x, nu, ps], [f, ca.densify(a)]), backend)
 
         def ode(t, y):
             fv, av = fa(y[:nx], t, p)

@@ -64,7 +64,7 @@ Jacobian's constant top half) the ``q`` stages are eliminated exactly
 fewer flops) and gives the same solution to round-off.
 
 Measured on the Fig. 9 orbit (8 segments, 32 states, ``rho = 64.6``, N = 150):
-``K = 124`` sub-intervals (1241 Jacobian evaluations, 620 more for the check), 0.33 s
+``K = 124`` sub-intervals (1241 Jacobian evaluations, 620 more for the check), 0.22 s
 including the K/2 check (estimated error 2e-13; the global scheme took 3–6 s). The
 matrix agrees with DOP853 at 1e-13 to 7e-12 relative (multipliers 9e-12) and with the
 default 1e-12 integration to 7e-11 (multipliers 1e-10), at every ``N`` from 80 to 200
@@ -96,8 +96,12 @@ MAX_SEGMENTS = 8192
 #: max |Phi|): far below what the multipliers are compared at, far above round-off.
 MONODROMY_TOL = 1e-12
 
-#: Matrix entries per block of the batched dense solves (~32 MB).
-_SOLVE_BLOCK = 4_000_000
+#: Matrix entries per block of the batched dense solves (2 MB). Blocks of 32 MB took
+#: five times longer on the first call of a process (page faults on every fresh
+#: allocation of the temporaries: 1.35 s against 0.24 s for the Fig. 9 orbit, the same
+#: afterwards); smaller blocks keep the temporaries in cache and the results identical
+#: (each sub-interval's solve is independent of the batch it is in).
+_SOLVE_BLOCK = 250_000
 
 #: Points per call of the mapped Jacobian Function in the segmented monodromy.
 _A_CHUNK = 128
