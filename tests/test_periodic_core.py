@@ -173,6 +173,14 @@ def test_monodromy_linear_solvers_agree(duffing_reference):
     np.testing.assert_allclose(m_gmres, m_dense, rtol=0, atol=1e-11)
 
 
+def test_integrated_monodromy_compiled_and_vm_agree(duffing_reference):
+    # The integrated monodromy's f and A run compiled by default; the virtual machine
+    # evaluates the same expression graph, so DOP853 takes the same steps: round-off.
+    rhs, res, m_int = duffing_reference
+    m_vm = monodromy_by_integration(rhs, res.x[0], [F_D], TWO_PI, backend="vm")
+    np.testing.assert_allclose(m_vm, m_int, rtol=0, atol=1e-12)
+
+
 def test_multipliers_converge_with_node_count(duffing_reference):
     rhs, _, m_ref = duffing_reference
     mu_ref = floquet_multipliers(m_ref)
@@ -384,6 +392,51 @@ def test_dropping_node0_rows_makes_newton_and_monodromy_consistent():
     assert sign_j == sign_k * sign_m
     # log-determinants of ~24x24 matrices with entries up to ~N^2: round-off ~1e-12.
     assert logdet_j == pytest.approx(logdet_k + logdet_m, abs=1e-9)
+
+
+def _random_second_order_blocks(nx, n, rng):
+    """A (nx, N nx) side by side, each A_k = [[0, I], [G_k, H_k]] with random G_k, H_k."""
+    n2 = nx // 2
+    blocks = np.zeros((n, nx, nx))
+    blocks[:, :n2, n2:] = np.eye(n2)
+    blocks[:, n2:] = rng.standard_normal((n, n2, nx))
+    return blocks.transpose(1, 0, 2).reshape(nx, n * nx)
+
+
+@pytest.mark.parametrize("which", ["per", "ivp"])
+def test_second_order_elimination_solves_the_full_system(which):
+    # The dense solve eliminates the q rows (x_v = (D x_q - b_q) / h) and factorises an
+    # N nx / 2 matrix: it must return the solution of the full N nx system. Checked on
+    # random [[0, I], [G, H]] blocks (4 states: G, H couple the components) against
+    # LAPACK on the assembled matrix: both are backward stable, so they agree to the
+    # forward-error bound, a small multiple of cond(J) * eps relative.
+    x, nu = ca.SX.sym("x", 4), ca.SX.sym("nu")
+    rhs = ca.Function("f4", [x, nu, ca.SX.sym("p", 0)],
+                      [ca.vertcat(x[2:], -x[:2] + 0.1 * ca.sin(nu))])
+    pc = PeriodicCollocation(rhs, 4, nodes=30)
+    assert pc._second_order and pc.dense_size == 60
+    rng = np.random.default_rng(11)
+    a = _random_second_order_blocks(4, pc.n, rng)
+    b = rng.standard_normal((4 * pc.n, 3))
+    x = pc._solve_second_order(which, a, b)
+    jac = pc._assemble(pc._dmat[which], a)
+    ref = np.linalg.solve(jac, b)
+    bound = 10 * np.linalg.cond(jac) * np.finfo(float).eps * np.max(np.abs(ref))
+    np.testing.assert_allclose(x, ref, rtol=0, atol=bound)
+
+
+def test_dense_newton_with_and_without_elimination_agree(duffing_reference):
+    # The same Newton iteration with the eliminated (N nx / 2) and the full (N nx) dense
+    # solve: the same orbit to round-off times the conditioning.
+    rhs, res, _ = duffing_reference
+    pc = PeriodicCollocation(rhs, 2, nodes=150, n_param=1, options={"linear_solver": "dense"})
+    eliminated = pc.solve(np.zeros(2), [F_D])
+    pc._second_order = False
+    full = pc.solve(np.zeros(2), [F_D])
+    assert eliminated.success and full.success
+    assert eliminated.iterations == full.iterations
+    np.testing.assert_allclose(eliminated.x, full.x, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(eliminated.x, res.x, rtol=0, atol=1e-11)
 
 
 def test_gmres_several_right_hand_sides():

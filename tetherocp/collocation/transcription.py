@@ -67,7 +67,9 @@ Two back ends solve the square system:
     A damped Newton iteration (Armijo backtracking on ``||r||_2``) on the same residual
     with the same assembled Jacobian. The Newton systems are solved either by dense
     LAPACK LU (``scipy.linalg.lu_factor``; ``O((N nx)^3)``, which grows too costly for
-    the flexible models' ``N nx`` in the thousands) or by right-preconditioned GMRES
+    the flexible models' ``N nx`` in the thousands; for second-order models
+    ``x = [q; q']`` the ``q`` rows are eliminated first, exactly, leaving a matrix of
+    order ``N nx / 2`` and 8x fewer flops) or by right-preconditioned GMRES
     whose preconditioner is the exact inverse of the Jacobian with every ``A_k``
     replaced by their node average ``A_bar``:
     ``kron(D, I) - (T/2) kron(I, A_bar)`` is a Kronecker sum, inverted by one Sylvester
@@ -75,8 +77,11 @@ Two back ends solve the square system:
     ``(T/2) blockdiag(A_k - A_bar)`` is a compact (smoothing) perturbation after
     preconditioning, so GMRES needs few iterations (observed 2–10 per Newton step)
     independent of ``N``. If GMRES does not converge the step falls back to LU.
-    Option ``linear_solver``: ``"auto"`` (LU for ``N nx <= 500``, else GMRES),
-    ``"dense"``, ``"gmres"``.
+    Option ``linear_solver``: ``"auto"`` (LU when the matrix it factorises has order
+    at most :data:`DENSE_MAX`, else GMRES), ``"dense"``, ``"gmres"``. The residual and
+    the Jacobian blocks are evaluated through preallocated buffers
+    (:class:`~tetherocp.codegen.kernel.Kernel`), and a step's Jacobian only when the
+    line search's last residual (that of the new point) is not yet converged.
 """
 
 from __future__ import annotations
@@ -134,7 +139,10 @@ NEWTON_DEFAULTS: dict = {
     "verbose": False,
 }
 
-#: Largest N nx for which "auto" uses a dense LU (measured crossover, see the report).
+#: Largest order of the dense matrix (``N nx``, or ``N nx / 2`` after the second-order
+#: elimination) for which "auto" uses LU. Measured from the equilibrium (CPU ms, LU
+#: against GMRES): dumbbell N = 250 (order 500) 29 / 40, N = 350 (700) 68 / 70; flexible
+#: n = 4 N = 40 (320) 12 / 14, N = 60 (480) 27 / 20; n = 8 N = 30 (480) 22 / 15.
 DENSE_MAX = 500
 
 
@@ -207,6 +215,17 @@ class CollocationResult:
         nu_eval = np.mod(np.atleast_1d(np.asarray(nu_eval, dtype=float)), self.period)
         tau_eval = 2.0 * nu_eval / self.period - 1.0
         return barycentric_interpolate(self.tau, self.x, tau_eval)
+
+
+def _lu_solve(mat: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``mat^-1 b`` by LAPACK LU (``mat`` is overwritten); NaN if it is singular."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", sla.LinAlgWarning)
+        try:
+            lu = sla.lu_factor(mat, overwrite_a=True, check_finite=False)
+            return sla.lu_solve(lu, b, check_finite=False)
+        except (sla.LinAlgError, ValueError):
+            return np.full_like(b, np.nan)
 
 
 def _as_param(p, n_param: int) -> np.ndarray:
@@ -295,6 +314,8 @@ class PeriodicCollocation(CollocatedMonodromy):
         self._d_per = self._d_ivp.copy()
         self._d_per[:, -1] += d[1:, 0]
         self._d_col0 = np.ascontiguousarray(d[1:, 0])
+        self._dmat = {"per": self._d_per, "ivp": self._d_ivp}
+        self._dmat_sq = {k: v @ v for k, v in self._dmat.items()}
         self._precond = {
             "per": _KronSumPreconditioner(self._d_per, self.nx),
             "ivp": _KronSumPreconditioner(self._d_ivp, self.nx),
@@ -377,6 +398,12 @@ class PeriodicCollocation(CollocatedMonodromy):
         self._f_jac = ca.Function(
             "colloc_jac_blocks", [z, p], [r, ca.densify(a_map)], ["X", "p"], ["r", "A"]
         )
+        # The Newton loop evaluates through bound buffers: a plain call converts its
+        # 600 + 2400 (dumbbell, N = 150) entries DM <-> NumPy element by element, which
+        # costs about as much as the evaluation itself.
+        self._res_kernel = Kernel(self._f_res)
+        self._a_blocks_kernel = Kernel(ca.Function("colloc_a_blocks", [z, p],
+                                                   [ca.densify(a_map)]))
         self._f_node = f_node
         self._jac_node = jac_node
         if self.solver == "ipopt":
@@ -543,9 +570,9 @@ class PeriodicCollocation(CollocatedMonodromy):
     def _result(self, zmat, p, status, success, iters, t0, evaluate=True):
         max_res = node0 = np.nan
         if evaluate and np.all(np.isfinite(zmat)):
-            r, r0 = self._f_res(zmat.T, p)
-            max_res = float(np.max(np.abs(np.asarray(r))))
-            node0 = float(np.max(np.abs(np.asarray(r0))))
+            r, r0 = self._res_kernel(zmat.T, p)
+            max_res = float(np.max(np.abs(r)))
+            node0 = float(np.max(np.abs(r0)))
             if not np.isfinite(max_res):
                 success = False
         return CollocationResult(
@@ -568,8 +595,7 @@ class PeriodicCollocation(CollocatedMonodromy):
                 int(stats.get("iter_count", 0)))
 
     def _newton_residual(self, zmat, p):
-        r, _ = self._f_res(zmat.T, p)
-        return np.asarray(r).T.ravel()
+        return self._res_kernel(zmat.T, p)[0].T.ravel()
 
     def _linear_solve(self, which: str, a_dense: np.ndarray, b: np.ndarray, tol: np.ndarray,
                       method: str, stats: dict) -> np.ndarray:
@@ -580,7 +606,7 @@ class PeriodicCollocation(CollocatedMonodromy):
         preconditioned GMRES, falling back to LU if it does not converge).
         """
         nx, n, h = self.nx, self.n, self._h
-        dmat = self._d_per if which == "per" else self._d_ivp
+        dmat = self._dmat[which]
         if method == "gmres":
             blocks = a_dense.reshape(nx, n, nx).transpose(1, 0, 2)  # (N, nx, nx)
             prec = self._precond[which]
@@ -597,21 +623,64 @@ class PeriodicCollocation(CollocatedMonodromy):
             if ok:
                 return x
             stats["gmres_fallbacks"] = stats.get("gmres_fallbacks", 0) + 1
-        jac = self._assemble(dmat, a_dense)
         stats["dense_factorizations"] = stats.get("dense_factorizations", 0) + 1
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", sla.LinAlgWarning)
-            try:
-                lu = sla.lu_factor(jac, overwrite_a=True, check_finite=False)
-                return sla.lu_solve(lu, b, check_finite=False)
-            except (sla.LinAlgError, ValueError):
-                return np.full_like(b, np.nan)
+        if self._second_order:
+            return self._solve_second_order(which, a_dense, b)
+        return _lu_solve(self._assemble(dmat, a_dense), b)
+
+    def _solve_second_order(self, which: str, a_dense: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """The dense solve for ``x = [q; v]``, ``A_k = [[0, I], [G_k, H_k]]``, on ``N nx / 2``
+        unknowns.
+
+        With ``Dk = kron(dmat, I)`` the ``q`` rows read ``Dk x_q - h x_v = b_q``: they give
+        ``x_v = (Dk x_q - b_q) / h`` exactly, and the ``v`` rows become
+        ``((Dk - h H) Dk - h^2 G) x_q = h b_v + (Dk - h H) b_q`` (``G``, ``H`` block
+        diagonal). The same solution as the full LU to round-off, with 8x fewer flops
+        (dumbbell, N = 150: a 300^2 LU instead of 600^2).
+        """
+        nx, n, h = self.nx, self.n, self._h
+        n2 = nx // 2
+        dmat = self._dmat[which]
+        blocks = a_dense.reshape(nx, n, nx).transpose(1, 0, 2)  # (N, nx, nx), A_k
+        g, hh = blocks[:, n2:, :n2], blocks[:, n2:, n2:]
+        # Component-major unknowns (a, k): m[a, k, b, j] = (dmat^2)[k, j] delta_ab
+        # - h H_k[a, b] dmat[k, j] - h^2 delta_kj G_k[a, b]. In this order the innermost
+        # loops of the assembly run over nodes (length N), not over n2 components.
+        m = np.empty((n2, n, n2, n))
+        np.multiply((-h * hh).transpose(1, 2, 0)[:, :, :, None], dmat,
+                    out=m.transpose(0, 2, 1, 3))
+        d2 = self._dmat_sq[which]
+        for ia in range(n2):
+            m[ia, :, ia, :] += d2
+        ik = np.arange(n)
+        m[:, ik, :, ik] -= (h * h) * g
+        nb = b.shape[1]
+        bb = b.reshape(n, nx, nb)
+        bq, bv = bb[:, :n2], bb[:, n2:]
+        rhs = h * bv + np.tensordot(dmat, bq, axes=1) - h * (hh @ bq)  # (N, n2, nb)
+        xq = _lu_solve(m.reshape(n2 * n, n2 * n),
+                       rhs.transpose(1, 0, 2).reshape(n2 * n, nb))
+        xq = xq.reshape(n2, n, nb).transpose(1, 0, 2)
+        xv = (np.tensordot(dmat, xq, axes=1) - bq) / h
+        return np.concatenate([xq, xv], axis=1).reshape(n * nx, nb)
+
+    @property
+    def dense_size(self) -> int:
+        """Order of the matrix a dense linear solve factorises: ``N nx / 2`` for
+        second-order models (:meth:`_solve_second_order`), ``N nx`` otherwise."""
+        return self.n * (self.nx // 2 if self._second_order else self.nx)
+
+    @property
+    def last_solve_stats(self) -> dict:
+        """Linear-algebra counters of the last :meth:`solve` (its result's ``stats``)."""
+        return dict(self._last_stats)
 
     def _method(self, method: str) -> str:
         if method == "auto":
             # Dense LU is exact and cheap for small systems; for large ones (e.g. 32 states
-            # at N = 150: LU of 4800^2 ~ 1 s) preconditioned GMRES is far cheaper.
-            return "dense" if self.n * self.nx <= self._dense_max else "gmres"
+            # at N = 150: LU of 2400^2 after the second-order elimination ~ 0.3 s)
+            # preconditioned GMRES is far cheaper.
+            return "dense" if self.dense_size <= self._dense_max else "gmres"
         if method not in ("dense", "gmres"):
             raise ValueError(f"linear solver must be 'auto', 'dense' or 'gmres', got {method!r}")
         return method
@@ -623,9 +692,10 @@ class PeriodicCollocation(CollocatedMonodromy):
         shape = (self.n, self.nx)
         iters = 0
         stats = self._last_stats
+        # The residual at an accepted point is the line search's last one: the Jacobian
+        # blocks are evaluated only when another step is taken.
+        r = self._newton_residual(zmat, p)
         while True:
-            r_dm, a_dm = self._f_jac(z.reshape(shape).T, p)
-            r = np.asarray(r_dm).T.ravel()
             rmax = np.max(np.abs(r))
             if not np.isfinite(rmax):
                 return z.reshape(shape), "Invalid_Number_Detected", False, iters
@@ -635,7 +705,7 @@ class PeriodicCollocation(CollocatedMonodromy):
                 return z.reshape(shape), "Solve_Succeeded", True, iters
             if iters >= opt["max_iter"]:
                 return z.reshape(shape), "Maximum_Iterations_Exceeded", False, iters
-            a = np.asarray(a_dm)
+            a = self._a_blocks_kernel(z.reshape(shape).T, p)
             if not np.all(np.isfinite(a)):
                 return z.reshape(shape), "Invalid_Number_Detected", False, iters
             norm0 = np.linalg.norm(r)
@@ -663,7 +733,7 @@ class PeriodicCollocation(CollocatedMonodromy):
                 if rmax <= opt["acceptable_tol"]:
                     return z.reshape(shape), "Solved_To_Acceptable_Level", True, iters
                 return z.reshape(shape), "Line_Search_Failed", False, iters
-            z = z_try
+            z, r = z_try, r_try
             if alpha == 1.0 and np.max(np.abs(dz)) <= opt["step_tol"] * (1 + np.max(np.abs(z))):
                 rmax = np.max(np.abs(r_try))
                 if rmax <= opt["tol"]:
@@ -691,8 +761,8 @@ class PeriodicCollocation(CollocatedMonodromy):
             ``"auto"`` and ``"segmented"``: Lobatto IIIA collocation on sub-intervals
             sized from the largest ``|eig A|`` along the orbit, checked against half as
             many sub-intervals. ``"global"``: the orbit's own nodes with node 0's rows
-            dropped (the Newton matrix's blocks), solved by dense LU for
-            ``N nx <= 500`` and by Kronecker-sum preconditioned GMRES otherwise;
+            dropped (the Newton matrix's blocks), solved by dense LU up to
+            :data:`DENSE_MAX` and by Kronecker-sum preconditioned GMRES otherwise;
             ``"dense"`` / ``"gmres"``: the same with that linear solver (GMRES falls
             back to LU if it does not converge). The global scheme is wrong for modes
             the orbit's grid does not resolve.
