@@ -9,7 +9,8 @@ import pytest
 import tetherocp
 from tests.conftest import PROBLEMS, SOLUTIONS
 from tetherocp.cli import main
-from tetherocp.periodic.orbit import SolveError, load, solve
+from tetherocp.periodic.family import family_parameters
+from tetherocp.periodic.orbit import SolveError, collocation_for, load, solve
 
 # Requirement: integrating a stored orbit from x(0) over one period at 1e-12 returns
 # to x(0) within 1e-9 (dumbbell) and 1e-7 (flexible n = 8). The orbits are unstable
@@ -39,6 +40,21 @@ def test_fresh_solve_matches_the_committed_file(stem):
     # difference is solver round-off amplified by the conditioning of the collocation
     # Jacobian (~1e4 here): 1e-8 rad leaves ample room and catches any real change.
     np.testing.assert_allclose(fresh.x, stored.x, atol=1e-8)
+
+
+def test_coarse_start_reaches_the_orbit_of_newton_on_n_alone():
+    # From the equilibrium, solve() first solves on COARSE_NODES nodes and starts N's
+    # Newton from that orbit: it must end at the root Newton finds on N alone, in at most
+    # two steps on N (the point of the coarse start; N alone takes six here).
+    problem = tetherocp.load_problem(PROBLEMS / "dumbbell_i25_eps1.2_var.toml")
+    orbit = solve(problem, nodes=150, stability=())
+    colloc = collocation_for(problem, 150)
+    assert colloc.last_solve_stats["dense_factorizations"] <= 2
+    direct = colloc.solve(np.zeros((151, 4)), family_parameters(problem))
+    assert direct.success and direct.iterations >= 4
+    assert orbit.iterations > direct.iterations - 4  # coarse and fine steps are counted
+    # Both converged to residual ~1e-12 on a Jacobian of condition ~1e4.
+    np.testing.assert_allclose(orbit.x, direct.x, rtol=0, atol=1e-11)
 
 
 def test_stored_multipliers_agree_between_methods():

@@ -30,6 +30,12 @@ PERIOD = 2.0 * np.pi
 
 _COLLOCATIONS: dict[tuple, PeriodicCollocation] = {}
 
+#: Degree of the coarse grid a solve from the equilibrium starts on (nested iteration):
+#: its orbit, interpolated to the requested nodes, is within the fine Newton iteration's
+#: quadratic range (1-2 steps instead of 4-6). Measured at N = 150: 30 and 40 left 2-3
+#: fine steps, 60 one or two, for the dumbbell and the n = 4 and n = 8 flexible orbits.
+COARSE_NODES = 60
+
 
 class SolveError(RuntimeError):
     """The periodic-orbit solver did not converge."""
@@ -82,7 +88,7 @@ class PeriodicOrbit:
     status : str
         Solver status (e.g. ``"Solve_Succeeded"``).
     iterations : int
-        Solver iterations.
+        Solver iterations, summed over the grids and attempts of the solve.
     solve_seconds : float
         Wall time of the solve, s.
     max_residual : float
@@ -211,8 +217,11 @@ def solve(problem: Problem, nodes: int = 150, guess=None, solver: str | None = N
     nodes : int
         N, the polynomial degree; the orbit has N+1 LGL nodes (the paper used 150).
     guess : None, PeriodicOrbit, path or array, optional
-        Initial guess: None starts from the equilibrium (the straight, vertical tether)
-        and, if that fails, continues the current from zero in ``homotopy_steps`` steps;
+        Initial guess: None starts from the equilibrium (the straight, vertical tether),
+        solved first on :data:`COARSE_NODES` nodes when ``nodes`` is larger (that orbit,
+        interpolated, starts the solve on ``nodes``) and, if that fails, from the
+        equilibrium on ``nodes`` itself and then by continuing the current from zero in
+        ``homotopy_steps`` steps;
         a stored orbit (object or HDF5 path, interpolated to the new nodes); or states.
     solver : str, optional
         Back end of :class:`~tetherocp.collocation.PeriodicCollocation`.
@@ -236,8 +245,17 @@ def solve(problem: Problem, nodes: int = 150, guess=None, solver: str | None = N
     nx = colloc.nx
     x_guess = _guess_states(problem, colloc, guess)
     start = time.perf_counter()
-    result = colloc.solve(x_guess if x_guess is not None else np.zeros((nodes + 1, nx)), p)
-    iterations = result.iterations
+    result, iterations = None, 0
+    if x_guess is None and nodes > COARSE_NODES:
+        coarse = collocation_for(problem, COARSE_NODES, solver)
+        start_coarse = coarse.solve(np.zeros((COARSE_NODES + 1, nx)), p)
+        iterations += start_coarse.iterations
+        if start_coarse.success:
+            result = colloc.solve(start_coarse.interpolate(colloc.nu), p)
+            iterations += result.iterations
+    if result is None or not result.success:
+        result = colloc.solve(x_guess if x_guess is not None else np.zeros((nodes + 1, nx)), p)
+        iterations += result.iterations
     if not result.success and guess is None:
         # The equilibrium is the exact orbit at zero current: continue from there.
         x_prev = np.zeros((nodes + 1, nx))
