@@ -400,8 +400,11 @@ class PeriodicCollocation(CollocatedMonodromy):
         )
         # The Newton loop evaluates through bound buffers: a plain call converts its
         # 600 + 2400 (dumbbell, N = 150) entries DM <-> NumPy element by element, which
-        # costs about as much as the evaluation itself.
+        # costs about as much as the evaluation itself. It takes f at the nodes alone and
+        # forms D X with BLAS: the virtual machine's dense product with the constant D
+        # (N^2 nx multiply-adds) took 3/4 of the residual's time at N = 150.
         self._res_kernel = Kernel(self._f_res)
+        self._f_nodes_kernel = Kernel(ca.Function("colloc_f_nodes", [z, p], [fz]))
         self._a_blocks_kernel = Kernel(ca.Function("colloc_a_blocks", [z, p],
                                                    [ca.densify(a_map)]))
         self._f_node = f_node
@@ -595,7 +598,9 @@ class PeriodicCollocation(CollocatedMonodromy):
                 int(stats.get("iter_count", 0)))
 
     def _newton_residual(self, zmat, p):
-        return self._res_kernel(zmat.T, p)[0].T.ravel()
+        """The imposed residual ``D_per X - (T/2) f`` (nodes 1..N), node-major."""
+        f = self._f_nodes_kernel(zmat.T, p)  # (nx, N)
+        return (self._d_per @ zmat - self._h * f.T).ravel()
 
     def _linear_solve(self, which: str, a_dense: np.ndarray, b: np.ndarray, tol: np.ndarray,
                       method: str, stats: dict) -> np.ndarray:
