@@ -3,6 +3,7 @@
 Run as a plain script (about 1–2 minutes on the 2-core development machine)::
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_periodic.py
+    OPENBLAS_NUM_THREADS=1 python benchmarks/bench_periodic.py --scaling   # cost vs N only
 
 All methods solve the same model (``problem.model.rhs`` with the problem's current law) in
 one process, and every orbit is judged the same way: its start point is integrated over
@@ -10,18 +11,22 @@ one period with CVODES at rtol = atol = 1e-12 (:func:`tetherocp.models.propagate
 the table shows ``max |x(2 pi) - x(0)|``. Peers get their best configuration: the
 ``solve_bvp`` right-hand side and its exact Jacobian are one mapped CasADi Function over
 the mesh, evaluated through preallocated buffers (:class:`tetherocp.codegen.Kernel`),
-and shooting uses the accurate propagator directly. Quick runs are timed as the best of
-three (for every method alike); wall and CPU seconds are both printed because the
-machine may be shared (wall > CPU then).
+its tolerance and initial mesh are scanned (:data:`BVP_TOLS` x :data:`BVP_MESHES`) and
+the goal compares against the fastest run as accurate as LGL's; shooting uses the
+accurate propagator directly. Every method starts from the equilibrium (zero state).
+Quick runs are timed as the best of three (for every method alike); wall and CPU seconds
+are both printed because the machine may be shared (wall > CPU then).
 
-Printed: the dumbbell 25 deg table (LGL N = 150, ``solve_bvp`` at three tolerances,
-shooting), the flexible n = 8 Fig. 9 table (LGL N = 150 with both stability methods,
-``solve_bvp``), the two goals, and the Floquet-multiplier convergence with N for one
-dumbbell and one flexible orbit.
+Printed: the dumbbell 25 deg table (LGL N = 150, ``solve_bvp`` at each tolerance with its
+fastest initial mesh, shooting), the flexible n = 8 Fig. 9 table (LGL N = 150 with both
+stability methods, ``solve_bvp``), the two goals, the cost of a periodic solve against N
+with fitted exponents (alone with ``--scaling``), and the Floquet-multiplier convergence
+with N for one dumbbell and one flexible orbit.
 """
 
 from __future__ import annotations
 
+import argparse
 import os
 import time
 from pathlib import Path
@@ -41,6 +46,13 @@ from tetherocp.periodic.family import family_parameters
 ROOT = Path(__file__).resolve().parent.parent
 PERIOD = 2.0 * np.pi
 CONVERGENCE_NODES = (20, 40, 80, 150, 200)
+SCALING_NODES = (40, 60, 80, 100, 150, 200)
+#: solve_bvp settings scanned for the dumbbell: tolerance x initial mesh points.
+BVP_TOLS = (1e-6, 1e-7, 5e-8, 2e-8, 1e-8)
+BVP_MESHES = (101, 201, 401)
+#: "As accurate": integrated residual within this factor of LGL's (the 1e-12 yardstick
+#: itself is good to a few 1e-11 on the dumbbell, so residuals are equal only to that).
+EQUAL_RESIDUAL = 2.0
 
 
 def load(name: str):
@@ -142,19 +154,28 @@ def print_table(title, header, rows):
 HEADER = ("method", "wall s", "cpu s", "iterations", "mesh", "|x(2pi)-x(0)|", "note")
 
 
+def build_collocations(problem, nodes: int):
+    """The collocations a solve from the equilibrium uses: the coarse start's and N's."""
+    if nodes > orbit_api.COARSE_NODES:
+        orbit_api.collocation_for(problem, orbit_api.COARSE_NODES)
+    return orbit_api.collocation_for(problem, nodes)
+
+
 def lgl_rows(problem, nodes: int = 150, stability=True):
     """Build, solve and (optionally) both stability computations, timed separately."""
-    colloc, t_build, c_build = timed(lambda: orbit_api.collocation_for(problem, nodes))
+    colloc, t_build, c_build = timed(lambda: build_collocations(problem, nodes))
     orb, t_solve, c_solve = timed(lambda: orbit_api.solve(problem, nodes, stability=()),
                                   repeat=3 if problem.kind == "dumbbell" else 1)
     resid = periodicity_residual(problem, orb.x[0])
     rows = [
         (f"LGL N={nodes} build (cached)", f"{t_build:.3f}", f"{c_build:.3f}", "", "", "",
-         "once per model structure and N"),
+         f"once per model structure and N (and N={orbit_api.COARSE_NODES}, the coarse "
+         "start)"),
         (f"LGL N={nodes} solve", f"{t_solve:.3f}", f"{c_solve:.3f}", orb.iterations,
          orb.nodes, f"{resid:.1e}", f"{orb.solver}, {orb.status}"),
     ]
-    totals = {"solve": (t_solve, c_solve), "resid": resid, "orbit": orb}
+    totals = {"solve": (t_solve, c_solve), "resid": resid, "orbit": orb,
+              "build": (t_build, c_build)}
     if stability:
         p = family_parameters(problem)
         m_col, t_col, c_col = timed(lambda: colloc.monodromy(orb.x, p))
@@ -175,14 +196,22 @@ def lgl_rows(problem, nodes: int = 150, stability=True):
     return rows, totals
 
 
-def bvp_row(problem, tol, max_nodes, label=""):
-    sol, t, c = timed(lambda: run_bvp(problem, tol, max_nodes),
-                      repeat=3 if problem.kind == "dumbbell" else 1)
+def bvp_row(problem, tol, max_nodes, meshes=(101,)):
+    """solve_bvp at ``tol`` from each initial mesh size; the row of the fastest success."""
+    best = None
+    for mesh in meshes:
+        sol, t, c = timed(lambda m=mesh: run_bvp(problem, tol, max_nodes, m),
+                          repeat=3 if problem.kind == "dumbbell" else 1)
+        if best is None or (sol.success, -t) > (best[0].success, -best[1]):
+            best = (sol, t, c, mesh)
+    sol, t, c, mesh = best
     resid = periodicity_residual(problem, sol.y[:, 0]) if sol.success else np.nan
     note = "converged" if sol.success else f"FAILED: {sol.message}"
-    row = (f"solve_bvp tol={tol:.0e}{label}", f"{t:.3f}", f"{c:.3f}", sol.niter, sol.x.size,
-           f"{resid:.1e}", f"{note} (max_nodes {max_nodes})")
-    return row, (t, c, resid, sol.success)
+    scanned = f"fastest of initial meshes {meshes}, " if len(meshes) > 1 else ""
+    row = (f"solve_bvp tol={tol:.0e}", f"{t:.3f}", f"{c:.3f}", sol.niter,
+           f"{mesh}->{sol.x.size}", f"{resid:.1e}",
+           f"{note} ({scanned}max_nodes {max_nodes})")
+    return row, (t, c, resid, sol.success, mesh)
 
 
 def set_distance(a, b) -> float:
@@ -238,9 +267,62 @@ def convergence_table(name: str):
                 "multiplier sets; conjugate pairs counted once)", header, rows)
 
 
+def scaling_table(name: str, nodes=SCALING_NODES, repeat: int = 3):
+    """Cost of one periodic solve from the equilibrium against N, with fitted exponents.
+
+    Two solves per N: the public one (:func:`tetherocp.periodic.orbit.solve`, with its
+    coarse start above N = COARSE_NODES; stability not computed) and Newton on N alone
+    from the equilibrium (:meth:`PeriodicCollocation.solve`), which shows how the
+    transcription's own cost grows. The exponents are least-squares slopes of log(CPU s)
+    against log(N) (CPU, not wall: the machine may be shared), the public solve's over
+    the N above the coarse degree, where it always takes the same path. The build of
+    the collocations is timed once beside them.
+    """
+    problem = load(name)
+    p = family_parameters(problem)
+    rows, fit_api, fit_direct = [], [], []
+    for n in nodes:
+        colloc, t_build, _ = timed(lambda n=n: build_collocations(problem, n))
+        orb, t, c = timed(lambda n=n: orbit_api.solve(problem, n, stability=()), repeat=repeat)
+        resid = periodicity_residual(problem, orb.x[0])
+        zero = np.zeros((n + 1, colloc.nx))
+        res, t_d, c_d = timed(lambda c=colloc, z=zero: c.solve(z, p), repeat=repeat)
+        stats = colloc.last_solve_stats
+        how = (f"GMRES {stats['gmres_iterations']} it." if "gmres_iterations" in stats else
+               f"{stats.get('dense_factorizations', 0)} LU of {colloc.dense_size}^2")
+        rows.append((n, f"{t * 1e3:.1f}", f"{c * 1e3:.1f}", orb.iterations, f"{resid:.1e}",
+                     f"{t_d * 1e3:.1f}", f"{c_d * 1e3:.1f}", res.iterations, how,
+                     f"{t_build:.2f}"))
+        fit_direct.append((n, c_d))
+        if n > orbit_api.COARSE_NODES:
+            fit_api.append((n, c))
+    header = ("N", "solve ms", "cpu ms", "Newton steps", "|x(2pi)-x(0)|",
+              "N alone ms", "cpu ms", "steps", "linear solves", "build s")
+    print_table(f"Cost of a periodic solve vs N: {name} (best of {repeat}; 'solve' = "
+                f"orbit.solve from the equilibrium, coarse start N={orbit_api.COARSE_NODES} "
+                "above it, steps of all grids; 'N alone' = Newton on N from the "
+                "equilibrium)", header, rows)
+    for label, fit in (("solve", fit_api), ("N alone", fit_direct)):
+        if len(fit) >= 2:
+            slope = np.polyfit(np.log([f[0] for f in fit]), np.log([f[1] for f in fit]), 1)[0]
+            print(f"  {label}: CPU time ~ N^{slope:.2f} for N = {fit[0][0]}..{fit[-1][0]}")
+
+
+def scaling():
+    scaling_table("dumbbell_i25_eps1.2_var")
+    scaling_table("flexible_n8_fig9")
+
+
 def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scaling", action="store_true",
+                        help="print only the cost of a periodic solve against N")
+    args = parser.parse_args()
     if os.environ.get("OPENBLAS_NUM_THREADS") != "1":
         print("note: OPENBLAS_NUM_THREADS is not 1; BLAS threads may distort the timings")
+    if args.scaling:
+        scaling()
+        return
     start = time.perf_counter()
     print(f"tetherocp periodic-orbit benchmark (casadi {ca.__version__}, numpy {np.__version__})")
 
@@ -260,8 +342,8 @@ def main():
                          f"{resid:.1e}", "smallest N (of 60, 80, 100, 125) as accurate as 150"))
             break
     bvp_db = {}
-    for tol in (1e-6, 1e-8, 1e-10):
-        row, bvp_db[tol] = bvp_row(db, tol, 100_000)
+    for tol in BVP_TOLS:
+        row, bvp_db[tol] = bvp_row(db, tol, 100_000, BVP_MESHES)
         rows.append(row)
     (sh, calls), t_sh, c_sh = timed(lambda: run_shooting(db))
     rows.append(("shooting (root hybr)", f"{t_sh:.3f}", f"{c_sh:.3f}", f"{calls} prop.", "",
@@ -282,15 +364,17 @@ def main():
 
     # ---------------------------------------------------------------- goals
     t_lgl, _ = lgl_db["solve"]
-    # The cheapest solve_bvp run whose integrated residual is within 10x of LGL's.
-    ok = {tol: v for tol, v in bvp_db.items() if v[3] and v[2] <= 10 * max(lgl_db["resid"], 1e-12)}
+    # The cheapest solve_bvp run (of every tolerance and initial mesh) as accurate as LGL.
+    ok = {tol: v for tol, v in bvp_db.items()
+          if v[3] and v[2] <= EQUAL_RESIDUAL * lgl_db["resid"]}
     print("\nGoals")
     if ok:
         tol = min(ok, key=lambda k: ok[k][0])
-        t_bvp, _, r_bvp, _ = ok[tol]
+        t_bvp, _, r_bvp, _, mesh = ok[tol]
         ratio = t_bvp / t_lgl
-        print(f"  dumbbell: LGL N=150 solve {t_lgl * 1e3:.0f} ms (residual {lgl_db['resid']:.1e}) "
-              f"vs solve_bvp tol={tol:.0e} {t_bvp * 1e3:.0f} ms (residual {r_bvp:.1e}): "
+        print(f"  dumbbell: LGL N=150 solve {t_lgl * 1e3:.1f} ms (residual {lgl_db['resid']:.1e}) "
+              f"vs solve_bvp tol={tol:.0e}, {mesh} initial nodes, {t_bvp * 1e3:.1f} ms "
+              f"(residual {r_bvp:.1e}, the fastest within {EQUAL_RESIDUAL:g}x of LGL's): "
               f"{ratio:.1f}x faster -> goal >= 10x {'MET' if ratio >= 10 else 'NOT MET'}")
         if lgl_small:
             n, t, r = lgl_small
@@ -299,8 +383,9 @@ def main():
     else:
         print("  dumbbell: no solve_bvp run reached LGL's integrated accuracy")
     tw, tc = lgl_fx["with_stability"]
-    print(f"  flexible n=8, N=150: solve + both stability methods {tw:.2f} s wall "
-          f"({tc:.2f} s CPU) -> goal < 10 s {'MET' if tw < 10 else 'NOT MET'}")
+    tb, cb = lgl_fx["build"]
+    print(f"  flexible n=8, N=150: build + solve + both stability methods {tw + tb:.2f} s wall "
+          f"({tc + cb:.2f} s CPU) -> goal <= 1.5 s {'MET' if tw + tb <= 1.5 else 'NOT MET'}")
     ok_fx = {tol: v for tol, v in bvp_fx.items() if v[3]}
     if ok_fx:
         tol_best = min(ok_fx, key=lambda k: ok_fx[k][2])
@@ -308,6 +393,8 @@ def main():
               f"(residual {ok_fx[tol_best][2]:.1e}) vs LGL solve {lgl_fx['solve'][0]:.2f} s "
               f"(residual {lgl_fx['resid']:.1e}): "
               f"{ok_fx[tol_best][0] / lgl_fx['solve'][0]:.0f}x")
+
+    scaling()
 
     # ---------------------------------------------------------------- convergence
     convergence_table("dumbbell_i45_eps1.5")
