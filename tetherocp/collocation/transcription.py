@@ -662,12 +662,15 @@ class PeriodicCollocation(CollocatedMonodromy):
         nb = b.shape[1]
         bb = b.reshape(n, nx, nb)
         bq, bv = bb[:, :n2], bb[:, n2:]
-        rhs = h * bv + np.tensordot(dmat, bq, axes=1) - h * (hh @ bq)  # (N, n2, nb)
+        dbq = (dmat @ bq.reshape(n, n2 * nb)).reshape(n, n2, nb)
+        rhs = h * bv + dbq - h * (hh @ bq)  # (N, n2, nb)
         xq = _lu_solve(m.reshape(n2 * n, n2 * n),
                        rhs.transpose(1, 0, 2).reshape(n2 * n, nb))
-        xq = xq.reshape(n2, n, nb).transpose(1, 0, 2)
-        xv = (np.tensordot(dmat, xq, axes=1) - bq) / h
-        return np.concatenate([xq, xv], axis=1).reshape(n * nx, nb)
+        out = np.empty((n, nx, nb))
+        out[:, :n2] = xq.reshape(n2, n, nb).transpose(1, 0, 2)
+        dxq = (dmat @ out[:, :n2].reshape(n, n2 * nb)).reshape(n, n2, nb)
+        out[:, n2:] = (dxq - bq) / h
+        return out.reshape(n * nx, nb)
 
     @property
     def dense_size(self) -> int:
