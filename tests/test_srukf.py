@@ -660,6 +660,35 @@ def test_run_filter_progress_and_dict_measurements():
 
 
 # --------------------------------------------------------------------------- codegen
+@pytest.mark.parametrize("augmented", [False, True])
+def test_model_at_points_shares_work_and_keeps_every_bit(augmented):
+    """The model at the sigma points with the work shared by points computed once (the
+    parameters' part; augmented: also the centre state's part) equals the model mapped
+    over every point exactly, and the shared part is not empty."""
+    from tetherocp.estimation.srukf import _sigma_set, _split_shared
+
+    f, h = dumbbell_models_augmented() if augmented else dumbbell_models()
+    ukf = SquareRootUKF(f, h, augmented=augmented)
+    x, S, p = ca.MX.sym("x", 4), ca.MX.sym("S", 4, 4), ca.MX.sym("p", 1)
+    sq = ca.MX.sym("sqrtQ", 2, 2)
+    X, V = _sigma_set(x, ca.tril(S), ca.tril(sq) if augmented else None, ukf.weights.gamma)
+    npts = X.shape[1]
+    got = ukf._at_points(f, X, V, p, cse=False)
+    plain = f.map(npts)(*([X, V] if augmented else [X]), ca.repmat(p, 1, npts))
+    F = ca.Function("points", [x, S, sq, p], [got, plain])
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        a, b = F(rng.normal(size=4) * 0.3, random_factor(rng, 4, 0.1), random_factor(rng, 2, 0.2),
+                 DNU)
+        np.testing.assert_array_equal(a.full(), b.full())
+    pre, _ = _split_shared(f, [f.n_in() - 1])
+    assert pre.n_instructions() > pre.n_in() + pre.n_out()  # dt/2, dt/6, ... once
+    if augmented:
+        _, body = _split_shared(f, [2])
+        pre_c, _ = _split_shared(body, [0, 2, 3])
+        assert pre_c.nnz_out(0) > 0  # sin/cos of the centre's angles, once
+
+
 def test_functions_are_sx_and_codegen(tmp_path):
     f, h = dumbbell_models()
     ukf = SquareRootUKF(f, h, name="db")

@@ -37,6 +37,11 @@ Design choices (see also the class docstring):
 * Augmented noise (Eq. 22): points along noise directions a model does not take
   (measurement noise in predict, process noise in update) coincide with the central
   point; they are merged into the central weight instead of being evaluated.
+* Shared work: all points share the model's parameters, and in the augmented filter the
+  centre and the points along the noise directions share the centre's state. What the
+  model computes from shared inputs alone (functions of the true anomaly; in the
+  augmented predict, the first RK4 stage's dynamics at the centre) is evaluated once per
+  call and passed to the per-point part: the same operations on the same values.
 
 Structure (for C): each Function is built as an MX graph -- the model mapped over the
 sigma points (a loop in C), the QR and rank-1 up/downdates as small SX kernels applied
@@ -157,6 +162,64 @@ def _sqrt_cov(dY, W0c: float, Wi: float, sqrt_noise, rtol: float):
     S_qr = tria(ca.horzcat(*cols))
     S_sr, ok = cholupdate(S_qr, dY[:, 0], W0c, rtol)
     return S_sr, ok, S_qr
+
+
+def _split_shared(fun: ca.Function, shared: Sequence[int]) -> tuple[ca.Function, ca.Function]:
+    """Split an SX Function into the part that depends only on some inputs and the rest.
+
+    Returns ``pre`` and ``body`` with ``fun(*a) == body(*a, pre(*a[shared]))``: ``pre``
+    computes every subexpression of ``fun`` that depends on the inputs ``shared`` alone
+    (``casadi.extract_parametric``), ``body`` the rest from them. Both perform exactly
+    ``fun``'s operations (simplification stays off), so values are unchanged.
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        An SXFunction.
+    shared : sequence of int
+        Indices of the inputs that are the same wherever the split Function is mapped.
+
+    Returns
+    -------
+    pre : casadi.Function
+        ``(*a[shared]) -> e`` (a column of the shared subexpressions, possibly empty).
+    body : casadi.Function
+        ``(*a, e) -> fun(*a)``.
+    """
+    args = fun.sx_in()
+    previous = ca.GlobalOptions.getSimplificationOnTheFly()
+    ca.GlobalOptions.setSimplificationOnTheFly(False)
+    try:
+        par = ca.vertcat(*[ca.vec(args[i]) for i in shared])
+        outs, syms, vals = ca.extract_parametric(fun.call(args), par, {})
+        e_sym = ca.vertcat(*syms) if syms else ca.SX(0, 1)
+        e_val = ca.vertcat(*vals) if vals else ca.SX(0, 1)
+        pre = ca.Function(f"{fun.name()}_shared", [args[i] for i in shared], [e_val])
+        body = ca.Function(f"{fun.name()}_body", [*args, e_sym], outs,
+                           [*fun.name_in(), f"shared{len(args)}"], fun.name_out())
+    finally:
+        ca.GlobalOptions.setSimplificationOnTheFly(previous)
+    return pre, body
+
+
+def _mapped(fun: ca.Function, inputs: list, shared: Sequence[int], columns):
+    """``fun`` at the columns ``columns`` of the inputs, the ``shared`` inputs given once.
+
+    Returns
+    -------
+    MX
+        The outputs side by side, one column per entry of ``columns`` (a map, i.e. a loop
+        in generated C, that reads the shared inputs in place).
+    """
+    columns = list(columns)
+    args = []
+    for i, a in enumerate(inputs):
+        if i in shared or columns == list(range(a.shape[1])):
+            args.append(a)
+        else:
+            args.append(ca.horzcat(*[a[:, j] for j in columns]))
+    n = len(columns)
+    return fun.map(f"map{n}_{fun.name()}", "serial", n, list(shared), [])(*args)
 
 
 @functools.cache
@@ -546,13 +609,61 @@ class SquareRootUKF:
             F = graph.finish(fname, inputs, outputs, names_in, names_out, pieces=True)
         return StructuredFunction(flat, F)
 
-    def _model(self, fun: ca.Function, npts: int, cse: bool) -> ca.Function:
-        """``fun`` evaluated at every sigma point: a loop in generated C."""
+    def _at_points(self, fun: ca.Function, X, N, p, cse: bool):
+        """``fun`` at every sigma point (Eqs. 25, 32), shared work done once.
+
+        The points share the parameters ``p``; in the augmented filter the centre and the
+        points along the noise directions also share the state (the centre's). What
+        depends only on shared inputs (the field's and the current law's functions of
+        nu; in the augmented predict the first RK4 stage at the centre) is evaluated once
+        and passed to the per-point part (:func:`_split_shared`): the same operations on
+        the same values, so the same bits as evaluating ``fun`` at every point.
+
+        Parameters
+        ----------
+        fun : casadi.Function
+            ``fun(x, p)`` or, with noise ``N``, ``fun(x, n, p)``.
+        X : MX, shape (nx, npts)
+            State part of the points, ordered as :func:`_sigma_set` returns them.
+        N : MX or None, shape (nn, npts)
+            Noise part (None for additive noise).
+        p : MX, shape (np, 1)
+            Parameters.
+        cse : bool
+            Merge common subexpressions of ``fun`` first (simplification off: same values).
+
+        Returns
+        -------
+        MX, shape (ny, npts)
+            ``fun`` at each point, in the points' order (a loop over the points in C).
+        """
         if self.expand and not fun.is_a("SXFunction"):
             fun = expand_exactly(fun)
         if cse and fun.is_a("SXFunction"):
-            fun = expand_exactly(fun, cse=True)  # simplification off: same values
-        return fun.map(npts)
+            fun = expand_exactly(fun, cse=True)
+        npts = X.shape[1]
+        inputs = [X, p] if N is None else [X, N, p]
+        if not fun.is_a("SXFunction"):  # an MX model (expand=False): no splitting
+            return _mapped(fun, inputs, [len(inputs) - 1], range(npts))
+        ip = len(inputs) - 1
+        pre, body = _split_shared(fun, [ip])
+        inputs.append(pre(p))
+        shared = [ip, ip + 1]
+        nn = 0 if N is None else N.shape[0]
+        if nn == 0:
+            return _mapped(body, inputs, shared, range(npts))
+        # the centre and the points along the noise directions share the centre's state
+        nx = X.shape[0]
+        na = nx + nn
+        centred = [0, *range(1 + nx, 1 + na), *range(1 + na + nx, 1 + 2 * na)]
+        state = [*range(1, 1 + nx), *range(1 + na, 1 + na + nx)]
+        pre_c, body_c = _split_shared(body, [0, *shared])
+        x0 = X[:, 0]
+        Yc = _mapped(body_c, [x0, N, p, inputs[-1], pre_c(x0, p, inputs[-1])],
+                     [0, *shared, ip + 2], centred)
+        Ys = _mapped(body, inputs, shared, state)
+        # back to the points' order: [centre, +state, +noise, -state, -noise]
+        return ca.horzcat(Yc[:, 0], Ys[:, :nx], Yc[:, 1:1 + nn], Ys[:, nx:], Yc[:, 1 + nn:])
 
     def _build_predict(self) -> ca.Function:
         nx, nq = self.nx, (self.nv if self.augmented else self.nx)
@@ -564,11 +675,8 @@ class SquareRootUKF:
             p, sq = ca.MX.sym("p", self.np_f), ca.MX.sym("sqrtQ", nq, nq)
             # 1) sigma points: state part and, if augmented, process-noise part (Eqs. 22-24)
             X, V = _sigma_set(x, ca.tril(S), ca.tril(sq) if self.augmented else None, gamma)
-            npts = X.shape[1]
             # 2) the process model at every point (Eq. 25)
-            fmap = self._model(self.f, npts, cse)
-            P = ca.repmat(p, 1, npts)
-            Xn = fmap(X, V, P) if self.augmented else fmap(X, P)
+            Xn = self._at_points(self.f, X, V, p, cse)
             # 3) moments of the propagated points (Eqs. 26, 28, 29)
             graph = _LazyGraph()
             outs = _predict_moments(graph, Xn, None if self.augmented else sq, W0c, Wi,
@@ -591,11 +699,8 @@ class SquareRootUKF:
             # 1) redraw sigma points from the prediction (Eq. 31, redraw variant)
             Sl = ca.tril(S)
             X, Wn = _sigma_set(x, Sl, ca.tril(sr) if self.augmented else None, gamma)
-            npts = X.shape[1]
             # 2) the measurement model at every point (Eq. 32)
-            hmap = self._model(h, npts, cse)
-            P = ca.repmat(p, 1, npts)
-            Y = hmap(X, Wn, P) if self.augmented else hmap(X, P)
+            Y = self._at_points(h, X, Wn, p, cse)
             # 3) moments, gain and factor update (Eqs. 33-39)
             graph = _LazyGraph()
             outs = _update_moments(graph, x, Sl, Y, y, None if self.augmented else sr, W0c,
