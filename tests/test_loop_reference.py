@@ -48,3 +48,30 @@ def test_run_equals_recorded_loop(reference, name, backend):
             np.testing.assert_array_equal(value, want, err_msg=f"{name}: {key}")
         else:
             assert value.tolist() == want.tolist(), f"{name}: {key}"
+
+
+#: Filtered runs, with closed-loop chunks short enough that these runs take several, and
+#: the ones that diverge cut theirs back to the interval of the first bad step.
+_CLOSED = ("filtered", "filtered_warmup", "diverged_truth", "case4_filtered")
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n.startswith(_SLOW)
+                                  else n for n in _CLOSED])
+def test_closed_loop_chunks_equal_recorded_loop(reference, name, monkeypatch):
+    """Filtered mode through :func:`~tetherocp.simulation.chunks.closed_steps_function`
+    (truth, sensors, filter and controller in one call) gives the recorded numbers too."""
+    from tetherocp.simulation import loop
+
+    monkeypatch.setattr(loop, "CLOSED_CHUNK_STEPS", 30 * 4)  # 30 dumbbell steps, 10 of n = 8
+    used = []
+    closed = loop._Loop.advance_closed
+    monkeypatch.setattr(loop._Loop, "advance_closed",
+                        lambda self, k0: used.append(closed(self, k0)) or used[-1])
+    got = arrays_of(run(build_experiment(scenario_of(name)), backend=BACKENDS[-1]))
+    assert len(used) >= (1 if name == "diverged_truth" else 3)
+    for key, value in got.items():
+        want = reference[f"{name}/{key}"]
+        if value.dtype.kind == "f":
+            np.testing.assert_array_equal(value, want, err_msg=f"{name}: {key}")
+        else:
+            assert value.tolist() == want.tolist(), f"{name}: {key}"

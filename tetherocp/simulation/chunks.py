@@ -8,11 +8,17 @@ exactly the operations of one separate call of the same per-step Functions (the 
 predict and update, the controller, the truth's DOP853 step), so a chunked run gives the
 numbers of a step-by-step run to the last bit, in the virtual machine and in C.
 
-Two chunk Functions:
+Three chunk Functions:
 
 :func:`filter_steps_function`
     The filter and controller path: at each step the measurement update if one arrives,
     the control, the prediction to the next step.
+:func:`closed_steps_function`
+    The whole filtered closed loop: at each step the truth's sensors (plus noise drawn
+    beforehand) when a measurement arrives, the filter step above, and one whole-interval
+    DOP853 step of the truth under the filter's control. The loop runs it while the truth
+    keeps to whole intervals and replays the measurement interval of the first
+    irregular step (a rejected truth step, a failure) with the two Functions around it.
 :func:`truth_steps_function`
     Whole-interval DOP853 steps of the truth (with the exact-feedback controller in the
     loop when the control comes from the truth). The adaptive integrator's step-size loop
@@ -30,7 +36,8 @@ import casadi as ca
 
 from tetherocp.codegen.compile import StructuredFunction, codegen_form
 
-__all__ = ["filter_step_graph", "filter_steps_function", "truth_steps_function"]
+__all__ = ["closed_steps_function", "filter_step_graph", "filter_steps_function",
+           "truth_steps_function"]
 
 #: Inputs and outputs of one filter step, accumulators (estimate, factor, last control)
 #: first as ``mapaccum`` wants them.
@@ -156,6 +163,70 @@ def filter_steps_function(experiment, steps: int, name: str | None = None) -> ca
     def build(form):
         step = filter_step_graph(experiment, f"{name}_step", form, _loop_law(experiment, form))
         return _mapaccum(step, name, steps, 3, FILTER_IN, FILTER_OUT, repeated=(8, 9, 10))
+
+    return StructuredFunction(build(lambda f: f), build(codegen_form))
+
+
+#: Inputs and outputs of one step of the closed loop (accumulators first, as mapaccum wants).
+CLOSED_IN = ["x_true", "x_hat", "S", "u_prev", "noise", "has_y", "nu", "u_given", "use_law",
+             "gains", "sqrtQ", "sqrtR", "noise_std"]
+CLOSED_OUT = ["x_true_next", "x_next", "S_next", "u", "y", "err", "x_upd", "S_upd",
+              "ok_update", "ok_predict", "innovation", "Sy"]
+
+
+def closed_steps_function(experiment, steps: int, name: str | None = None) -> ca.Function:
+    """``steps`` steps of the filtered closed loop with its truth in one call.
+
+    Each step is, in this order: the measurement ``y = h(x_true, nu, u_prev) + noise_std
+    * noise`` (used where ``has_y``), the step of :func:`filter_step_graph` with the
+    filtered feedback, and one DOP853 step of the whole interval of the truth under the
+    step's control, as in :func:`truth_steps_function`. The operations are those of the
+    three separate calls, so the numbers are too.
+
+    Parameters
+    ----------
+    experiment : tetherocp.simulation.Experiment
+        In ``filtered`` mode, with a DOP853 truth.
+    steps : int
+        Steps per call, N.
+    name : str, optional
+        Function name; default ``"<filter name>_closed_steps<N>"``.
+
+    Returns
+    -------
+    casadi.StructuredFunction
+        ``(x_true[nt], x_hat[nx], S[nx,nx], u_prev, noise[ny,N], has_y[1,N], nu[1,N],
+        u_given[1,N], use_law[1,N], gains[2], sqrtQ, sqrtR, noise_std[ny])`` to
+        ``(X_true[nt,N], X_next, S_next, u, Y[ny,N], err[1,N], X_upd, S_upd, ok_update,
+        ok_predict, innovation, Sy)``, column (or block) k being step k: the truth at
+        the end of the step, the filter's outputs as in :func:`filter_steps_function`, the
+        measurement and the truth step's scaled error norm (accepted when finite and
+        <= 1).
+    """
+    steps = int(steps)
+    name = name or f"{experiment.ukf.name}_closed_steps{steps}"
+    truth, model = experiment.truth, experiment.truth_model
+    ny = experiment.ukf.ny
+
+    def build(form):
+        filt = filter_step_graph(experiment, f"{name}_filter", form,
+                                 _loop_law(experiment, form))
+        measure, truth_step = form(model.measure), form(truth.step_function())
+        xt = ca.MX.sym("x_true", model.nx)
+        ins = [xt] + [ca.MX.sym(n, filt.size1_in(i), filt.size2_in(i))
+                      for i, n in enumerate(FILTER_IN[:3])]
+        noise, noise_std = ca.MX.sym("noise", ny), ca.MX.sym("noise_std", ny)
+        rest = [ca.MX.sym(n, filt.size1_in(i), filt.size2_in(i))
+                for i, n in enumerate(FILTER_IN) if i > 3]
+        x, S, u_prev = ins[1:]
+        nu = rest[1]
+        y = measure(xt, nu, u_prev) + noise_std * noise
+        out = filt(x, S, u_prev, y, *rest)
+        u = out[2]
+        xt_next, err = truth_step(xt, ca.vertcat(nu, u), truth.h)
+        body = ca.Function(f"{name}_step", [*ins, noise, *rest, noise_std],
+                           [xt_next, out[0], out[1], u, y, err, *out[3:]])
+        return _mapaccum(body, name, steps, 4, CLOSED_IN, CLOSED_OUT, repeated=(9, 10, 11, 12))
 
     return StructuredFunction(build(lambda f: f), build(codegen_form))
 

@@ -128,6 +128,14 @@ class RunResult:
 #: feedback, no filter): a multiple of the measurement interval near this.
 CHUNK_STEPS = 1000
 
+#: Steps per closed-loop chunk in filtered mode, times the filter's state size: a multiple
+#: of the measurement interval near ``CLOSED_CHUNK_STEPS / nx``. Building the chunk
+#: Function, which every run does, costs more the longer the chunk and the larger its
+#: step (200 steps of the dumbbell cost what 25 of the n = 8 tether do); a chunk is
+#: also cut back to the measurement interval of its first irregular step, whose steps
+#: after that are redone.
+CLOSED_CHUNK_STEPS = 800
+
 # Stages in the order the step of the loop meets them (the first bad one stops the run):
 # the update at k and its bound check, the control at k, then (the sample at k is
 # recorded) the truth to k + 1, the prediction to k + 1 and its bound check.
@@ -187,8 +195,10 @@ def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunRe
     try:
         k0 = 0
         while k0 <= exp.steps and loop.divergence is None:
-            k1 = min(k0 + loop.chunk, exp.steps + 1)
-            loop.advance(k0, k1)
+            k1 = loop.advance_closed(k0) if loop.closed_ready(k0) else k0
+            if k1 == k0:
+                k1 = min(k0 + loop.chunk, exp.steps + 1)
+                loop.advance(k0, k1)
             if bar is not None:
                 bar.update(min(k1, exp.steps) - min(k0, exp.steps))
             k0 = k1
@@ -227,7 +237,11 @@ class _Loop:
     """The state of a run between chunks, and the chunk step (see :func:`run`)."""
 
     def __init__(self, exp: Experiment, backend: str) -> None:
-        from tetherocp.simulation.chunks import filter_steps_function, truth_steps_function
+        from tetherocp.simulation.chunks import (
+            closed_steps_function,
+            filter_steps_function,
+            truth_steps_function,
+        )
 
         self.exp = exp
         h, steps, me = exp.h, exp.steps, exp.measure_every
@@ -262,6 +276,10 @@ class _Loop:
                            if self.feedback_on_truth else None)
         self.filter = kernel_for(filter_steps_function(exp, self.chunk), backend) \
             if self.filtering else None
+        self.closed = None
+        if exp.mode == "filtered" and self.truth_chunk is not None:
+            self.closed_steps = me * max(1, round(CLOSED_CHUNK_STEPS / nx_f / me))
+            self.closed = kernel_for(closed_steps_function(exp, self.closed_steps), backend)
         # A repeated reference is interpolated chunk by chunk: one matrix for the whole run
         # would hold steps x nodes entries (150 MB for 20 dumbbell orbits).
         self.repeated = exp.reference if exp.truth is None else None
@@ -423,8 +441,8 @@ class _Loop:
         Returns the chunk's outputs as per-step arrays and the first failure as
         ``(k, stage, divergence)`` or None.
         """
-        exp, N, n = self.exp, self.chunk, self.exp.filter_model.n
-        nx, ny = exp.ukf.nx, exp.ukf.ny
+        exp, N = self.exp, self.chunk
+        ny = exp.ukf.ny
         kk = np.arange(k0, k0 + N).clip(max=exp.steps)
         Yc, has = np.zeros((ny, N)), np.zeros((1, N))
         if ks.size:
@@ -437,8 +455,15 @@ class _Loop:
             u_given[0, :U.size] = U
         out = self.filter(self.x_est, self.S, self.u_prev, Yc, has, self.nus[kk][None, :],
                           u_given, use, exp.gains, exp.sqrt_q, exp.sqrt_r)
+        f = self._filter_arrays(out, N, m, has)
+        return f, self._first_filter_failure(k0, m, f, use[0])
+
+    def _filter_arrays(self, out, N: int, m: int, has: np.ndarray) -> dict:
+        """The first m steps of a chunk's filter outputs (of N) as per-step arrays."""
+        exp = self.exp
+        nx, ny = exp.ukf.nx, exp.ukf.ny
         X_next, S_next, u, X_upd, S_upd, ok_u, ok_p, innov, Sy = out
-        f = {
+        return {
             "x_next": np.reshape(X_next, (nx, N))[:, :m].T,
             "S_next": np.reshape(S_next, (nx, N * nx)).reshape(nx, N, nx)[:, :m].transpose(1, 0, 2),
             "u": np.ravel(u)[:m],
@@ -447,24 +472,32 @@ class _Loop:
             "ok_u": np.ravel(ok_u)[:m], "ok_p": np.ravel(ok_p)[:m],
             "innov": np.reshape(innov, (ny, N))[:, :m].T,
             "Sy": np.reshape(Sy, (ny, N * ny)).reshape(ny, N, ny)[:, :m].transpose(1, 0, 2),
-            "has": has[0, :m] > 0,
+            "has": np.ravel(has)[:m] > 0,
         }
-        # the first bad stage, in the order the step meets them: flag the steps with any
-        # bad value at once, then read the first of them stage by stage
+
+    def _bad_filter_steps(self, k0: int, f: dict, use: np.ndarray) -> np.ndarray:
+        """Whether each step of a chunk's filter outputs ``f`` (from step k0) has a bad
+        value at any stage."""
+        exp, n, m = self.exp, self.exp.filter_model.n, f["u"].size
         finite = lambda a: np.isfinite(a.reshape(m, -1)).all(axis=1)  # noqa: E731
         rate = lambda a: np.abs(a[:, 2 * n:]).max(axis=1, initial=0.0) > RATE_BOUND  # noqa: E731
-        kk = kk[:m]
+        kk = np.arange(k0, k0 + m).clip(max=exp.steps)
         bad = f["has"] & ~(finite(f["x_upd"]) & finite(f["S_upd"]) & finite(f["innov"])
                            & finite(f["Sy"]))
         bad |= f["has"] & rate(f["x_upd"])
         if exp.mode == "filtered":
-            bad |= (use[0, :m] > 0) & ~np.isfinite(f["u"])
+            bad |= (use[:m] > 0) & ~np.isfinite(f["u"])
         bad |= (np.arange(k0, k0 + m) < exp.steps) & (
             ~(np.isfinite(self.nus[kk]) & np.isfinite(f["u"]) & self.sqrt_q_finite
               & finite(f["x_next"]) & finite(f["S_next"])) | rate(f["x_next"]))
-        j = _first(bad)
-        first = None if j is None else self._filter_stage(k0 + j, j, f, use[0, j] > 0)
-        return f, first
+        return bad
+
+    def _first_filter_failure(self, k0: int, m: int, f: dict, use: np.ndarray):
+        """The first bad stage of a chunk's filter outputs, in the order the step meets
+        them, as ``(k, stage, divergence)``, or None: the steps with any bad value are
+        flagged at once, then the first of them is read stage by stage."""
+        j = _first(self._bad_filter_steps(k0, f, use))
+        return None if j is None else self._filter_stage(k0 + j, j, f, use[j] > 0)
 
     def _filter_stage(self, k: int, j: int, f: dict, feedback: bool):
         """The first bad stage of filter step ``j`` of a chunk (step k of the run)."""
@@ -568,6 +601,55 @@ class _Loop:
         self.u_prev = float(u_steps[m - 1])
         if f is not None:
             self.x_est, self.S = f["x_next"][m - 1].copy(), f["S_next"][m - 1].copy()
+
+    def closed_ready(self, k0: int) -> bool:
+        """Whether :meth:`advance_closed` can run from step k0: filtered mode, a DOP853
+        truth at whole intervals, and a whole closed-loop chunk before the last step."""
+        return (self.closed is not None and k0 + self.closed_steps <= self.exp.steps
+                and self.truth.whole_step_ready())
+
+    def advance_closed(self, k0: int) -> int:
+        """The steps from k0 (a measurement step) by one closed-loop chunk.
+
+        The steps before the measurement interval of the chunk's first irregular step (a
+        truth step not accepted, a bad filter value, a non-finite measurement) are kept;
+        that interval and the ones after it are left to :meth:`advance`, which replays
+        them (the measurement noise drawn for them is drawn again). Returns the step to
+        continue from (k0 when no step was kept).
+        """
+        exp, N, me = self.exp, self.closed_steps, self.exp.measure_every
+        ks = np.arange(k0, k0 + N)
+        meas = ks % me == 0
+        rng_state = exp.rng.bit_generator.state
+        noise = np.zeros((exp.ukf.ny, N))
+        noise[:, meas] = exp.rng.standard_normal((int(meas.sum()), exp.ukf.ny)).T
+        use = self.use_law[ks]
+        out = self.closed(self.x_true, self.x_est, self.S, self.u_prev, noise,
+                          meas[None, :].astype(float), self.nus[ks][None, :],
+                          self.u_ref[ks][None, :], use[None, :], exp.gains, exp.sqrt_q,
+                          exp.sqrt_r, self.noise_std)
+        Xt, Y, err = np.reshape(out[0], (-1, N)).T, np.reshape(out[4], (-1, N)).T, np.ravel(out[5])
+        f = self._filter_arrays((*out[1:4], *out[6:]), N, N, meas)
+        irregular = self._bad_filter_steps(k0, f, use)
+        irregular |= ~(np.isfinite(err) & (err <= 1.0) & np.isfinite(Xt).all(axis=1))
+        irregular |= meas & ~np.isfinite(Y).all(axis=1)
+        j = _first(irregular)
+        count = N if j is None else me * (j // me)
+        if count < N:
+            exp.rng.bit_generator.state = rng_state
+            exp.rng.standard_normal((int(meas[:count].sum()), exp.ukf.ny))
+        if count == 0:
+            return k0
+        f = {key: value[:count] for key, value in f.items()}
+        X = np.vstack([self.x_true[None, :], Xt[:count]])
+        ks_y = ks[:count][meas[:count]]
+        self._record(k0, count, X, f["u"], ks_y, Y[ks_y - k0], f)
+        self._count(k0, count, None, f)
+        self.truth.count_whole_steps(count)
+        self.x_true = X[count]
+        self.u_prev = float(f["u"][count - 1])
+        self.x_est, self.S = f["x_next"][count - 1].copy(), f["S_next"][count - 1].copy()
+        return k0 + count
 
     def _record(self, k0, count, X, U, ks, Y, f) -> None:
         """The samples at the steps k0 ... k0 + count - 1."""
