@@ -14,7 +14,8 @@ import numpy as np
 from tetherocp.codegen.kernel import kernel_for
 from tetherocp.integrators import cvodes_options
 
-__all__ = ["floquet_exponents", "floquet_multipliers", "monodromy_by_integration"]
+__all__ = ["floquet_exponents", "floquet_multipliers", "monodromy_by_integration",
+           "variational_function"]
 
 
 def floquet_multipliers(monodromy: np.ndarray) -> np.ndarray:
@@ -64,8 +65,14 @@ def floquet_exponents(multipliers: np.ndarray, period: float = 2.0 * np.pi) -> n
     return np.log(np.asarray(multipliers, dtype=complex)) / float(period)
 
 
-def _augmented_functions(rhs: ca.Function, nx: int, n_param: int):
-    """f and A = df/dx as one Function, on SX symbols if the rhs allows it."""
+def variational_function(rhs: ca.Function, nx: int, n_param: int) -> ca.Function:
+    """``(x[nx], nu, p[n_param]) -> (f[nx], A[nx, nx] dense)``, ``A = df/dx``.
+
+    On SX symbols if the rhs allows it. The integrated monodromy and the segmented
+    collocated one (:mod:`tetherocp.collocation.monodromy`) evaluate this same Function,
+    so its compiled form is built once per model structure and shared through the
+    kernel cache.
+    """
     for sym in (ca.SX, ca.MX):
         x = sym.sym("x", nx)
         nu = sym.sym("nu")
@@ -76,7 +83,7 @@ def _augmented_functions(rhs: ca.Function, nx: int, n_param: int):
             if sym is ca.MX:
                 raise
             continue
-        return x, nu, p, f, ca.jacobian(f, x)
+        return ca.Function("f_and_A", [x, nu, p], [f, ca.densify(ca.jacobian(f, x))])
     raise RuntimeError("unreachable")
 
 
@@ -144,12 +151,12 @@ def monodromy_by_integration(
         nus = ca.MX.sym("nu")
         ps = ca.MX.sym("p", 0)
         rhs = ca.Function("rhs_p", [xs, nus, ps], [rhs(xs, nus)])
-    x, nu, ps, f, a = _augmented_functions(rhs, nx, n_param)
+    fa_function = variational_function(rhs, nx, n_param)
 
     if method == "dop853":
         # Buffer-bound evaluation: the DM <-> NumPy conversions of a plain call cost
         # about as much as evaluating f and A.
-        fa = kernel_for(ca.Function("f_and_A", [x, nu, ps], [f, ca.densify(a)]), backend)
+        fa = kernel_for(fa_function, backend)
 
         def ode(t, y):
             fv, av = fa(y[:nx], t, p)
@@ -173,7 +180,7 @@ def monodromy_by_integration(
         # f and A in one (SX) Function, A Phi as an MX product of dense matrices: CasADi
         # then multiplies with a compiled dense loop, instead of running nx^3
         # multiply-adds of an SX expression through the virtual machine.
-        fa = ca.Function("f_and_A", [x, nu, ps], [f, ca.densify(a)])
+        fa = fa_function
         xm = ca.MX.sym("x", nx)
         num = ca.MX.sym("nu")
         pm = ca.MX.sym("p", n_param)

@@ -64,7 +64,7 @@ Jacobian's constant top half) the ``q`` stages are eliminated exactly
 fewer flops) and gives the same solution to round-off.
 
 Measured on the Fig. 9 orbit (8 segments, 32 states, ``rho = 64.6``, N = 150):
-``K = 124`` sub-intervals (1241 Jacobian evaluations, 620 more for the check), 0.22 s
+``K = 124`` sub-intervals (1241 Jacobian evaluations, 620 more for the check), 0.15 s
 including the K/2 check (estimated error 2e-13; the global scheme took 3–6 s). The
 matrix agrees with DOP853 at 1e-13 to 7e-12 relative (multipliers 9e-12) and with the
 default 1e-12 integration to 7e-11 (multipliers 1e-10), at every ``N`` from 80 to 200
@@ -80,7 +80,8 @@ import warnings
 import casadi as ca
 import numpy as np
 
-from tetherocp.codegen.kernel import Kernel
+from tetherocp.codegen.kernel import kernel_for
+from tetherocp.collocation.floquet import variational_function
 from tetherocp.collocation.lgl import barycentric_interpolate, interpolation_matrix, lgl
 
 __all__ = ["CollocatedMonodromy", "lobatto_integration_matrix"]
@@ -102,9 +103,6 @@ MONODROMY_TOL = 1e-12
 #: afterwards); smaller blocks keep the temporaries in cache and the results identical
 #: (each sub-interval's solve is independent of the batch it is in).
 _SOLVE_BLOCK = 250_000
-
-#: Points per call of the mapped Jacobian Function in the segmented monodromy.
-_A_CHUNK = 128
 
 
 def _pade_error_constant(m: int) -> float:
@@ -161,7 +159,8 @@ class CollocatedMonodromy:
     """The monodromy methods of :class:`~tetherocp.collocation.PeriodicCollocation`.
 
     A mixin: the methods read the host's grid (``grid``, ``nu``, ``period``, ``nx``,
-    ``n``), its per-node Jacobian Functions (``_a_node``, ``_f_jac``), its linear solver
+    ``n``), its model and per-node Jacobian Functions (``rhs``, ``n_param``, ``_f_jac``),
+    its linear solver
     of the collocation matrices (``_linear_solve``) and the state set up in its
     constructor (``_a_kernel``, ``_segment_scheme``, ``_second_order``,
     ``last_monodromy_stats``).
@@ -186,20 +185,15 @@ class CollocatedMonodromy:
 
     def _a_values(self, x_pts: np.ndarray, nu_pts: np.ndarray, p: np.ndarray) -> np.ndarray:
         """``A(x_k, nu_k, p)`` at ``K`` points, shape (K, nx, nx)."""
-        k = nu_pts.size
         if self._a_kernel is None:
-            # A buffer-bound map over a fixed number of points, called in chunks: one
-            # build per instance, and no element-wise DM -> NumPy conversion (which
-            # would cost more than the evaluation for ~10^6 entries).
-            self._a_kernel = Kernel(self._a_node.map("a_map", "serial", _A_CHUNK, [2], []))
-        nch = -(-k // _A_CHUNK)
-        pad = nch * _A_CHUNK - k
-        xp = np.vstack([x_pts, np.repeat(x_pts[-1:], pad, axis=0)]).T
-        nup = np.append(nu_pts, np.repeat(nu_pts[-1], pad))
-        a = np.hstack([self._a_kernel(xp[:, c * _A_CHUNK:(c + 1) * _A_CHUNK],
-                                      nup[None, c * _A_CHUNK:(c + 1) * _A_CHUNK], p)
-                       for c in range(nch)])[:, : k * self.nx]  # (nx, k nx)
-        return a.reshape(self.nx, k, self.nx).transpose(1, 0, 2)
+            # The integrated monodromy's Function (compiled once per model structure and
+            # cached), point by point: 1861 points of the Fig. 9 orbit in 20-30 ms, where
+            # a virtual-machine map over the points took 95 ms.
+            self._a_kernel = kernel_for(variational_function(self.rhs, self.nx, self.n_param))
+        a = np.empty((nu_pts.size, self.nx, self.nx))
+        for i, (x_i, nu_i) in enumerate(zip(x_pts, nu_pts, strict=True)):
+            a[i] = self._a_kernel(x_i, nu_i, p)[1]
+        return a
 
     def _segments_needed(self, rho: float, tol: float) -> int:
         """Smallest even K with K c_m (rho T / K)^(2m + 1) <= tol (module docstring)."""

@@ -324,7 +324,7 @@ class PeriodicCollocation(CollocatedMonodromy):
         self._gmres_maxiter = 60  # Krylov dimension per cycle (observed need: 2-25)
         self._last_stats: dict = {}
         self.last_monodromy_stats: dict = {}
-        self._a_kernel: Kernel | None = None  # A at _A_CHUNK points (built on first use)
+        self._a_kernel: Kernel | None = None  # f and A at one point (built on first use)
         self._segment_scheme = lobatto_integration_matrix(SEGMENT_DEGREE)
         self.n_builds = 0
         self.nlpsol = None
@@ -368,8 +368,6 @@ class PeriodicCollocation(CollocatedMonodromy):
             f_node = ca.Function("f_node", [x, nu, p], [f])
             jac_x = ca.jacobian(f, x)
             jac_node = ca.Function("jac_node", [x, nu, p], [jac_x, ca.jacobian(f, p)])
-            # A alone (dense) for the segmented monodromy's many evaluation points.
-            self._a_node = ca.Function("a_node", [x, nu, p], [ca.densify(jac_x)])
             self._second_order = _is_second_order(jac_x, self.nx)
             return f_node, jac_node
         raise RuntimeError("unreachable")
