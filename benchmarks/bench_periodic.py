@@ -14,8 +14,8 @@ the mesh, evaluated through preallocated buffers (:class:`tetherocp.codegen.Kern
 its tolerance and initial mesh are scanned (:data:`BVP_TOLS` x :data:`BVP_MESHES`) and
 the goal compares against the fastest run as accurate as LGL's; shooting uses the
 accurate propagator directly. Every method starts from the equilibrium (zero state).
-Quick runs are timed as the best of three (for every method alike); wall and CPU seconds
-are both printed because the machine may be shared (wall > CPU then).
+Quick runs are timed as the best of :data:`QUICK_REPEAT` (for every method alike); wall
+and CPU seconds are both printed because the machine may be shared (wall > CPU then).
 
 Printed: the dumbbell 25 deg table (LGL N = 150, ``solve_bvp`` at each tolerance with its
 fastest initial mesh, shooting), the flexible n = 8 Fig. 9 table (LGL N = 150 with both
@@ -47,6 +47,9 @@ ROOT = Path(__file__).resolve().parent.parent
 PERIOD = 2.0 * np.pi
 CONVERGENCE_NODES = (20, 40, 80, 150, 200)
 SCALING_NODES = (40, 60, 80, 100, 150, 200)
+#: Repeats of the runs of a few milliseconds (the best is kept): on a shared machine one
+#: of three is often interrupted.
+QUICK_REPEAT = 7
 #: solve_bvp settings scanned for the dumbbell: tolerance x initial mesh points.
 BVP_TOLS = (1e-6, 1e-7, 5e-8, 2e-8, 1e-8)
 BVP_MESHES = (101, 201, 401)
@@ -165,7 +168,7 @@ def lgl_rows(problem, nodes: int = 150, stability=True):
     """Build, solve and (optionally) both stability computations, timed separately."""
     colloc, t_build, c_build = timed(lambda: build_collocations(problem, nodes))
     orb, t_solve, c_solve = timed(lambda: orbit_api.solve(problem, nodes, stability=()),
-                                  repeat=3 if problem.kind == "dumbbell" else 1)
+                                  repeat=QUICK_REPEAT if problem.kind == "dumbbell" else 1)
     resid = periodicity_residual(problem, orb.x[0])
     rows = [
         (f"LGL N={nodes} build (cached)", f"{t_build:.3f}", f"{c_build:.3f}", "", "", "",
@@ -201,7 +204,7 @@ def bvp_row(problem, tol, max_nodes, meshes=(101,)):
     best = None
     for mesh in meshes:
         sol, t, c = timed(lambda m=mesh: run_bvp(problem, tol, max_nodes, m),
-                          repeat=3 if problem.kind == "dumbbell" else 1)
+                          repeat=QUICK_REPEAT if problem.kind == "dumbbell" else 1)
         if best is None or (sol.success, -t) > (best[0].success, -best[1]):
             best = (sol, t, c, mesh)
     sol, t, c, mesh = best
@@ -334,7 +337,8 @@ def main():
     lgl_small = None
     for n in (60, 80, 100, 125):
         orbit_api.collocation_for(db, n)
-        orb, t, c = timed(lambda n=n: orbit_api.solve(db, n, stability=()), repeat=3)
+        orb, t, c = timed(lambda n=n: orbit_api.solve(db, n, stability=()),
+                          repeat=QUICK_REPEAT)
         resid = periodicity_residual(db, orb.x[0])
         if resid <= 2 * lgl_db["resid"]:
             lgl_small = (n, t, resid)
@@ -370,12 +374,14 @@ def main():
     print("\nGoals")
     if ok:
         tol = min(ok, key=lambda k: ok[k][0])
-        t_bvp, _, r_bvp, _, mesh = ok[tol]
+        t_bvp, c_bvp, r_bvp, _, mesh = ok[tol]
         ratio = t_bvp / t_lgl
-        print(f"  dumbbell: LGL N=150 solve {t_lgl * 1e3:.1f} ms (residual {lgl_db['resid']:.1e}) "
-              f"vs solve_bvp tol={tol:.0e}, {mesh} initial nodes, {t_bvp * 1e3:.1f} ms "
-              f"(residual {r_bvp:.1e}, the fastest within {EQUAL_RESIDUAL:g}x of LGL's): "
-              f"{ratio:.1f}x faster -> goal >= 10x {'MET' if ratio >= 10 else 'NOT MET'}")
+        c_lgl = lgl_db["solve"][1]
+        print(f"  dumbbell: LGL N=150 solve {t_lgl * 1e3:.1f} ms (CPU {c_lgl * 1e3:.1f}; residual "
+              f"{lgl_db['resid']:.1e}) vs solve_bvp tol={tol:.0e}, {mesh} initial nodes, "
+              f"{t_bvp * 1e3:.1f} ms (CPU {c_bvp * 1e3:.1f}; residual {r_bvp:.1e}, the fastest "
+              f"within {EQUAL_RESIDUAL:g}x of LGL's): {ratio:.1f}x faster (CPU "
+              f"{c_bvp / c_lgl:.1f}x) -> goal >= 10x {'MET' if ratio >= 10 else 'NOT MET'}")
         if lgl_small:
             n, t, r = lgl_small
             print(f"            LGL N={n} solve {t * 1e3:.0f} ms (residual {r:.1e}): "
