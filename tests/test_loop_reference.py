@@ -75,3 +75,30 @@ def test_closed_loop_chunks_equal_recorded_loop(reference, name, monkeypatch):
             np.testing.assert_array_equal(value, want, err_msg=f"{name}: {key}")
         else:
             assert value.tolist() == want.tolist(), f"{name}: {key}"
+
+
+def test_closed_loop_chunks_replay_rejected_truth_steps(monkeypatch):
+    """A truth that rejects steps (100 s steps) cuts closed-loop chunks back, replays the
+    interval and goes on in chunks: the same numbers as the interval path throughout."""
+    from tetherocp.simulation import loop
+
+    monkeypatch.setattr(loop, "CLOSED_CHUNK_STEPS", 5 * 4)  # 5 dumbbell steps
+    scenario = scenario_of("filtered").with_values(
+        {"filter.step_s": 100.0, "filter.measurement_interval_s": 100.0, "run.orbits": 1.0})
+    kept = []
+    closed = loop._Loop.advance_closed
+    monkeypatch.setattr(loop._Loop, "advance_closed",
+                        lambda self, k0: kept.append(closed(self, k0) - k0) or k0 + kept[-1])
+    exp = build_experiment(scenario)
+    got = run(exp, backend=BACKENDS[-1])
+    assert exp.truth.steps_rejected > 0 and got.status == "ok"
+    cut = [i for i, k in enumerate(kept) if k < 5]
+    assert cut and any(k > 0 for k in kept[cut[0] + 1:])  # a chunk cut back, one kept after
+    monkeypatch.setattr(loop._Loop, "closed_ready", lambda self, k0: False)
+    exp_ref = build_experiment(scenario)
+    want = run(exp_ref, backend=BACKENDS[-1])
+    assert (exp.truth.steps_taken, exp.truth.steps_rejected) == \
+        (exp_ref.truth.steps_taken, exp_ref.truth.steps_rejected)
+    assert (got.update_count, got.fallback_count) == (want.update_count, want.fallback_count)
+    for key, value in arrays_of(got).items():
+        np.testing.assert_array_equal(value, arrays_of(want)[key], err_msg=key)
