@@ -159,10 +159,13 @@ def compile_kernels(exp: Experiment, backend: str = "auto") -> None:
 def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunResult:
     """Run ``exp`` to the end.
 
-    The steps run in chunks (:mod:`tetherocp.simulation.chunks`): the filter and
-    controller steps between two measurements in one call, the truth's steps in one call
-    while its adaptive step size keeps to whole intervals, with Python between chunks for
-    the measurements, the checks, the records and the progress bar. Every step performs
+    The steps run in chunks (:mod:`tetherocp.simulation.chunks`), with Python between
+    chunks for the checks, the records and the progress bar. In filtered mode, while the
+    truth's adaptive step size keeps to whole intervals, one call runs truth, sensors,
+    filter and controller over many measurement intervals; otherwise the filter and
+    controller steps of one measurement interval take one call and the truth's steps
+    another. In the other modes the truth runs first over a chunk, then the filter over
+    its measurements. Every step performs
     the operations of the step-by-step loop the module notes describe, so the numbers are
     those of that loop, and a diverged run stops at its first bad step.
 
