@@ -20,7 +20,15 @@ Times are the best of several repetitions (wall clock, single thread): on a shar
 machine the best is the least disturbed. Errors are the mean Euclidean tip-position
 error at the measurement steps of the final orbit, m.
 
+``--scaling`` prints instead the cost of one predict and one update of the flexible
+filter against its number of segments n = 2, 4, 8, 16 (problems/simulate_case4_filtered.toml
+with ``filter.segments = n``), in the VM and compiled, with additive noise
+(``held_closed_form``, L = 4n) and augmented noise (``held``, the default, L = 8n + 6):
+medians of several timed batches, wall and CPU time, the SX instruction counts, and the
+exponent of a least-squares fit ``cost ~ n^k`` over n.
+
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_filter.py [--orbits 1] [--repeat 5]
+    OPENBLAS_NUM_THREADS=1 python benchmarks/bench_filter.py --scaling [--sizes 2 4 8]
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 FIG6 = ROOT / "problems" / "estimate_dumbbell_fig6.toml"
 CASE1 = ROOT / "problems" / "estimate_case1.toml"
+CASE4 = ROOT / "problems" / "simulate_case4_filtered.toml"
 
 
 # ------------------------------------------------------------------ NumPy dumbbell peer
@@ -296,12 +305,100 @@ def bench_flexible(repeat: int):
         print(f"compiled vs VM predict: max |difference| {diff:.1e}")
 
 
+# ------------------------------------------------------------------------- scaling
+def median_time(fn, calls: int, repeat: int) -> tuple[float, float]:
+    """Median over ``repeat`` batches of ``calls`` calls of ``fn``: (wall, CPU) s per call."""
+    wall, cpu = [], []
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        for _ in range(calls):
+            fn()
+        wall.append((time.perf_counter() - t0) / calls)
+        cpu.append((time.process_time() - c0) / calls)
+    return float(np.median(wall)), float(np.median(cpu))
+
+
+def fit_exponent(n, cost) -> float:
+    """``k`` of the least-squares fit ``log cost = k log n + c``."""
+    return float(np.polyfit(np.log(n), np.log(cost), 1)[0])
+
+
+def bench_scaling(sizes, repeat: int) -> None:
+    """Predict and update cost against the filter's segments n (see the module notes)."""
+    from tetherocp.codegen import compile_functions
+    from tetherocp.codegen.kernel import Kernel
+    from tetherocp.scenario import load_scenario
+    from tetherocp.simulation import build_experiment
+
+    rows = []
+    for noise, label in (("held_closed_form", "additive"), ("held", "augmented")):
+        for n in sizes:
+            scenario = load_scenario(CASE4).with_value("filter.segments", int(n)) \
+                .with_value("filter.process_noise", noise)
+            t0 = time.perf_counter()
+            exp = build_experiment(scenario)
+            t_build = time.perf_counter() - t0
+            ukf = exp.ukf
+            x, S, p = exp.x_est0, exp.s0, np.array([0.3, 4.0])
+            w = [np.zeros(ukf.nw)] if ukf.augmented else []
+            y = np.asarray(ukf.h(x, *w, p)).ravel()
+            t0 = time.perf_counter()
+            lib = compile_functions([ukf.predict, ukf.update], f"bench_scaling_{label}_{n}")
+            t_compile = time.perf_counter() - t0
+            for backend in ("C", "VM"):
+                if backend == "C":
+                    kp = Kernel(lib[ukf.predict.name()])
+                    ku = Kernel(lib[ukf.update.name()])
+                else:
+                    kp, ku = Kernel(ukf.predict), Kernel(ukf.update)
+                once = time.perf_counter()
+                kp(x, S, p, exp.sqrt_q)
+                # batches of about 50 ms
+                calls = max(3, int(0.05 / max(time.perf_counter() - once, 1e-6)))
+                args_p, args_u = (x, S, p, exp.sqrt_q), (x, S, y, p, exp.sqrt_r)
+                tp = median_time(lambda kp=kp, a=args_p: kp(*a), calls, repeat)
+                tu = median_time(lambda ku=ku, a=args_u: ku(*a), calls, repeat)
+                rows.append((label, n, ukf.L, backend, tp, tu, ukf.predict.n_instructions(),
+                             ukf.update.n_instructions(), t_build, t_compile))
+            print(f"  {label} n = {n}: build {t_build:.1f} s, compile {t_compile:.1f} s",
+                  flush=True)
+    print(f"\nFlexible SR-UKF cost per call against n (medians of {repeat} batches; "
+          "wall / CPU us)")
+    print(f"{'noise':<10}{'n':>3}{'L':>5}{'back end':>9}{'predict wall':>14}{'cpu':>9}"
+          f"{'update wall':>13}{'cpu':>9}{'SX instr predict':>18}{'update':>10}")
+    for label, n, L, backend, tp, tu, ip, iu, _, _ in rows:
+        print(f"{label:<10}{n:>3}{L:>5}{backend:>9}{1e6 * tp[0]:>14.1f}{1e6 * tp[1]:>9.1f}"
+              f"{1e6 * tu[0]:>13.1f}{1e6 * tu[1]:>9.1f}{ip:>18}{iu:>10}")
+    if len(sizes) > 1:
+        print("\nexponent k of cost ~ n^k (least squares over n = "
+              f"{', '.join(str(n) for n in sizes)}; CPU times)")
+        for label in ("additive", "augmented"):
+            for backend in ("C", "VM"):
+                sel = [r for r in rows if r[0] == label and r[3] == backend]
+                ns = [r[1] for r in sel]
+                cp, cu = [r[4][1] for r in sel], [r[5][1] for r in sel]
+                # and between neighbouring n, where the O(L^3) factorisations take over
+                local = "  ".join(f"{fit_exponent(ns[i:i + 2], cp[i:i + 2]):.2f}/"
+                                  f"{fit_exponent(ns[i:i + 2], cu[i:i + 2]):.2f}"
+                                  for i in range(len(ns) - 1))
+                print(f"  {label:<10}{backend:<4} predict {fit_exponent(ns, cp):.2f}   update "
+                      f"{fit_exponent(ns, cu):.2f}   between neighbours (predict/update): "
+                      f"{local}")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--orbits", type=float, default=3.0, help="dumbbell run length")
     parser.add_argument("--repeat", type=int, default=3, help="repetitions (best is shown)")
     parser.add_argument("--skip-flexible", action="store_true")
+    parser.add_argument("--scaling", action="store_true",
+                        help="only the cost-against-n table of the flexible filter")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[2, 4, 8, 16],
+                        help="segments n of the --scaling table")
     args = parser.parse_args(argv)
+    if args.scaling:
+        bench_scaling(args.sizes, max(args.repeat, 5))
+        return 0
     bench_dumbbell(args.orbits, args.repeat)
     if not args.skip_flexible:
         bench_flexible(args.repeat)
