@@ -66,12 +66,27 @@ def floquet_exponents(multipliers: np.ndarray, period: float = 2.0 * np.pi) -> n
 
 
 def variational_function(rhs: ca.Function, nx: int, n_param: int) -> ca.Function:
-    """``(x[nx], nu, p[n_param]) -> (f[nx], A[nx, nx] dense)``, ``A = df/dx``.
+    """The right-hand side and its state Jacobian as one Function.
 
-    On SX symbols if the rhs allows it. The integrated monodromy and the segmented
-    collocated one (:mod:`tetherocp.collocation.monodromy`) evaluate this same Function,
-    so its compiled form is built once per model structure and shared through the
-    kernel cache.
+    The integrated monodromy and the segmented collocated one
+    (:mod:`tetherocp.collocation.monodromy`) evaluate this same Function, so its compiled
+    form is built once per model structure and shared through the kernel cache.
+
+    Parameters
+    ----------
+    rhs : casadi.Function
+        ``(x[nx], nu[1], p[n_param]) -> xdot[nx]``, the derivative with respect to ``nu``;
+        re-evaluated on SX symbols if it allows it, on MX otherwise.
+    nx : int
+        State dimension.
+    n_param : int
+        Number of parameters ``p``.
+
+    Returns
+    -------
+    casadi.Function
+        ``"f_and_A"``: ``(x, nu, p) -> (f[nx], A[nx, nx])`` with ``A = df/dx`` dense
+        (per unit ``nu``).
     """
     for sym in (ca.SX, ca.MX):
         x = sym.sym("x", nx)
