@@ -270,7 +270,7 @@ def convergence_table(name: str):
                 "multiplier sets; conjugate pairs counted once)", header, rows)
 
 
-def scaling_table(name: str, nodes=SCALING_NODES, repeat: int = 3):
+def scaling_table(name: str, nodes=SCALING_NODES, repeat: int = QUICK_REPEAT):
     """Cost of one periodic solve from the equilibrium against N, with fitted exponents.
 
     Two solves per N: the public one (:func:`tetherocp.periodic.orbit.solve`, with its
@@ -312,8 +312,8 @@ def scaling_table(name: str, nodes=SCALING_NODES, repeat: int = 3):
 
 
 def scaling():
-    scaling_table("dumbbell_i25_eps1.2_var")
-    scaling_table("flexible_n8_fig9")
+    scaling_table("dumbbell_i25_eps1.2_var", repeat=QUICK_REPEAT)
+    scaling_table("flexible_n8_fig9", repeat=5)
 
 
 def main():
