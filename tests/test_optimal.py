@@ -352,3 +352,56 @@ def test_nlp_reused_across_bounds_gives_what_a_fresh_build_gives():
     optimal._CACHE.clear()
     fresh = optimize(tighter, stability=()).optimum.objective_value
     assert reused == pytest.approx(fresh, rel=1e-8)
+
+
+@pytest.mark.slow
+def test_shipped_tracking_scenario_clips_the_current_at_the_tethers_limits():
+    # simulate_optimal_fig7 flies the paper's Fig. 7 loop around the shipped Figs. 7-8
+    # optimum (solutions/optimal_dumbbell_fig8.h5) with control.saturate = true: the
+    # feedback current must stay within [current] min/max, which the same loop without
+    # the clip leaves (its law already touches both limits).
+    from tetherocp.simulation import run_scenario
+
+    sc = tetherocp.load_scenario("simulate_optimal_fig7").with_values(
+        {"run.orbits": 1.0, "run.metric_orbits": 1.0})
+    assert sc.control.saturate
+    reference = load_optimum(sc.reference_path)
+    assert reference.problem.current == sc.problem.current
+    lo, hi = sc.problem.current.limits
+    clipped = run_scenario(sc)
+    assert clipped.status == "ok"
+    assert np.min(clipped.u) >= lo and np.max(clipped.u) <= hi
+    assert np.any(clipped.u == hi) or np.any(clipped.u == lo)
+    free = run_scenario(sc.with_value("control.saturate", False))
+    assert np.max(free.u) > hi or np.min(free.u) < lo
+
+
+@pytest.mark.parametrize("table, current", [
+    ('objective = "drag"\nnodes = 20\nsegments = 4\ntheta_max_deg = 25.0\nphi_max_deg = 25.0\n'
+     'mean_current_eps = 1.0', None),
+    ('objective = "libration"\nparametrization = "nodes"\nnodes = 20\nmin_drag_N = 1.0\n'
+     'mean_current_max_eps = 1.5', None),
+    ('objective = "thrust"\nharmonics = 2\nnodes = 12\nsegments = 3\n'
+     'midpoint_deflection_max_m = 100.0\ntheta_max_deg = 20.0', "flexible"),
+])
+def test_assembled_hessian_is_casadis_ad_hessian(table, current):
+    # The NLP's Hessian is assembled from per-node SX Hessians; CasADi's AD of the whole
+    # NLP (custom Jacobian included) is the oracle, at random points and multipliers.
+    import tetherocp.periodic.optimal as optimal
+
+    if current == "flexible":
+        head = (PROBLEMS / "optimize_flexible_n4_drag.toml").read_text(encoding="utf-8")
+        text = head.split("[optimize]")[0].replace("segments = 4", "segments = 2")
+        problem = tetherocp.parse_problem(text + "[optimize]\n" + table + "\n")
+    else:
+        problem = tetherocp.parse_problem(_dumbbell(table))
+    tr = optimal._Transcription(problem, optimal._settings(problem, None))
+    reference = ca.nlpsol("ad", "ipopt", tr.nlp, {}).get_function("nlp_hess_l")
+    assembled = tr.solver.get_function("nlp_hess_l")
+    rng = np.random.default_rng(7)
+    nw, ng = tr.nlp["x"].size1(), tr.nlp["g"].size1()
+    for _ in range(3):
+        args = (0.3 * rng.standard_normal(nw), [], rng.standard_normal(), rng.standard_normal(ng))
+        expect, got = reference(*args).full(), assembled(*args).full()
+        # The same derivatives summed in another order: equal to round-off.
+        np.testing.assert_allclose(got, expect, rtol=0, atol=1e-13 * np.max(np.abs(expect)))

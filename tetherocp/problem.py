@@ -152,6 +152,16 @@ class OptimizeSettings(Table):
                                    _one_of("fourier", "nodes"))
     harmonics: int = setting(4, "an integer from 0 to 50", _within(0, 50))
     nodes: int = setting(150, "an integer from 10 to 1000", _within(10, 1000))
+    # K LGL segments of degree P = nodes/K each (tetherocp.collocation.segmented): the KKT
+    # matrix is banded instead of dense within each state's nodes, several times faster
+    # (README benchmark). The default 1 is the orbit solver's single global polynomial,
+    # kept so that today's optima stay as they are: bounds hold at the NLP's nodes, so a
+    # segmented optimum differs from the global one by the node placement (about 1e-4 of
+    # the objective at N = 150), and a cold start may reach another local optimum. P
+    # must resolve one segment: P >= 20 for the dumbbell's large swings, P >= 10 for the
+    # flexible examples (e.g. nodes = 80, segments = 8).
+    segments: int = setting(1, "an integer from 1 to 500 that divides nodes, at least 2 "
+                            "nodes per segment", _within(1, 500))
     theta_max_deg: float | None = setting(None, "an angle in (0, 90] deg",
                                           _within(0.0, 90.0, lo_open=True))
     phi_max_deg: float | None = setting(None, "an angle in (0, 90] deg",
@@ -537,6 +547,9 @@ def _check_optimize(source: str, kind: str, opt: dict, law: CurrentLaw, file_uni
                            "model")
     if not math.isfinite(law.limits[1]):
         raise ProblemError(f"{source}: [optimize] needs I_max: give [current] max_{file_unit}")
+    if opt["nodes"] % opt["segments"] or opt["nodes"] < 2 * opt["segments"]:
+        raise ProblemError(f"{source}: [optimize] segments = {opt['segments']} must divide "
+                           f"nodes = {opt['nodes']} with at least 2 nodes per segment")
     if opt["objective"] == "libration" and "min_drag_N" not in opt:
         raise ProblemError(f"{source}: [optimize] min_drag_N is required with objective = "
                            "'libration' (the mean deorbit force to keep, N)")

@@ -63,14 +63,32 @@ Trade-off
 :func:`bound_continuation` solves a sequence of tip-line bounds, each optimum started from
 the previous one (continuation), and returns the mean force of each.
 
+Transcription (``[optimize] segments``)
+--------------------------------------
+``segments = 1`` (the default) collocates on the orbit solver's own N + 1 global LGL
+nodes: its differentiation matrix is dense, so IPOPT's KKT matrix is dense within each
+state's N nodes and its factorisation grows like (N nx)³. ``segments = K`` collocates on K
+segments of degree P = N/K (:mod:`tetherocp.collocation.segmented`: continuity at the
+joints, periodicity across the last one), whose block-banded matrix makes the KKT matrix
+banded. The optimum is then a piecewise polynomial; the returned orbit is it evaluated at
+the N + 1 global LGL nodes, so its interpolant, both Floquet methods and the orbit file
+are those of every other orbit. Its ``max_residual`` is the global collocation's residual
+at those nodes (what the interpolation loses), ``optimum.nlp_residual`` the NLP's own, and
+``optimum.nlp_nu`` the NLP's nodes, which the constraint rows' ``node`` counts. The angle
+and current bounds hold at the NLP's nodes, so K = 1 and K > 1 bound slightly different
+orbits: with active bounds their optima differ by the node placement (about 1e-4 of the
+objective at N = 150), without them by the discretisation error only. P must resolve the
+orbit over one segment (about P ≥ 20 for the 40° swings of the dumbbell, P ≥ 10 for the
+flexible examples; see the README's benchmark).
+
 Numerics
 --------
-The dynamics rows carry an assembled exact Jacobian, ``kron(D_per, I) − (T/2)
-blockdiag(A_k)`` for the states and ``−(T/2) diag(∂f/∂u) kron(B, 1)`` for the current
+The dynamics rows carry an assembled exact Jacobian, ``kron(D_per, I) − (dν/dτ)
+blockdiag(A_k)`` for the states and ``−(dν/dτ) diag(∂f/∂u) kron(B, 1)`` for the current
 parameters (B: the basis at the nodes), through CasADi's ``custom_jacobian`` like the orbit
-solver's IPOPT back end: the dense D would otherwise cost one AD sweep per unknown. The
-Lagrangian Hessian is CasADi's AD of that Jacobian and of the other (node-separable)
-constraints.
+solver's IPOPT back end: the dense (or block-banded) D would otherwise cost one AD sweep
+per unknown. The Lagrangian Hessian is CasADi's AD of that Jacobian and of the other
+(node-separable) constraints.
 """
 
 from __future__ import annotations
@@ -86,10 +104,12 @@ import numpy as np
 import scipy.sparse as sps
 
 from tetherocp.collocation.lgl import lgl
+from tetherocp.collocation.segmented import segmented_lgl
 from tetherocp.fourier import FourierSeries
 from tetherocp.io import FileFormatError, open_h5, read_array
 from tetherocp.models.geometry import dipole_direction
 from tetherocp.periodic.orbit import (
+    PERIOD,
     PeriodicOrbit,
     compute_stability,
     load,
@@ -200,7 +220,8 @@ class Optimum:
     force_N : numpy.ndarray, shape (N + 1, 3)
         Electrodynamic force on the system at the nodes, N.
     constraints : list of dict
-        The active constraints: ``name``, ``node`` (−1 for a scalar one), ``bound``
+        The active constraints: ``name``, ``node`` (the NLP's node, of ``nlp_nu``; −1 for a
+        scalar one), ``bound``
         (``"lower"``/``"upper"``/``"equality"``), ``value``, ``limit`` and ``multiplier``
         (the KKT multiplier in the sign convention that makes an inequality's ≥ 0).
     lam_g : numpy.ndarray
@@ -217,6 +238,14 @@ class Optimum:
         Wall time of the NLP (build and solve), s.
     source_text : str
         The problem text as given (with the law it started from).
+    segments : int
+        K, the LGL segments of the NLP's transcription (1: the orbit's own global nodes).
+    nlp_nu : numpy.ndarray, shape (N + 1,)
+        The NLP's nodes, rad: the orbit's nodes for K = 1, the segments' nodes otherwise.
+        The ``node`` of a constraint row counts these.
+    nlp_residual : float
+        Largest dynamics residual of the NLP at its own nodes (per unit of the segments'
+        τ, i.e. of the orbit's for K = 1).
     """
 
     objective: str
@@ -235,6 +264,9 @@ class Optimum:
     iterations: int = 0
     solve_seconds: float = 0.0
     source_text: str = ""
+    segments: int = 1
+    nlp_nu: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    nlp_residual: float = 0.0
 
 
 @dataclass
@@ -261,6 +293,7 @@ class _Settings:
     parametrization: str
     harmonics: int
     nodes: int
+    segments: int
     u_min: float
     u_max: float
     theta_max: float | None  # rad
@@ -309,9 +342,14 @@ def _settings(problem: Problem, nodes: int | None, terms=None, ipopt=None) -> _S
         return math.radians(opt[key]) if key in opt else None
 
     lo, hi = problem.current.limits
+    n, segments = int(nodes or opt["nodes"]), int(opt["segments"])
+    if n % segments or n // segments < 2:
+        raise ProblemError(f"{problem.source}: nodes = {n} is not allowed with [optimize] "
+                           f"segments = {segments}; expected a multiple of segments, at "
+                           "least 2 per segment")
     return _Settings(
         objective=opt["objective"], parametrization=opt["parametrization"],
-        harmonics=opt["harmonics"], nodes=int(nodes or opt["nodes"]), u_min=lo, u_max=hi,
+        harmonics=opt["harmonics"], nodes=n, segments=segments, u_min=lo, u_max=hi,
         theta_max=angle("theta_max_deg"), phi_max=angle("phi_max_deg"),
         deflection_max_m=opt.get("midpoint_deflection_max_m"),
         mean_max=budget("mean_current_max"), mean_eq=budget("mean_current"),
@@ -356,17 +394,15 @@ class _Transcription:
         model = problem.model
         nx, n = model.nx, settings.nodes
         self.nx, self.n = nx, n
-        grid = lgl(n)
+        # K segments of degree N/K (K = 1: the global LGL polynomial of the orbit solver).
+        grid = segmented_lgl(n, settings.segments, PERIOD)
         self.grid = grid
-        self.nu = np.pi * (grid.tau + 1.0)
-        h = np.pi  # dν/dτ
-        d = grid.D
-        d_per = d[1:, 1:].copy()
-        d_per[:, -1] += d[1:, 0]  # X_0 ≡ X_N
+        self.nu = grid.nu
+        h = grid.scale  # dν/dτ
+        # d/dτ at nodes 1..N with X_0 ≡ X_N: dense for K = 1, block-banded for K > 1.
+        d_per = grid.periodic_differentiation()
         # Quadrature of a periodic function on nodes 1..N: node 0's weight joins node N's.
-        w = grid.weights[1:].copy()
-        w[-1] += grid.weights[0]
-        self.mean_weights = 0.5 * w  # (1/2π) ∫ dν = (h/2π) Σ w_k = ½ Σ w_k
+        self.mean_weights = grid.mean_weights()
         nu_k = self.nu[1:]
         if settings.parametrization == "fourier":
             basis = _basis(settings, nu_k)
@@ -402,9 +438,9 @@ class _Transcription:
         u_row = ca.mtimes(bm, c).T
         nu_row = ca.DM(nu_k).T
         fz, a_map, b_map = f_map(z, nu_row, u_row)
-        r = ca.mtimes(z, ca.DM(d_per.T)) - h * fz
+        r = ca.mtimes(z, ca.DM(d_per.T.tocsc())) - h * fz
         # Exact Jacobian assembled (see the module docstring).
-        k_lin = ca.DM(sps.kron(sps.csc_matrix(d_per), sps.identity(nx), format="csc"))
+        k_lin = ca.DM(sps.kron(d_per.tocsc(), sps.identity(nx), format="csc"))
         sp_a = ca.Sparsity.dense(nx, nx)
         blockdiag = ca.MX(ca.diagcat(*([sp_a] * n)), ca.vec(a_map))
         jac_z = k_lin - h * blockdiag
@@ -419,13 +455,16 @@ class _Transcription:
         zc = ca.vertcat(zz, c, extra)
         zmat = ca.reshape(zz, nx, n)
         u_nodes = ca.mtimes(bm, c)
-        out = path(zmat, nu_row, u_row)
+        # The path outputs as symbols: every other constraint and the objective are linear
+        # in them, which the Hessian below uses.
+        out = ca.MX.sym("path", len(outputs), n)
         theta, phi, fy = out[0, :].T, out[1, :].T, out[2, :].T
         mean_fy = ca.dot(ca.DM(self.mean_weights), fy)
         mean_u = ca.dot(ca.DM(self.mean_weights), u_nodes)
 
         groups: list[tuple[str, ca.MX, np.ndarray, np.ndarray]] = []
-        groups.append(("dynamics", ca.vec(g_fun(zmat, c)), np.zeros(nx * n), np.zeros(nx * n)))
+        dyn = ca.vec(g_fun(zmat, c))
+        groups.append(("dynamics", dyn, np.zeros(nx * n), np.zeros(nx * n)))
         if settings.parametrization == "fourier":
             groups.append(("current_limits", u_nodes, np.full(n, settings.u_min),
                            np.full(n, settings.u_max)))
@@ -454,7 +493,7 @@ class _Transcription:
         self.groups = [(name, expr.size1()) for name, expr, _, _ in groups]
         self.lbg = np.concatenate([np.asarray(lo, float) for _, _, lo, _ in groups])
         self.ubg = np.concatenate([np.asarray(hi, float) for _, _, _, hi in groups])
-        g = ca.vertcat(*[expr for _, expr, _, _ in groups])
+        g_path = ca.vertcat(*[expr for _, expr, _, _ in groups[1:]])
 
         # The force objective in units of the vertical tether's force at I_max, so that
         # IPOPT's tolerances mean the same for a 1 A and a 30 A tether.
@@ -467,8 +506,14 @@ class _Transcription:
             obj = -mean_fy / self.force_ref
         else:
             obj = extra
-        nlp = {"x": zc, "f": obj, "g": g}
-        opts = {"print_time": False, "error_on_fail": False}
+        path_terms = ca.Function("opt_path_terms", [zc, out], [g_path, obj, mean_fy])
+        g_path_z, obj_z, mean_fy = path_terms(zc, path(zmat, nu_row, u_row))
+        g = ca.vertcat(dyn, g_path_z)
+        nlp = {"x": zc, "f": obj_z, "g": g}
+        self.nlp = nlp  # the NLP as CasADi takes it (its own AD Hessian checks ours)
+        opts = {"print_time": False, "error_on_fail": False,
+                "hess_lag": self._hessian(f, outputs, (xs, ns, us), path_terms, g.size1(),
+                                          zc.size1(), bm, nu_row, h)}
         for key, val in {**IPOPT_OPTIONS, "tol": settings.tol, "max_iter": settings.max_iter,
                          **dict(settings.ipopt)}.items():
             opts["ipopt." + key] = val
@@ -481,6 +526,50 @@ class _Transcription:
             self.ubx[nx * n: nx * n + nc] = settings.u_max
         if libration:
             self.lbx[-1] = 0.0
+
+    def _hessian(self, f, outputs, node_syms, path_terms, ng, nw, bm, nu_row, h):
+        """The Lagrangian's Hessian, assembled from one SX Hessian per node.
+
+        Its second-order terms are node-separable: the dynamics rows −h f(x_k, ν_k, u_k)
+        and the path outputs (θ, φ, F_y, deflection) of node k depend on (x_k, u_k) only,
+        and every other constraint and the objective are linear in the path outputs and
+        in (z, c, s). So with μ_k = ∂(σ f_obj + λᵀ g)/∂path_k (constant) and
+        ℓ_k = −h λ_dyn,kᵀ f_k + μ_kᵀ path_k, the Hessian is blockdiag_k ∇²_xx ℓ_k for
+        the states, and ∇²_xu ℓ_k, ∇²_uu ℓ_k chained through u = B c for the current
+        parameters; the epigraph variable s enters linearly. CasADi's own AD of the
+        assembled Jacobian gives the same matrix (tested) at several times the cost.
+        """
+        nx, n, nc = self.nx, self.n, self.nc
+        xs, ns, us = node_syms
+        lam = ca.SX.sym("lam", nx)
+        mu = ca.SX.sym("mu", len(outputs))
+        ell = -h * ca.dot(lam, f) + ca.dot(mu, ca.vertcat(*outputs))
+        hs = ca.densify(ca.hessian(ell, ca.vertcat(xs, us))[0])
+        node = ca.Function("opt_hess_node", [xs, ns, us, lam, mu],
+                           [hs[:nx, :nx], hs[:nx, nx], hs[nx, nx]])
+        node_map = node.map("opt_hess_map", "serial", n, [], [])
+
+        w = ca.MX.sym("w", nw)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ng)
+        paths = ca.MX.sym("path", len(outputs), n)
+        g_path, obj, _ = path_terms(w, paths)
+        # Linear in the path outputs: the gradient does not depend on where it is taken.
+        mu_fun = ca.Function("opt_path_mu", [w, paths, lam_f, lam_g], [ca.gradient(
+            lam_f * obj + ca.dot(lam_g[nx * n:], g_path), paths)])
+        mu_w = mu_fun(w, ca.DM.zeros(len(outputs), n), lam_f, lam_g)
+        wc = w[nx * n: nx * n + nc]
+        hxx, hxu, huu = node_map(ca.reshape(w[: nx * n], nx, n), nu_row, ca.mtimes(bm, wc).T,
+                                 ca.reshape(lam_g[: nx * n], nx, n), mu_w)
+        h_zz = ca.MX(ca.diagcat(*([ca.Sparsity.dense(nx, nx)] * n)), ca.vec(hxx))
+        h_zu = ca.MX(ca.diagcat(*([ca.Sparsity.dense(nx, 1)] * n)), ca.vec(hxu))
+        h_zc = ca.mtimes(h_zu, bm)
+        h_cc = ca.mtimes(bm.T, ca.mtimes(ca.diag(huu.T), bm))
+        ne = nw - nx * n - nc
+        hess = ca.blockcat([[h_zz, h_zc, ca.MX(nx * n, ne)],
+                            [h_zc.T, h_cc, ca.MX(nc, ne)],
+                            [ca.MX(ne, nx * n), ca.MX(ne, nc), ca.MX(ne, ne)]])
+        return ca.Function("opt_hess_l", [w, ca.MX.sym("p", 0), lam_f, lam_g],
+                           [ca.triu(hess)], ["x", "p", "lam_f", "lam_g"], ["hess"])
 
     def rebound(self, settings: _Settings) -> None:
         """Take the bound values of ``settings`` (same structure): only lbg/ubg change."""
@@ -592,7 +681,7 @@ def optimize(problem: Problem, nodes: int | None = None, guess=None,
     problem : Problem
         Dumbbell or flexible problem with ``[optimize]`` and ``[current] max_A``/``max_eps``.
     nodes : int, optional
-        N (default: ``[optimize] nodes``, 150).
+        N (default: ``[optimize] nodes``, 150); a multiple of ``[optimize] segments``.
     guess : None, PeriodicOrbit, OptimalOrbit or path, optional
         Start: None is a cold start for the dumbbell and the fixed-law orbit for the
         flexible model; an orbit (file) of the same model, or a dumbbell orbit for a
@@ -620,7 +709,8 @@ def optimize(problem: Problem, nodes: int | None = None, guess=None,
         If IPOPT does not converge; the message names the constraint group with the largest
         violation at its last iterate.
     ProblemError
-        If the problem has no ``[optimize]`` table.
+        If the problem has no ``[optimize]`` table, or ``[optimize] segments`` does not
+        divide N.
     """
     settings = _settings(problem, nodes, terms, ipopt_options)
     _check_consistent(problem, settings)
@@ -691,29 +781,65 @@ def _optimal_orbit(problem, tr, w, sol, status, iterations, seconds, stability):
     mean_fy, mean_u, u_nodes, g = (np.asarray(v).ravel() for v in tr.diag(w))
     u_nodes = np.concatenate([u_nodes[-1:], u_nodes])
     law_problem, table, harmonics = _law_problem(problem, tr, c, u_nodes)
-    force = along_track_force(problem, x, tr.nu, u_nodes)
-    lam_g = np.asarray(sol["lam_g"]).ravel()
-    lam_x = np.asarray(sol["lam_x"]).ravel()
     lib = np.asarray(problem.model.libration.map(n + 1)(x.T))
     amplitude = float(np.degrees(np.max(np.abs(lib[:2]))))
     value = {"drag": -float(mean_fy[0]), "thrust": float(mean_fy[0]),
              "libration": amplitude}[s.objective]
+    nlp_residual = float(np.max(np.abs(g[: nx * n])))
+    nu, tau, residual = tr.nu.copy(), lgl(n).tau, nlp_residual
+    if s.segments > 1:
+        # A PeriodicOrbit (its interpolant, both monodromy methods, the orbit file) lives
+        # on the global LGL nodes of the same N: the segments' polynomials are evaluated
+        # there, and the orbit's residual is that of the global collocation at those
+        # nodes, which measures what the interpolation loses.
+        nu = np.pi * (tau + 1.0)
+        x = tr.grid.interpolate(x, nu)
+        u_nodes = (law_problem.current.values(nu) if s.parametrization == "fourier"
+                   else tr.grid.interpolate(u_nodes, nu))
+        residual = global_residual(problem, x, u_nodes)
+    force = along_track_force(problem, x, nu, u_nodes)
+    lam_g = np.asarray(sol["lam_g"]).ravel()
+    lam_x = np.asarray(sol["lam_x"]).ravel()
     optimum = Optimum(
         objective=s.objective, objective_value=value, mean_force_N=float(mean_fy[0]),
         mean_current_A=float(mean_u[0]) * amperes_per_unit(problem),
         parametrization=s.parametrization, harmonics=harmonics, current_table=table,
         force_N=force, constraints=_active(tr, g, lam_g, w, lam_x), lam_g=lam_g,
         lam_x=lam_x, g_names=tr.g_names(), status=status, iterations=iterations,
-        solve_seconds=seconds, source_text=problem.text,
+        solve_seconds=seconds, source_text=problem.text, segments=s.segments,
+        nlp_nu=tr.nu.copy(), nlp_residual=nlp_residual,
     )
-    dyn = g[: nx * n]
-    orbit = OptimalOrbit(problem=law_problem, nu=tr.nu.copy(), tau=tr.grid.tau.copy(), x=x,
-                         current=u_nodes, status=status, iterations=iterations,
-                         solve_seconds=seconds, max_residual=float(np.max(np.abs(dyn))),
-                         solver="ipopt", optimum=optimum)
+    orbit = OptimalOrbit(problem=law_problem, nu=nu, tau=tau, x=x, current=u_nodes,
+                         status=status, iterations=iterations, solve_seconds=seconds,
+                         max_residual=residual, solver="ipopt", optimum=optimum)
     if stability:
         orbit.stability = compute_stability(orbit, methods=stability)
     return orbit
+
+
+def global_residual(problem: Problem, x: np.ndarray, u: np.ndarray) -> float:
+    """Largest residual of the global LGL collocation of an orbit given at its LGL nodes.
+
+    Parameters
+    ----------
+    problem : Problem
+        The problem (its model's right-hand side).
+    x : numpy.ndarray, shape (N + 1, nx)
+        States at the N + 1 LGL nodes ν = π (τ + 1), x[0] = x[N].
+    u : numpy.ndarray, shape (N + 1,)
+        Control at the nodes, in the model's unit.
+
+    Returns
+    -------
+    float
+        max |D x − π f(x, ν, u)| over nodes 1..N (the rows the orbit solver collocates),
+        in state units per unit τ: what the orbit solver's residual would be at these
+        states.
+    """
+    grid = lgl(x.shape[0] - 1)
+    nu = np.pi * (grid.tau + 1.0)
+    f = np.asarray(problem.model.rhs.map(nu.size)(x.T, nu[None, :], u[None, :])).T
+    return float(np.max(np.abs(grid.D[1:] @ x - np.pi * f[1:])))
 
 
 def _active(tr, g, lam_g, w, lam_x) -> list[dict]:
@@ -759,7 +885,7 @@ def _law_problem(problem: Problem, tr: _Transcription, c: np.ndarray, u_nodes: n
         # Fit to the node polynomial on a uniform grid (the law is that polynomial).
         m = 4 * max(k, tr.n) + 1
         nu_u = 2 * np.pi * np.arange(m) / m
-        vals = tr.grid.interpolate(u_nodes, nu_u / np.pi - 1.0)
+        vals = tr.grid.interpolate(u_nodes, nu_u)
         series = FourierSeries.fit(vals, harmonics=k, rtol=0.0)
         a0, a, b = series.a[0], series.a[1:], series.b[1:]
         k = series.harmonics
@@ -809,10 +935,12 @@ def save_optimum(orbit: OptimalOrbit, path: str | Path) -> Path:
         for key in ("objective", "parametrization", "current_table", "status", "source_text"):
             g.attrs[key] = getattr(opt, key)
         g.attrs["objective_unit"] = "deg" if opt.objective == "libration" else "N"
-        for key in ("objective_value", "mean_force_N", "mean_current_A", "solve_seconds"):
+        for key in ("objective_value", "mean_force_N", "mean_current_A", "solve_seconds",
+                    "nlp_residual"):
             g.attrs[key] = float(getattr(opt, key))
-        g.attrs["harmonics"] = int(opt.harmonics)
-        g.attrs["iterations"] = int(opt.iterations)
+        for key in ("harmonics", "iterations", "segments"):
+            g.attrs[key] = int(getattr(opt, key))
+        g.create_dataset("nlp_nu", data=opt.nlp_nu).attrs["unit"] = "rad"
         g.create_dataset("force_N", data=opt.force_N).attrs["unit"] = "N"
         g.create_dataset("lam_g", data=opt.lam_g)
         g.create_dataset("lam_x", data=opt.lam_x)
@@ -883,6 +1011,11 @@ def load_optimum(path: str | Path) -> OptimalOrbit:
             lam_x=read_array(g, "lam_x", path, None, "f"), g_names=strings(g, "g_names"),
             status=text("status"), iterations=int(g.attrs["iterations"]),
             solve_seconds=float(g.attrs["solve_seconds"]), source_text=text("source_text"),
+            # Files written before segmented transcriptions: the orbit's own nodes.
+            segments=int(g.attrs.get("segments", 1)),
+            nlp_nu=(read_array(g, "nlp_nu", path, (m,), "f", finite=True) if "nlp_nu" in g
+                    else orbit.nu.copy()),
+            nlp_residual=float(g.attrs.get("nlp_residual", orbit.max_residual)),
         )
     fields = {k: getattr(orbit, k) for k in PeriodicOrbit.__dataclass_fields__}
     return OptimalOrbit(**fields, optimum=optimum)
