@@ -537,13 +537,18 @@ def _verified(so_path: Path, sidecar: Path) -> bytes | None:
     return data
 
 
-def _write_private(path: Path, data: bytes) -> None:
-    """Write ``data`` to a new file readable and writable by its owner only."""
+def _write_private(path: Path, data: bytes, durable: bool = True) -> None:
+    """Write ``data`` to a new file readable and writable by its owner only.
+
+    ``durable`` forces it to disk before returning: cache entries must survive a crash,
+    the throw-away copy a load makes need not (the fsync cost ~8 ms a library).
+    """
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     with os.fdopen(fd, "wb") as fh:
         fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
+        if durable:
+            fh.flush()
+            os.fsync(fh.fileno())
 
 
 @contextmanager
@@ -622,7 +627,7 @@ def _load(directory: Path, so_name: str, data: bytes, names: Iterable[str]) -> d
     work = Path(tempfile.mkdtemp(prefix=".load-", dir=directory))
     try:
         copy = work / so_name
-        _write_private(copy, data)
+        _write_private(copy, data, durable=False)
         return {fname: ca.external(fname, str(copy)) for fname in names}
     finally:
         shutil.rmtree(work, ignore_errors=True)
