@@ -418,7 +418,7 @@ def test_second_order_elimination_solves_the_full_system(which):
     rng = np.random.default_rng(11)
     a = _random_second_order_blocks(4, pc.n, rng)
     b = rng.standard_normal((4 * pc.n, 3))
-    x = pc._solve_second_order(which, a, b)
+    x = pc._factorize_second_order(which, a)(b)
     jac = pc._assemble(pc._dmat[which], a)
     ref = np.linalg.solve(jac, b)
     bound = 10 * np.linalg.cond(jac) * np.finfo(float).eps * np.max(np.abs(ref))
@@ -471,6 +471,39 @@ def test_newton_linear_solvers_and_gmres_fallback():
     res = pc.solve(np.zeros(2), [F_D])
     assert res.success and res.stats["gmres_fallbacks"] >= 1
     np.testing.assert_allclose(res.x, sols["dense"].x, rtol=0, atol=1e-10)
+
+
+def test_chord_steps_reach_the_newton_root():
+    # Dense Newton reuses a factorisation for chord steps once a full step has cut the
+    # residual 100x: fewer factorisations, and the same root as Newton without them (both
+    # at max|r| <= 1e-10 on a Jacobian of condition ~1e4 -> ~1e-11 apart at most).
+    rhs = duffing()
+    out = {}
+    for cc in (0.0, 1e-2):
+        pc = PeriodicCollocation(rhs, 2, nodes=150, n_param=1,
+                                 options={"linear_solver": "dense", "chord_contraction": cc})
+        out[cc] = pc.solve(np.zeros(2), [F_D])
+        assert out[cc].success and out[cc].max_residual <= 1e-10
+    plain, chord = out[0.0], out[1e-2]
+    assert "chord_steps" not in plain.stats
+    assert chord.stats["chord_steps"] >= 1
+    assert chord.stats["dense_factorizations"] < plain.stats["dense_factorizations"]
+    np.testing.assert_allclose(chord.x, plain.x, rtol=0, atol=1e-11)
+
+
+def test_solve_tolerance_per_call_and_reported_residual():
+    pc = PeriodicCollocation(duffing(), 2, nodes=60, n_param=1)
+    loose = pc.solve(np.zeros(2), [F_D], tol=1e-4)
+    full = pc.solve(np.zeros(2), [F_D])
+    assert loose.success and full.success
+    assert 1e-10 < loose.max_residual <= 1e-4  # stopped early, at the looser level
+    assert full.max_residual <= 1e-10 and loose.iterations < full.iterations
+    # The reported residuals are the Newton iteration's: the same as residual() at the
+    # result, max|r| up to the round-off of D X (|D| ~ N^2), node 0 the same Function.
+    for res in (loose, full):
+        r = pc.residual(res.x, [F_D])
+        assert res.node0_defect == np.max(np.abs(r[0]))
+        assert res.max_residual == pytest.approx(np.max(np.abs(r[1:])), rel=0, abs=1e-12)
 
 
 # --------------------------------------------------------------------------- re-solve

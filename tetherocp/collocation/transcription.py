@@ -77,6 +77,13 @@ Two back ends solve the square system:
     ``(T/2) blockdiag(A_k - A_bar)`` is a compact (smoothing) perturbation after
     preconditioning, so GMRES needs few iterations (observed 2–10 per Newton step)
     independent of ``N``. If GMRES does not converge the step falls back to LU.
+    With LU, a factorisation is reused for chord steps (``z -= J_old^-1 r``) once a full
+    Newton step has cut ``||r||_2`` by the factor ``chord_contraction`` (1e-2): the
+    Jacobian then changes little over the remaining steps, a chord step contracts about
+    as much as the step the factors were made for, and it costs one residual and one
+    back-substitution (dumbbell, N = 60: about 0.05 ms, a Newton step 0.19 ms). A chord
+    step that contracts less is discarded and the Jacobian re-evaluated at the same
+    point; the iteration converges to the same root.
     Option ``linear_solver``: ``"auto"`` (LU when the matrix it factorises has order
     at most :data:`DENSE_MAX`, else GMRES), ``"dense"``, ``"gmres"``. The residual and
     the Jacobian blocks are evaluated through preallocated buffers
@@ -87,7 +94,6 @@ Two back ends solve the square system:
 from __future__ import annotations
 
 import time
-import warnings
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -126,7 +132,7 @@ IPOPT_DEFAULTS: dict = {
 #: Newton options and their defaults.
 NEWTON_DEFAULTS: dict = {
     "tol": 1e-10,  # max-norm collocation residual at which the iteration stops
-    "max_iter": 100,  # Newton steps (Jacobian factorisations)
+    "max_iter": 100,  # steps (Newton and chord)
     # A full step this small relative to max|x| means round-off is reached: accept if the
     # residual is below acceptable_tol (the analogue of IPOPT's acceptable level).
     "step_tol": 1e-14,
@@ -136,6 +142,11 @@ NEWTON_DEFAULTS: dict = {
     # "dense" (LAPACK LU of the N nx square Jacobian), "gmres" (Kronecker-sum
     # preconditioned GMRES, LU fallback) or "auto" (dense up to N nx = 500).
     "linear_solver": "auto",
+    # Chord steps (dense LU only): after a full Newton step that cut ||r||_2 at least by
+    # this factor, the next steps reuse its factorisation for as long as each cuts ||r||_2
+    # by this factor again (a step that does not is discarded and the Jacobian is
+    # re-evaluated at the same point). 0 disables them.
+    "chord_contraction": 1e-2,
     "verbose": False,
 }
 
@@ -183,7 +194,9 @@ class CollocationResult:
         Forcing period ``T`` in ``nu``.
     stats : dict
         Linear-algebra counters of the Newton back end (``gmres_iterations``,
-        ``dense_factorizations``, ``gmres_fallbacks``); empty for IPOPT.
+        ``dense_factorizations``, ``gmres_fallbacks``, ``chord_steps`` taken and
+        ``chord_rejections``: chord steps discarded for too little contraction); empty
+        for IPOPT.
     """
 
     x: np.ndarray
@@ -217,15 +230,22 @@ class CollocationResult:
         return barycentric_interpolate(self.tau, self.x, tau_eval)
 
 
-def _lu_solve(mat: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``mat^-1 b`` by LAPACK LU (``mat`` is overwritten); NaN if it is singular."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", sla.LinAlgWarning)
-        try:
-            lu = sla.lu_factor(mat, overwrite_a=True, check_finite=False)
-            return sla.lu_solve(lu, b, check_finite=False)
-        except (sla.LinAlgError, ValueError):
-            return np.full_like(b, np.nan)
+def _lu_factor(mat: np.ndarray):
+    """LAPACK LU (``getrf``) of ``mat`` (overwritten), or None if it is exactly singular.
+
+    LAPACK is called directly: SciPy's ``lu_factor``/``lu_solve`` wrappers (the same
+    ``getrf``/``getrs`` calls) cost about 20 us each, a tenth of a coarse Newton step.
+    """
+    lu, piv, info = sla.lapack.dgetrf(mat, overwrite_a=True)
+    return (lu, piv) if info == 0 else None
+
+
+def _lu_apply(lu, b: np.ndarray) -> np.ndarray:
+    """``mat^-1 b`` from :func:`_lu_factor`'s factors (``getrs``); NaN if there are none."""
+    if lu is None:
+        return np.full_like(b, np.nan)
+    x, info = sla.lapack.dgetrs(lu[0], lu[1], b)
+    return x if info == 0 else np.full_like(b, np.nan)
 
 
 def _as_param(p, n_param: int) -> np.ndarray:
@@ -391,6 +411,9 @@ class PeriodicCollocation(CollocatedMonodromy):
         d0_eff[-1] += d0[0]
         r0 = ca.mtimes(z, ca.DM(d0_eff)) - h * f_node(z[:, -1], self.nu[0], p)
         self._f_res = ca.Function("colloc_res", [z, p], [r, r0], ["X", "p"], ["r", "r0"])
+        # The node-0 defect alone, for a result whose imposed residual the Newton
+        # iteration has already evaluated.
+        self._node0_kernel = Kernel(ca.Function("colloc_r0", [z, p], [r0]))
 
         a_map, ap_map = jac_map(z, nu_row, p)
         self._f_jac = ca.Function(
@@ -539,7 +562,7 @@ class PeriodicCollocation(CollocatedMonodromy):
         return np.vstack([np.asarray(r0).ravel(), np.asarray(r).T])
 
     # ------------------------------------------------------------------ solve
-    def solve(self, guess_x: np.ndarray, p=None) -> CollocationResult:
+    def solve(self, guess_x: np.ndarray, p=None, tol: float | None = None) -> CollocationResult:
         """Solve the collocation equations for the periodic orbit.
 
         Parameters
@@ -549,6 +572,10 @@ class PeriodicCollocation(CollocatedMonodromy):
             not periodic is made so by averaging its end points.
         p : array_like, shape (n_param,)
             Parameters.
+        tol : float, optional
+            Newton back end: the max-norm residual to stop at in this call, instead of
+            the ``tol`` option (e.g. looser for a coarse start that a finer grid
+            finishes). Ignored by IPOPT.
 
         Returns
         -------
@@ -562,16 +589,22 @@ class PeriodicCollocation(CollocatedMonodromy):
         zmat = self._unknowns(x)
         if not (np.all(np.isfinite(zmat)) and np.all(np.isfinite(p))):
             return self._result(zmat, p, "Invalid_Guess", False, 0, t0, evaluate=False)
+        r = None
         if self.solver == "newton":
-            zmat, status, success, iters = self._solve_newton(zmat, p)
+            zmat, r, status, success, iters = self._solve_newton(
+                zmat, p, self.options["tol"] if tol is None else float(tol))
         else:
             zmat, status, success, iters = self._solve_ipopt(zmat, p)
-        return self._result(zmat, p, status, success, iters, t0)
+        return self._result(zmat, p, status, success, iters, t0, r=r)
 
-    def _result(self, zmat, p, status, success, iters, t0, evaluate=True):
+    def _result(self, zmat, p, status, success, iters, t0, evaluate=True, r=None):
+        """The result at ``zmat``; ``r``: its imposed residual if already known (Newton)."""
         max_res = node0 = np.nan
         if evaluate and np.all(np.isfinite(zmat)):
-            r, r0 = self._res_kernel(zmat.T, p)
+            if r is None:
+                r, r0 = self._res_kernel(zmat.T, p)
+            else:
+                r0 = self._node0_kernel(zmat.T, p)
             max_res = float(np.max(np.abs(r)))
             node0 = float(np.max(np.abs(r0)))
             if not np.isfinite(max_res):
@@ -627,13 +660,24 @@ class PeriodicCollocation(CollocatedMonodromy):
                 return x
             stats["gmres_fallbacks"] = stats.get("gmres_fallbacks", 0) + 1
         stats["dense_factorizations"] = stats.get("dense_factorizations", 0) + 1
-        if self._second_order:
-            return self._solve_second_order(which, a_dense, b)
-        return _lu_solve(self._assemble(dmat, a_dense), b)
+        return self._factorize(which, a_dense)(b)
 
-    def _solve_second_order(self, which: str, a_dense: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """The dense solve for ``x = [q; v]``, ``A_k = [[0, I], [G_k, H_k]]``, on ``N nx / 2``
-        unknowns.
+    def _factorize(self, which: str, a_dense: np.ndarray):
+        """Dense LU of ``kron(dmat, I) - (T/2) blockdiag(A_k)``, as a solver ``b -> x``.
+
+        ``b`` is (N nx, nb). The factors are kept in the returned callable, so one
+        factorisation serves several right-hand sides, also later ones (the chord steps
+        of :meth:`_solve_newton`). Second-order models go through
+        :meth:`_factorize_second_order`. A singular matrix gives a solver returning NaN.
+        """
+        if self._second_order:
+            return self._factorize_second_order(which, a_dense)
+        lu = _lu_factor(self._assemble(self._dmat[which], a_dense))
+        return lambda b: _lu_apply(lu, b)
+
+    def _factorize_second_order(self, which: str, a_dense: np.ndarray):
+        """The dense solver for ``x = [q; v]``, ``A_k = [[0, I], [G_k, H_k]]``, on
+        ``N nx / 2`` unknowns.
 
         With ``Dk = kron(dmat, I)`` the ``q`` rows read ``Dk x_q - h x_v = b_q``: they give
         ``x_v = (Dk x_q - b_q) / h`` exactly, and the ``v`` rows become
@@ -657,23 +701,27 @@ class PeriodicCollocation(CollocatedMonodromy):
             m[ia, :, ia, :] += d2
         ik = np.arange(n)
         m[:, ik, :, ik] -= (h * h) * g
-        nb = b.shape[1]
-        bb = b.reshape(n, nx, nb)
-        bq, bv = bb[:, :n2], bb[:, n2:]
-        dbq = (dmat @ bq.reshape(n, n2 * nb)).reshape(n, n2, nb)
-        rhs = h * bv + dbq - h * (hh @ bq)  # (N, n2, nb)
-        xq = _lu_solve(m.reshape(n2 * n, n2 * n),
-                       rhs.transpose(1, 0, 2).reshape(n2 * n, nb))
-        out = np.empty((n, nx, nb))
-        out[:, :n2] = xq.reshape(n2, n, nb).transpose(1, 0, 2)
-        dxq = (dmat @ out[:, :n2].reshape(n, n2 * nb)).reshape(n, n2, nb)
-        out[:, n2:] = (dxq - bq) / h
-        return out.reshape(n * nx, nb)
+        lu = _lu_factor(m.reshape(n2 * n, n2 * n))
+
+        def solve(b: np.ndarray) -> np.ndarray:
+            nb = b.shape[1]
+            bb = b.reshape(n, nx, nb)
+            bq, bv = bb[:, :n2], bb[:, n2:]
+            dbq = (dmat @ bq.reshape(n, n2 * nb)).reshape(n, n2, nb)
+            rhs = h * bv + dbq - h * (hh @ bq)  # (N, n2, nb)
+            xq = _lu_apply(lu, rhs.transpose(1, 0, 2).reshape(n2 * n, nb))
+            out = np.empty((n, nx, nb))
+            out[:, :n2] = xq.reshape(n2, n, nb).transpose(1, 0, 2)
+            dxq = (dmat @ out[:, :n2].reshape(n, n2 * nb)).reshape(n, n2, nb)
+            out[:, n2:] = (dxq - bq) / h
+            return out.reshape(n * nx, nb)
+
+        return solve
 
     @property
     def dense_size(self) -> int:
         """Order of the matrix a dense linear solve factorises: ``N nx / 2`` for
-        second-order models (:meth:`_solve_second_order`), ``N nx`` otherwise."""
+        second-order models (:meth:`_factorize_second_order`), ``N nx`` otherwise."""
         return self.n * (self.nx // 2 if self._second_order else self.nx)
 
     @property
@@ -691,36 +739,58 @@ class PeriodicCollocation(CollocatedMonodromy):
             raise ValueError(f"linear solver must be 'auto', 'dense' or 'gmres', got {method!r}")
         return method
 
-    def _solve_newton(self, zmat, p):
+    def _solve_newton(self, zmat, p, tol):
         opt = self.options
         method = self._method(opt["linear_solver"])
         z = zmat.ravel().copy()
         shape = (self.n, self.nx)
         iters = 0
         stats = self._last_stats
+        # The factorised Newton matrix of the last full step, while chord steps may reuse
+        # it: in the quadratic range a factorisation costs several times a residual, and
+        # the chord step's contraction, about that of the step it was factorised for, is
+        # then still far below 1. The iteration converges to the same root.
+        chord = None
         # The residual at an accepted point is the line search's last one: the Jacobian
         # blocks are evaluated only when another step is taken.
         r = self._newton_residual(zmat, p)
         while True:
             rmax = np.max(np.abs(r))
             if not np.isfinite(rmax):
-                return z.reshape(shape), "Invalid_Number_Detected", False, iters
+                return z.reshape(shape), r, "Invalid_Number_Detected", False, iters
             if opt["verbose"]:
                 print(f"newton {iters:3d}  max|r| = {rmax:.3e}")
-            if rmax <= opt["tol"]:
-                return z.reshape(shape), "Solve_Succeeded", True, iters
+            if rmax <= tol:
+                return z.reshape(shape), r, "Solve_Succeeded", True, iters
             if iters >= opt["max_iter"]:
-                return z.reshape(shape), "Maximum_Iterations_Exceeded", False, iters
+                return z.reshape(shape), r, "Maximum_Iterations_Exceeded", False, iters
+            norm0 = np.linalg.norm(r)
+            if chord is not None:
+                z_try = z + chord(-r[:, None])[:, 0]
+                r_try = self._newton_residual(z_try.reshape(shape), p)
+                norm_try = np.linalg.norm(r_try)
+                if np.isfinite(norm_try) and norm_try <= opt["chord_contraction"] * norm0:
+                    iters += 1
+                    stats["chord_steps"] = stats.get("chord_steps", 0) + 1
+                    z, r = z_try, r_try
+                    continue
+                stats["chord_rejections"] = stats.get("chord_rejections", 0) + 1
+                chord = None
             a = self._a_blocks_kernel(z.reshape(shape).T, p)
             if not np.all(np.isfinite(a)):
-                return z.reshape(shape), "Invalid_Number_Detected", False, iters
-            norm0 = np.linalg.norm(r)
-            # Inexact Newton forcing term min(1e-4, ||r||) keeps quadratic convergence;
-            # the floor is far below tol so the last step is as good as an exact one.
-            ltol = np.array([max(min(1e-4, norm0) * norm0, 1e-3 * opt["tol"])])
-            dz = self._linear_solve("per", a, -r[:, None], ltol, method, stats)[:, 0]
+                return z.reshape(shape), r, "Invalid_Number_Detected", False, iters
+            if method == "dense":
+                stats["dense_factorizations"] = stats.get("dense_factorizations", 0) + 1
+                solver = self._factorize("per", a)
+                dz = solver(-r[:, None])[:, 0]
+            else:
+                # Inexact Newton forcing term min(1e-4, ||r||) keeps quadratic
+                # convergence; the floor is far below tol so the last step is as good
+                # as an exact one.
+                ltol = np.array([max(min(1e-4, norm0) * norm0, 1e-3 * tol)])
+                dz = self._linear_solve("per", a, -r[:, None], ltol, method, stats)[:, 0]
             if not np.all(np.isfinite(dz)):
-                return z.reshape(shape), "Singular_Jacobian", False, iters
+                return z.reshape(shape), r, "Singular_Jacobian", False, iters
             iters += 1
             # Backtracking on ||r||_2 (Armijo): the Newton direction is a descent direction.
             alpha = 1.0
@@ -737,15 +807,18 @@ class PeriodicCollocation(CollocatedMonodromy):
                 # No decrease along the Newton direction: converged to round-off if the
                 # residual is already small, else a genuine failure.
                 if rmax <= opt["acceptable_tol"]:
-                    return z.reshape(shape), "Solved_To_Acceptable_Level", True, iters
-                return z.reshape(shape), "Line_Search_Failed", False, iters
+                    return z.reshape(shape), r, "Solved_To_Acceptable_Level", True, iters
+                return z.reshape(shape), r, "Line_Search_Failed", False, iters
             z, r = z_try, r_try
+            if (method == "dense" and alpha == 1.0
+                    and norm_try <= opt["chord_contraction"] * norm0):
+                chord = solver
             if alpha == 1.0 and np.max(np.abs(dz)) <= opt["step_tol"] * (1 + np.max(np.abs(z))):
                 rmax = np.max(np.abs(r_try))
-                if rmax <= opt["tol"]:
-                    return z.reshape(shape), "Solve_Succeeded", True, iters
+                if rmax <= tol:
+                    return z.reshape(shape), r, "Solve_Succeeded", True, iters
                 if rmax <= opt["acceptable_tol"]:
-                    return z.reshape(shape), "Solved_To_Acceptable_Level", True, iters
+                    return z.reshape(shape), r, "Solved_To_Acceptable_Level", True, iters
 
     # ------------------------------------------------------------------ monodromy
     def monodromy(self, x_nodes: np.ndarray, p=None, method: str = "auto",
