@@ -10,7 +10,15 @@ import tetherocp
 from tests.conftest import PROBLEMS, SOLUTIONS
 from tetherocp.cli import main
 from tetherocp.periodic.family import family_parameters
-from tetherocp.periodic.orbit import SolveError, collocation_for, load, solve
+from tetherocp.periodic.orbit import (
+    COARSE_NODES,
+    COARSE_TOL,
+    SolveError,
+    _prolongation,
+    collocation_for,
+    load,
+    solve,
+)
 
 # Requirement: integrating a stored orbit from x(0) over one period at 1e-12 returns
 # to x(0) within 1e-9 (dumbbell) and 1e-7 (flexible n = 8). The orbits are unstable
@@ -40,6 +48,29 @@ def test_fresh_solve_matches_the_committed_file(stem):
     # difference is solver round-off amplified by the conditioning of the collocation
     # Jacobian (~1e4 here): 1e-8 rad leaves ample room and catches any real change.
     np.testing.assert_allclose(fresh.x, stored.x, atol=1e-8)
+
+
+def test_fresh_dumbbell_solves_match_the_files_to_round_off():
+    # The stored orbits are the roots of the same collocation equations: a fresh solve
+    # (coarse start, chord steps) agrees with them to round-off, states and multipliers.
+    for stem in ("dumbbell_i45_eps1.5", "dumbbell_i25_eps1.2_var"):
+        stored = load(SOLUTIONS / f"{stem}.h5")
+        fresh = solve(tetherocp.load_problem(PROBLEMS / f"{stem}.toml"),
+                      nodes=stored.nodes - 1, stability=("collocation",))
+        np.testing.assert_allclose(fresh.x, stored.x, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(np.sort_complex(fresh.multipliers),
+                                   np.sort_complex(stored.stability["collocation"].multipliers),
+                                   rtol=0, atol=1e-10)
+
+
+def test_coarse_start_prolongation_is_the_result_interpolant():
+    problem = tetherocp.load_problem(PROBLEMS / "dumbbell_i25_eps1.2_var.toml")
+    coarse, fine = collocation_for(problem, COARSE_NODES), collocation_for(problem, 150)
+    res = coarse.solve(np.zeros((COARSE_NODES + 1, 4)), family_parameters(problem),
+                       tol=COARSE_TOL)
+    assert res.success and res.max_residual <= COARSE_TOL
+    np.testing.assert_array_equal(_prolongation(coarse, fine) @ res.x,
+                                  res.interpolate(fine.nu))
 
 
 def test_coarse_start_reaches_the_orbit_of_newton_on_n_alone():

@@ -19,6 +19,7 @@ import h5py
 import numpy as np
 
 from tetherocp.collocation.floquet import floquet_multipliers, monodromy_by_integration
+from tetherocp.collocation.lgl import interpolation_matrix
 from tetherocp.collocation.transcription import CollocationResult, PeriodicCollocation
 from tetherocp.constants import NODES_RANGE
 from tetherocp.io import FileFormatError, atomic_h5, ipopt_version, open_h5, read_array
@@ -35,6 +36,15 @@ _COLLOCATIONS: dict[tuple, PeriodicCollocation] = {}
 #: quadratic range (1-2 steps instead of 4-6). Measured at N = 150: 30 and 40 left 2-3
 #: fine steps, 60 one or two, for the dumbbell and the n = 4 and n = 8 flexible orbits.
 COARSE_NODES = 60
+#: Max-norm residual the coarse start stops at: the fine grid finishes the solve, and the
+#: coarse orbit's interpolation error (a fine-grid residual of about 1e-5 for the
+#: dumbbell at N = 150) dominates the coarse iteration's error below this level, so the
+#: fine iteration takes as many steps as from a fully converged coarse orbit.
+COARSE_TOL = 1e-6
+
+#: Interpolation matrices from the coarse start's nodes to a solve's, by (coarse, fine)
+#: degree: computing one costs about as much as a coarse Newton step.
+_PROLONGATIONS: dict[tuple[int, int], np.ndarray] = {}
 
 
 class SolveError(RuntimeError):
@@ -183,6 +193,16 @@ def collocation_for(problem: Problem, nodes: int, solver: str | None = None) -> 
     return _COLLOCATIONS[key]
 
 
+def _prolongation(coarse: PeriodicCollocation, fine: PeriodicCollocation) -> np.ndarray:
+    """The (cached) matrix of :meth:`CollocationResult.interpolate` from ``coarse``'s nodes
+    to ``fine``'s: the same interpolant, the same numbers."""
+    key = (coarse.n, fine.n)
+    if key not in _PROLONGATIONS:
+        tau_eval = 2.0 * np.mod(fine.nu, coarse.period) / coarse.period - 1.0
+        _PROLONGATIONS[key] = interpolation_matrix(coarse.grid.tau, tau_eval)
+    return _PROLONGATIONS[key]
+
+
 def _guess_states(problem: Problem, colloc: PeriodicCollocation, guess) -> np.ndarray | None:
     """Guess at the collocation nodes from None, an orbit, a file, or an array."""
     nx = 4 * problem.params.segments
@@ -248,10 +268,10 @@ def solve(problem: Problem, nodes: int = 150, guess=None, solver: str | None = N
     result, iterations = None, 0
     if x_guess is None and nodes > COARSE_NODES:
         coarse = collocation_for(problem, COARSE_NODES, solver)
-        start_coarse = coarse.solve(np.zeros((COARSE_NODES + 1, nx)), p)
+        start_coarse = coarse.solve(np.zeros((COARSE_NODES + 1, nx)), p, tol=COARSE_TOL)
         iterations += start_coarse.iterations
         if start_coarse.success:
-            result = colloc.solve(start_coarse.interpolate(colloc.nu), p)
+            result = colloc.solve(_prolongation(coarse, colloc) @ start_coarse.x, p)
             iterations += result.iterations
     if result is None or not result.success:
         result = colloc.solve(x_guess if x_guess is not None else np.zeros((nodes + 1, nx)), p)
