@@ -17,6 +17,7 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
 from tests.conftest import PROBLEMS
+from tetherocp.codegen.compile import find_compiler
 from tetherocp.collocation import (
     PeriodicCollocation,
     floquet_exponents,
@@ -489,6 +490,25 @@ def test_chord_steps_reach_the_newton_root():
     assert chord.stats["chord_steps"] >= 1
     assert chord.stats["dense_factorizations"] < plain.stats["dense_factorizations"]
     np.testing.assert_allclose(chord.x, plain.x, rtol=0, atol=1e-11)
+
+
+@pytest.mark.skipif(find_compiler() is None, reason="no C compiler on this machine")
+def test_newton_kernels_compiled_and_vm_agree():
+    # Small dense models run the Newton's f and A in C (kernel cache), others in the VM;
+    # both evaluate the same Functions, so the iterations and the orbit agree.
+    rhs = duffing()
+    res = {}
+    for backend in ("c", "vm"):
+        pc = PeriodicCollocation(rhs, 2, nodes=60, n_param=1, backend=backend)
+        kind = pc._a_blocks_kernel.function.class_name()
+        assert kind == ("External" if backend == "c" else "MXFunction")
+        res[backend] = pc.solve(np.zeros(2), [F_D])
+    assert res["c"].success and res["c"].iterations == res["vm"].iterations
+    np.testing.assert_allclose(res["c"].x, res["vm"].x, rtol=0, atol=1e-13)
+    # GMRES (large systems) keeps the VM.
+    pc = PeriodicCollocation(rhs, 2, nodes=60, n_param=1, backend="c",
+                             options={"linear_solver": "gmres"})
+    assert pc._a_blocks_kernel.function.class_name() == "MXFunction"
 
 
 def test_solve_tolerance_per_call_and_reported_residual():

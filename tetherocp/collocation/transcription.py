@@ -87,8 +87,10 @@ Two back ends solve the square system:
     Option ``linear_solver``: ``"auto"`` (LU when the matrix it factorises has order
     at most :data:`DENSE_MAX`, else GMRES), ``"dense"``, ``"gmres"``. The residual and
     the Jacobian blocks are evaluated through preallocated buffers
-    (:class:`~tetherocp.codegen.kernel.Kernel`), and a step's Jacobian only when the
-    line search's last residual (that of the new point) is not yet converged.
+    (:class:`~tetherocp.codegen.kernel.Kernel`; for small models on the dense path
+    compiled to C, see ``backend`` of :class:`PeriodicCollocation`), and a step's
+    Jacobian only when the line search's last residual (that of the new point) is not
+    yet converged.
 """
 
 from __future__ import annotations
@@ -101,6 +103,7 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sps
 
+from tetherocp.codegen.compile import select
 from tetherocp.codegen.kernel import Kernel
 from tetherocp.collocation.krylov import _gmres, _KronSumPreconditioner
 from tetherocp.collocation.lgl import barycentric_interpolate, lgl
@@ -155,6 +158,12 @@ NEWTON_DEFAULTS: dict = {
 #: against GMRES): dumbbell N = 250 (order 500) 29 / 40, N = 350 (700) 68 / 70; flexible
 #: n = 4 N = 40 (320) 12 / 14, N = 60 (480) 27 / 20; n = 8 N = 30 (480) 22 / 15.
 DENSE_MAX = 500
+
+#: Largest per-node Jacobian Function (instructions) whose Newton kernels are compiled
+#: (``backend``): the compile time grows with it, the saving only with the calls. The
+#: dumbbell's has 147 (0.3 s to compile, then cached; 0.3 ms saved per N = 150 solve),
+#: the flexible n = 8 tether's 13803 (3.7 s; its solves take GMRES and the VM anyway).
+COMPILE_MAX_INSTRUCTIONS = 2000
 
 
 
@@ -282,6 +291,14 @@ class PeriodicCollocation(CollocatedMonodromy):
         ``{"max_iter": 5, "print_level": 5}``) override :data:`IPOPT_DEFAULTS`; a key
         containing a dot (e.g. ``"ipopt.linear_solver"``) is passed to ``casadi.nlpsol``
         verbatim. For ``"newton"``: keys of :data:`NEWTON_DEFAULTS`.
+    backend : {"auto", "c", "vm"}, optional
+        Where the Newton iteration's residual and Jacobian-block Functions run when its
+        linear solves are dense and the model is small (per-node Jacobian of at most
+        :data:`COMPILE_MAX_INSTRUCTIONS` instructions): compiled to C through the kernel
+        cache (``"auto"``: when a compiler is found) or in CasADi's VM. There the two
+        evaluations cost a sizeable part of a step (dumbbell, N = 60, VM: 0.05 ms of a
+        0.19 ms step; C: 0.01 ms). Otherwise (GMRES, large models, IPOPT) they run in the
+        VM.
 
     Attributes
     ----------
@@ -306,6 +323,7 @@ class PeriodicCollocation(CollocatedMonodromy):
         n_param: int = 0,
         solver: str = "newton",
         options: dict | None = None,
+        backend: str = "auto",
     ):
         if solver not in ("ipopt", "newton"):
             raise ValueError(f"solver must be 'ipopt' or 'newton', got {solver!r}")
@@ -346,6 +364,7 @@ class PeriodicCollocation(CollocatedMonodromy):
         self.last_monodromy_stats: dict = {}
         self._a_kernel: Kernel | None = None  # f and A at one point (built on first use)
         self._segment_scheme = lobatto_integration_matrix(SEGMENT_DEGREE)
+        self.backend = backend
         self.n_builds = 0
         self.nlpsol = None
         self._build()
@@ -425,9 +444,14 @@ class PeriodicCollocation(CollocatedMonodromy):
         # forms D X with BLAS: the virtual machine's dense product with the constant D
         # (N^2 nx multiply-adds) took 3/4 of the residual's time at N = 150.
         self._res_kernel = Kernel(self._f_res)
-        self._f_nodes_kernel = Kernel(ca.Function("colloc_f_nodes", [z, p], [fz]))
-        self._a_blocks_kernel = Kernel(ca.Function("colloc_a_blocks", [z, p],
-                                                   [ca.densify(a_map)]))
+        newton = {"f": ca.Function("colloc_f_nodes", [z, p], [fz]),
+                  "a": ca.Function("colloc_a_blocks", [z, p], [ca.densify(a_map)])}
+        if (self.solver == "newton" and self.backend != "vm"
+                and self._method(self.options["linear_solver"]) == "dense"
+                and jac_node.n_instructions() <= COMPILE_MAX_INSTRUCTIONS):
+            newton = select(newton, self.backend, name="colloc_newton")
+        self._f_nodes_kernel = Kernel(newton["f"])
+        self._a_blocks_kernel = Kernel(newton["a"])
         self._f_node = f_node
         self._jac_node = jac_node
         if self.solver == "ipopt":
