@@ -10,10 +10,12 @@ one process, and every orbit is judged the same way: its start point is integrat
 one period with CVODES at rtol = atol = 1e-12 (:func:`tetherocp.models.propagate`) and
 the table shows ``max |x(2 pi) - x(0)|``. Peers get their best configuration: the
 ``solve_bvp`` right-hand side and its exact Jacobian are one mapped CasADi Function over
-the mesh, evaluated through preallocated buffers (:class:`tetherocp.codegen.Kernel`),
-its tolerance and initial mesh are scanned (:data:`BVP_TOLS` x :data:`BVP_MESHES`) and
-the goal compares against the fastest run as accurate as LGL's; shooting uses the
-accurate propagator directly. Every method starts from the equilibrium (zero state).
+the mesh, evaluated through preallocated buffers (:class:`tetherocp.codegen.Kernel`), kept
+across runs and compiled to C under the rule LGL's Newton kernels follow (small models,
+:data:`~tetherocp.collocation.transcription.COMPILE_MAX_INSTRUCTIONS`), its tolerance
+and initial mesh are scanned (:data:`BVP_TOLS` x :data:`BVP_MESHES`) and the goal
+compares against the fastest run as accurate as LGL's; shooting uses the accurate
+propagator directly. Every method starts from the equilibrium (zero state).
 Quick runs are timed as the best of :data:`QUICK_REPEAT` (for every method alike); wall
 and CPU seconds are both printed because the machine may be shared (wall > CPU then).
 
@@ -37,8 +39,9 @@ from scipy.integrate import solve_bvp
 from scipy.optimize import root
 
 import tetherocp
-from tetherocp.codegen.kernel import Kernel
+from tetherocp.codegen.kernel import Kernel, kernel_for
 from tetherocp.collocation.floquet import floquet_multipliers, monodromy_by_integration
+from tetherocp.collocation.transcription import COMPILE_MAX_INSTRUCTIONS
 from tetherocp.models import propagate
 from tetherocp.periodic import orbit as orbit_api
 from tetherocp.periodic.family import family_parameters
@@ -80,8 +83,18 @@ def periodicity_residual(problem, x0) -> float:
     return float(np.max(np.abs(xs[-1] - xs[0])))
 
 
+#: The ``solve_bvp`` callbacks by (problem, mesh size), kept across runs as LGL's
+#: collocations are (solve_bvp's mesh size changes as it refines).
+_BVP_KERNELS: dict[tuple[str, int], Kernel] = {}
+
+
 class BvpModel:
-    """``solve_bvp`` callbacks for a problem: f and df/dx mapped over the mesh."""
+    """``solve_bvp`` callbacks for a problem: f and df/dx mapped over the mesh.
+
+    The mapped Functions run in C when LGL's Newton kernels of the problem do (the same
+    back end for both: compiled for small models, see
+    :data:`~tetherocp.collocation.transcription.COMPILE_MAX_INSTRUCTIONS`).
+    """
 
     def __init__(self, problem):
         model, law = problem.model, problem.current
@@ -89,15 +102,18 @@ class BvpModel:
         x = ca.SX.sym("x", self.nx)
         nu = ca.SX.sym("nu")
         f = model.rhs(x, nu, law.expression(nu))
-        self.fj = ca.Function("f_jac", [x, nu], [f, ca.densify(ca.jacobian(f, x))])
-        self.kernels: dict[int, Kernel] = {}
+        jac = ca.jacobian(f, x)
+        self.fj = ca.Function("f_jac", [x, nu], [f, ca.densify(jac)])
+        self.name = problem.name
+        small = ca.Function("df_dx", [x, nu], [jac]).n_instructions() <= COMPILE_MAX_INSTRUCTIONS
+        self.backend = "auto" if small else "vm"
         self.nfev = 0
 
     def _eval(self, t, y):
-        m = t.size
-        if m not in self.kernels:  # solve_bvp's mesh size changes as it refines
-            self.kernels[m] = Kernel(self.fj.map(m))
-        return self.kernels[m](y, t[None, :])
+        key = (self.name, t.size)
+        if key not in _BVP_KERNELS:
+            _BVP_KERNELS[key] = kernel_for(self.fj.map(t.size), self.backend)
+        return _BVP_KERNELS[key](y, t[None, :])
 
     def fun(self, t, y):
         self.nfev += 1
