@@ -35,6 +35,8 @@ _COLLOCATIONS: dict[tuple, PeriodicCollocation] = {}
 #: its orbit, interpolated to the requested nodes, is within the fine Newton iteration's
 #: quadratic range (1-2 steps instead of 4-6). Measured at N = 150: 30 and 40 left 2-3
 #: fine steps, 60 one or two, for the dumbbell and the n = 4 and n = 8 flexible orbits.
+#: With chord steps (dumbbell): 30 and 40 leave one factorisation and 2 / 1 chord steps,
+#: 60 one Newton step; the whole solve takes the same time within 0.2 ms.
 COARSE_NODES = 60
 #: Max-norm residual the coarse start stops at: the fine grid finishes the solve, and the
 #: coarse orbit's interpolation error (a fine-grid residual of about 1e-5 for the
