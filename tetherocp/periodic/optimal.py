@@ -87,8 +87,10 @@ The dynamics rows carry an assembled exact Jacobian, ``kron(D_per, I) − (dν/d
 blockdiag(A_k)`` for the states and ``−(dν/dτ) diag(∂f/∂u) kron(B, 1)`` for the current
 parameters (B: the basis at the nodes), through CasADi's ``custom_jacobian`` like the orbit
 solver's IPOPT back end: the dense (or block-banded) D would otherwise cost one AD sweep
-per unknown. The Lagrangian Hessian is CasADi's AD of that Jacobian and of the other
-(node-separable) constraints.
+per unknown. The Lagrangian Hessian is assembled too (IPOPT's ``hess_lag``): its
+second-order terms are node-separable, so it is one SX Hessian per node of the dynamics and
+path terms, chained through u = B c (``_Transcription._hessian``). It equals CasADi's AD
+of the whole NLP (tested), which cost about two thirds of the n = 8 optimum's time.
 """
 
 from __future__ import annotations
@@ -537,16 +539,18 @@ class _Transcription:
         ℓ_k = −h λ_dyn,kᵀ f_k + μ_kᵀ path_k, the Hessian is blockdiag_k ∇²_xx ℓ_k for
         the states, and ∇²_xu ℓ_k, ∇²_uu ℓ_k chained through u = B c for the current
         parameters; the epigraph variable s enters linearly. CasADi's own AD of the
-        assembled Jacobian gives the same matrix (tested) at several times the cost.
+        NLP gives the same matrix (tested).
         """
         nx, n, nc = self.nx, self.n, self.nc
         xs, ns, us = node_syms
         lam = ca.SX.sym("lam", nx)
         mu = ca.SX.sym("mu", len(outputs))
         ell = -h * ca.dot(lam, f) + ca.dot(mu, ca.vertcat(*outputs))
-        hs = ca.densify(ca.hessian(ell, ca.vertcat(xs, us))[0])
-        node = ca.Function("opt_hess_node", [xs, ns, us, lam, mu],
-                           [hs[:nx, :nx], hs[:nx, nx], hs[nx, nx]])
+        hs = ca.hessian(ell, ca.vertcat(xs, us))[0]
+        # The structural zeros of the node Hessian stay out of the KKT matrix (a denser
+        # pattern only adds fill to its factorisation).
+        blocks = (hs[:nx, :nx], hs[:nx, nx], ca.densify(hs[nx, nx]))
+        node = ca.Function("opt_hess_node", [xs, ns, us, lam, mu], list(blocks))
         node_map = node.map("opt_hess_map", "serial", n, [], [])
 
         w = ca.MX.sym("w", nw)
@@ -560,8 +564,10 @@ class _Transcription:
         wc = w[nx * n: nx * n + nc]
         hxx, hxu, huu = node_map(ca.reshape(w[: nx * n], nx, n), nu_row, ca.mtimes(bm, wc).T,
                                  ca.reshape(lam_g[: nx * n], nx, n), mu_w)
-        h_zz = ca.MX(ca.diagcat(*([ca.Sparsity.dense(nx, nx)] * n)), ca.vec(hxx))
-        h_zu = ca.MX(ca.diagcat(*([ca.Sparsity.dense(nx, 1)] * n)), ca.vec(hxu))
+        # A mapped output is the node blocks side by side: its nonzeros, block after block,
+        # are those of the block diagonal.
+        h_zz = ca.MX(ca.diagcat(*([blocks[0].sparsity()] * n)), hxx.nz[:])
+        h_zu = ca.MX(ca.diagcat(*([blocks[1].sparsity()] * n)), hxu.nz[:])
         h_zc = ca.mtimes(h_zu, bm)
         h_cc = ca.mtimes(bm.T, ca.mtimes(ca.diag(huu.T), bm))
         ne = nw - nx * n - nc
