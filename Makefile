@@ -43,6 +43,7 @@ solutions: $(STAMP)
 	@for s in $(SOLUTIONS); do \
 	  $(CLI) periodic problems/$$s.toml -o solutions/$$s.h5 || exit 1; \
 	done
+	$(CLI) optimize problems/optimize_dumbbell_fig8.toml -o solutions/optimal_dumbbell_fig8.h5
 
 ## reproduce: every experiment of the paper; writes report/ (about half an hour)
 reproduce: $(STAMP)
