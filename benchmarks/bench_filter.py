@@ -269,7 +269,7 @@ def bench_flexible(repeat: int):
     x = exp.x_est0
     S = exp.s0
     p = np.array([0.0, 5.0])
-    y = np.asarray(exp.ukf.h(x, p)).ravel()
+    y = np.asarray(exp.ukf.h(x, np.zeros(exp.ukf.h.size1_in(1)), p)).ravel()  # noise-free
     with tempfile.TemporaryDirectory() as cold:
         old = os.environ.get("TETHEROCP_CACHE")
         os.environ["TETHEROCP_CACHE"] = cold

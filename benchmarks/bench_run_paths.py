@@ -59,7 +59,8 @@ def median_of(fn, repeat: int) -> float:
 
 
 def loop_per_orbit(path: Path, orbits: float, repeat: int) -> float:
-    """Wall time of :func:`tetherocp.simulation.run` alone, s per orbit (median)."""
+    """Wall time of :func:`tetherocp.simulation.run` alone (its set-up included: the chunk
+    Functions built and their libraries loaded from the cache), s per orbit (median)."""
     from tetherocp.scenario import load_scenario
     from tetherocp.simulation import build_experiment, run
 
@@ -158,8 +159,13 @@ def main(argv=None) -> int:
                 subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
                                 str(tmp / "old")], capture_output=True)
         loop6 = loop_per_orbit(PROBLEMS / "estimate_dumbbell_fig6.toml", 5.0, args.repeat)
+        loop6_long = loop_per_orbit(PROBLEMS / "estimate_dumbbell_fig6.toml",
+                                    5.0 if args.quick else 20.0, args.repeat)
         fpy = filterpy_per_orbit(1.0 if args.quick else 2.0)
-        rows.append(("[now] Fig. 6 loop alone (simulation.run), per orbit", loop6, "s"))
+        rows.append(("[now] Fig. 6 loop alone (simulation.run, set-up included), per orbit",
+                     loop6, "s"))
+        rows.append((f"[now] the same over {5.0 if args.quick else 20.0:g} orbits, per orbit",
+                     loop6_long, "s"))
         rows.append(("FilterPy UKF alone (predict + update), per orbit", fpy, "s"))
         for label, t, same in predict_times(args.repeat):
             rows.append((f"n = 8 predict, {label}{'' if same else ' (other bits)'}",
@@ -173,8 +179,8 @@ def main(argv=None) -> int:
     print(f"{head:<72}{'value':>12}")
     for label, value, unit in rows:
         print(f"{label:<72}{value:>10.4g} {unit}")
-    print(f"Fig. 6: loop vs FilterPy {fpy / loop6:.0f}x; whole command vs FilterPy "
-          f"{fpy / rows[2][1]:.1f}x")
+    print(f"Fig. 6: loop vs FilterPy {fpy / loop6:.0f}x (5 orbits), {fpy / loop6_long:.0f}x "
+          f"(longer run); whole command vs FilterPy {fpy / rows[2][1]:.1f}x")
     return 0
 
 
