@@ -23,6 +23,15 @@ REFERENCE = Path(__file__).resolve().parent / "data" / "loop_reference.npz"
 BACKENDS = ["vm", "c"] if find_compiler() is not None else ["vm"]
 
 
+def assert_same_arrays(got: dict, want: dict, name: str) -> None:
+    """Every array of ``got`` equal to the one of ``want`` bit for bit."""
+    for key, value in got.items():
+        if value.dtype.kind == "f":
+            np.testing.assert_array_equal(value, want[key], err_msg=f"{name}: {key}")
+        else:
+            assert value.tolist() == want[key].tolist(), f"{name}: {key}"
+
+
 @pytest.fixture(scope="module")
 def reference():
     with np.load(REFERENCE) as data:
@@ -42,12 +51,7 @@ def test_run_equals_recorded_loop(reference, name, backend):
         pytest.skip("the flexible n = 8 filter in the VM: covered by the C run and the "
                     "VM = C tests")
     got = arrays_of(run(build_experiment(scenario_of(name)), backend=backend))
-    for key, value in got.items():
-        want = reference[f"{name}/{key}"]
-        if value.dtype.kind == "f":
-            np.testing.assert_array_equal(value, want, err_msg=f"{name}: {key}")
-        else:
-            assert value.tolist() == want.tolist(), f"{name}: {key}"
+    assert_same_arrays(got, {key: reference[f"{name}/{key}"] for key in got}, name)
 
 
 #: Filtered runs, with closed-loop chunks short enough that these runs take several, and
@@ -69,12 +73,7 @@ def test_closed_loop_chunks_equal_recorded_loop(reference, name, monkeypatch):
                         lambda self, k0: used.append(closed(self, k0)) or used[-1])
     got = arrays_of(run(build_experiment(scenario_of(name)), backend=BACKENDS[-1]))
     assert len(used) >= (1 if name == "diverged_truth" else 3)
-    for key, value in got.items():
-        want = reference[f"{name}/{key}"]
-        if value.dtype.kind == "f":
-            np.testing.assert_array_equal(value, want, err_msg=f"{name}: {key}")
-        else:
-            assert value.tolist() == want.tolist(), f"{name}: {key}"
+    assert_same_arrays(got, {key: reference[f"{name}/{key}"] for key in got}, name)
 
 
 def test_closed_loop_chunks_replay_rejected_truth_steps(monkeypatch):
@@ -100,5 +99,4 @@ def test_closed_loop_chunks_replay_rejected_truth_steps(monkeypatch):
     assert (exp.truth.steps_taken, exp.truth.steps_rejected) == \
         (exp_ref.truth.steps_taken, exp_ref.truth.steps_rejected)
     assert (got.update_count, got.fallback_count) == (want.update_count, want.fallback_count)
-    for key, value in arrays_of(got).items():
-        np.testing.assert_array_equal(value, arrays_of(want)[key], err_msg=key)
+    assert_same_arrays(arrays_of(got), arrays_of(want), "replayed")
