@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import get_lapack_funcs
 
-from tetherocp.codegen import Backend
-from tetherocp.codegen.kernel import kernel_for
+from tetherocp.codegen import Backend, select
+from tetherocp.codegen.kernel import Kernel
 from tetherocp.estimation import NonFiniteFilterError
 from tetherocp.simulation.angles import align_aliases
 from tetherocp.simulation.experiment import Experiment
@@ -255,9 +255,28 @@ class _Loop:
         self.chunk = me if exp.mode == "filtered" else me * max(1, round(CHUNK_STEPS / me))
         self.n_meas = self.chunk // me
         ny, nx_f = exp.ukf.ny, exp.filter_model.nx
-        self.measure = kernel_for(exp.truth_model.measure.map(
-            f"{exp.truth_model.measure.name()}_x{self.n_meas}", "serial", self.n_meas, [], []),
-            backend)
+        # Every Function the run calls, compiled (for C) into one library: the chunk
+        # Functions call the same filter and truth steps, whose code is then built once.
+        functions = {"measure": exp.truth_model.measure.map(
+            f"{exp.truth_model.measure.name()}_x{self.n_meas}", "serial", self.n_meas, [], [])}
+        if exp.truth is not None and exp.truth.method == "dop853":
+            ctrl = exp.controller.function if self.feedback_on_truth else None
+            functions["truth"] = truth_steps_function(exp.truth, self.chunk, ctrl)
+        if self.feedback_on_truth:
+            functions["controller"] = exp.controller.function
+        if self.filtering:
+            functions["filter"] = filter_steps_function(exp, self.chunk)
+        if exp.mode == "filtered" and "truth" in functions:
+            self.closed_steps = me * max(1, round(CLOSED_CHUNK_STEPS / nx_f / me))
+            functions["closed"] = closed_steps_function(exp, self.closed_steps)
+        last = list(functions.values())[-1]  # the most specific: names the library
+        kernels = {label: Kernel(f) for label, f in
+                   select(functions, backend, name=f"{last.name()}_run").items()}
+        self.measure = kernels["measure"]
+        self.truth_chunk = kernels.get("truth")
+        self.controller = kernels.get("controller")
+        self.filter = kernels.get("filter")
+        self.closed = kernels.get("closed")
         self.noise_std = np.diag(exp.sqrt_r)
         # The reference law at every step, from the law's own Function (its operations are
         # those of the law evaluated at a float).
@@ -270,19 +289,6 @@ class _Loop:
         if exp.truth is not None:
             exp.truth.backend = backend
         self.truth = exp.truth
-        self.truth_chunk = None
-        if exp.truth is not None and exp.truth.method == "dop853":
-            ctrl = exp.controller.function if self.feedback_on_truth else None
-            self.truth_chunk = kernel_for(truth_steps_function(exp.truth, self.chunk, ctrl),
-                                          backend)
-        self.controller = (kernel_for(exp.controller.function, backend)
-                           if self.feedback_on_truth else None)
-        self.filter = kernel_for(filter_steps_function(exp, self.chunk), backend) \
-            if self.filtering else None
-        self.closed = None
-        if exp.mode == "filtered" and self.truth_chunk is not None:
-            self.closed_steps = me * max(1, round(CLOSED_CHUNK_STEPS / nx_f / me))
-            self.closed = kernel_for(closed_steps_function(exp, self.closed_steps), backend)
         # A repeated reference is interpolated chunk by chunk: one matrix for the whole run
         # would hold steps x nodes entries (150 MB for 20 dumbbell orbits).
         self.repeated = exp.reference if exp.truth is None else None
