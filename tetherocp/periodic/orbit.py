@@ -10,6 +10,7 @@ in a self-describing HDF5 file (README, "HDF5 format").
 from __future__ import annotations
 
 import contextlib
+import functools
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
@@ -154,7 +155,15 @@ class PeriodicOrbit:
         from tetherocp.collocation.lgl import barycentric_interpolate
 
         nu = np.mod(np.atleast_1d(np.asarray(nu, dtype=float)), PERIOD)
-        return barycentric_interpolate(self.tau, self.x, nu / np.pi - 1.0)
+        return barycentric_interpolate(self.tau, self.x, nu / np.pi - 1.0, self._weights)
+
+    @functools.cached_property
+    def _weights(self) -> np.ndarray:
+        """Barycentric weights of the nodes, computed once: a run interpolating the orbit
+        chunk by chunk would otherwise recompute them (O(N²)) at every chunk."""
+        from tetherocp.collocation.lgl import barycentric_weights
+
+        return barycentric_weights(self.tau)
 
     def amplitudes_deg(self) -> dict[str, float]:
         """Peak in-plane and out-of-plane libration angles of the tip line, deg."""

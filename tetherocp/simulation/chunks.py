@@ -26,8 +26,9 @@ Three chunk Functions:
     :meth:`tetherocp.simulation.truth.TruthStepper.whole_step_ready`); the loop checks
     each step's error and falls back to the adaptive loop from the first rejected one.
 
-Both come as a :class:`~tetherocp.codegen.StructuredFunction`: the graph over the
-expanded (SX) per-step Functions for the VM, the graph over their codegen forms for C.
+Each comes as a :class:`~tetherocp.codegen.StructuredFunction`: the graph over the
+expanded (SX) per-step Functions for the VM, the graph over their codegen forms for C;
+a run on a known back end builds only the form it calls (``forms``).
 """
 
 from __future__ import annotations
@@ -122,9 +123,11 @@ def _mapaccum(step: ca.Function, name: str, steps: int, n_acc: int, names_in, na
               repeated: tuple[int, ...] = ()) -> ca.Function:
     """``steps`` calls of ``step`` with the first ``n_acc`` outputs fed back as inputs.
 
-    The inputs listed in ``repeated`` are given once and used at every step.
+    The inputs listed in ``repeated`` are given once and used at every step. Long chunks
+    are built as a chain of shorter chains (:func:`_nested_mapaccum`): the same calls in
+    the same order, so the same numbers.
     """
-    acc = step.mapaccum(f"{name}_acc", steps, n_acc)
+    acc = _nested_mapaccum(step, f"{name}_acc", steps, n_acc)
     args = []
     for i in range(step.n_in()):
         n1, n2 = step.size1_in(i), step.size2_in(i)
@@ -136,7 +139,55 @@ def _mapaccum(step: ca.Function, name: str, steps: int, n_acc: int, names_in, na
     return ca.Function(name, args, acc(*call), names_in, names_out)
 
 
-def filter_steps_function(experiment, steps: int, name: str | None = None) -> ca.Function:
+#: What a chunk builder returns for each ``forms``: both forms (a StructuredFunction
+#: that runs in the VM and is generated to C from its graph over the codegen forms), or
+#: only the one a run on a known back end calls (building a form costs tens of ms).
+FORMS = ("both", "vm", "c")
+
+
+def _in_forms(build, forms: str) -> ca.Function:
+    """``build(form)`` for the forms ``forms`` asks for (see :data:`FORMS`)."""
+    if forms not in FORMS:
+        raise ValueError(f"forms must be one of {FORMS}, got {forms!r}")
+    if forms == "vm":
+        return build(lambda f: f)
+    if forms == "c":
+        return build(codegen_form)
+    return StructuredFunction(build(lambda f: f), build(codegen_form))
+
+
+#: Most steps of one ``mapaccum`` level. CasADi's own nesting of a long ``mapaccum``
+#: (a chain of chains once N reaches its base, 10) costs seconds to build for the
+#: closed-loop step (0.16 s for 100 steps of the n = 8 loop, 2.9 s for 1000) and a flat
+#: chain far more (90 s for 100); chains of at most this many calls, nested by hand,
+#: build in tens of milliseconds.
+INNER_STEPS = 25
+
+
+def _nested_mapaccum(step: ca.Function, name: str, steps: int, n_acc: int) -> ca.Function:
+    """``step.mapaccum(name, steps, n_acc)``, built as a chain of inner chains.
+
+    The inner chain runs ``b`` steps (the largest divisor of ``steps`` up to
+    :data:`INNER_STEPS`); a wrapper returns its accumulators' last columns (fed back by
+    the outer chain) and every step's outputs, which the outer chain lays side by side in
+    step order, as the flat ``mapaccum`` does.
+    """
+    inner_steps = max(d for d in range(1, min(steps, INNER_STEPS) + 1) if steps % d == 0)
+    outer_steps = steps // inner_steps
+    if outer_steps == 1 or inner_steps == 1:
+        return step.mapaccum(name, steps, n_acc)
+    inner = step.mapaccum(f"{name}_inner", inner_steps, n_acc)
+    args = inner.mx_in()
+    outs = inner(*args)
+    ends = [o[:, o.shape[1] - step.size2_out(i):] for i, o in enumerate(outs[:n_acc])]
+    wrapped = ca.Function(f"{name}_block", args, [*ends, *outs])
+    outer = _nested_mapaccum(wrapped, f"{name}_outer", outer_steps, n_acc)
+    args = outer.mx_in()
+    return ca.Function(name, args, outer(*args)[n_acc:])
+
+
+def filter_steps_function(experiment, steps: int, name: str | None = None,
+                          forms: str = "both") -> ca.Function:
     """``steps`` filter steps of the loop in one call (a ``mapaccum``).
 
     Parameters
@@ -147,6 +198,8 @@ def filter_steps_function(experiment, steps: int, name: str | None = None) -> ca
         Steps per call, N.
     name : str, optional
         Function name; default ``"<filter name>_<mode>_steps<N>"``.
+    forms : {"both", "vm", "c"}
+        Which forms to build (:data:`FORMS`).
 
     Returns
     -------
@@ -164,7 +217,7 @@ def filter_steps_function(experiment, steps: int, name: str | None = None) -> ca
         step = filter_step_graph(experiment, f"{name}_step", form, _loop_law(experiment, form))
         return _mapaccum(step, name, steps, 3, FILTER_IN, FILTER_OUT, repeated=(8, 9, 10))
 
-    return StructuredFunction(build(lambda f: f), build(codegen_form))
+    return _in_forms(build, forms)
 
 
 #: Inputs and outputs of one step of the closed loop (accumulators first, as mapaccum wants).
@@ -174,7 +227,8 @@ CLOSED_OUT = ["x_true_next", "x_next", "S_next", "u", "y", "err", "x_upd", "S_up
               "ok_update", "ok_predict", "innovation", "Sy"]
 
 
-def closed_steps_function(experiment, steps: int, name: str | None = None) -> ca.Function:
+def closed_steps_function(experiment, steps: int, name: str | None = None,
+                          forms: str = "both") -> ca.Function:
     """``steps`` steps of the filtered closed loop with its truth in one call.
 
     Each step is, in this order: the measurement ``y = h(x_true, nu, u_prev) + noise_std
@@ -191,6 +245,8 @@ def closed_steps_function(experiment, steps: int, name: str | None = None) -> ca
         Steps per call, N.
     name : str, optional
         Function name; default ``"<filter name>_closed_steps<N>"``.
+    forms : {"both", "vm", "c"}
+        Which forms to build (:data:`FORMS`).
 
     Returns
     -------
@@ -228,11 +284,11 @@ def closed_steps_function(experiment, steps: int, name: str | None = None) -> ca
                            [xt_next, out[0], out[1], u, y, err, *out[3:]])
         return _mapaccum(body, name, steps, 4, CLOSED_IN, CLOSED_OUT, repeated=(9, 10, 11, 12))
 
-    return StructuredFunction(build(lambda f: f), build(codegen_form))
+    return _in_forms(build, forms)
 
 
 def truth_steps_function(truth, steps: int, controller=None,
-                         name: str | None = None) -> ca.Function:
+                         name: str | None = None, forms: str = "both") -> ca.Function:
     """``steps`` whole-interval DOP853 steps of the truth in one call (a ``mapaccum``).
 
     Parameters
@@ -246,6 +302,8 @@ def truth_steps_function(truth, steps: int, controller=None,
         ``(x, nu, gains) -> u`` on the truth state (exact feedback).
     name : str, optional
         Function name.
+    forms : {"both", "vm", "c"}
+        Which forms to build (:data:`FORMS`).
 
     Returns
     -------
@@ -272,4 +330,4 @@ def truth_steps_function(truth, steps: int, controller=None,
         body = ca.Function(f"{name}_step", [x, nu, u_given, use_law, gains], [x_new, err, u])
         return _mapaccum(body, name, steps, 1, names_in, names_out, repeated=(4,))
 
-    return StructuredFunction(build(lambda g: g), build(codegen_form))
+    return _in_forms(build, forms)

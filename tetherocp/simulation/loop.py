@@ -129,11 +129,10 @@ class RunResult:
 CHUNK_STEPS = 1000
 
 #: Steps per closed-loop chunk in filtered mode, times the filter's state size: a multiple
-#: of the measurement interval near ``CLOSED_CHUNK_STEPS / nx``. Building the chunk
-#: Function, which every run does, costs more the longer the chunk and the larger its
-#: step (200 steps of the dumbbell cost what 25 of the n = 8 tether do); a chunk is
-#: also cut back to the measurement interval of its first irregular step, whose steps
-#: after that are redone.
+#: of the measurement interval near ``CLOSED_CHUNK_STEPS / nx``. Longer chunks gain
+#: nothing measurable (dumbbell loop: 200 or 1000 steps, 26.6 ms an orbit either way;
+#: case 4: 25 or 200 steps, the same), while a chunk is cut back to the measurement
+#: interval of its first irregular step, whose steps after that are redone.
 CLOSED_CHUNK_STEPS = 800
 
 # Stages in the order the step of the loop meets them (the first bad one stops the run):
@@ -222,6 +221,28 @@ def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunRe
     )
 
 
+#: Points of the reference law evaluated per call (the law at every step of a run).
+LAW_BLOCK = 8192
+
+
+def _law_at(law, nus: np.ndarray) -> np.ndarray:
+    """The law's Function at every ``nus`` (rad), in blocks of :data:`LAW_BLOCK` points.
+
+    A map over the whole run would be built anew for every run's length (its
+    construction costs more than evaluating it); one map of a fixed size, bound to
+    buffers, evaluates the same operations at every point.
+    """
+    size = min(LAW_BLOCK, nus.size)
+    block = Kernel(law.map(size))
+    out = np.empty(nus.size)
+    buf = np.zeros(size)
+    for i in range(0, nus.size, size):
+        n = min(size, nus.size - i)
+        buf[:n] = nus[i:i + n]
+        out[i:i + n] = np.ravel(block(buf))[:n]
+    return out
+
+
 def _first(bad: np.ndarray) -> int | None:
     """Index of the first True, or None."""
     hits = np.flatnonzero(bad)
@@ -257,18 +278,21 @@ class _Loop:
         ny, nx_f = exp.ukf.ny, exp.filter_model.nx
         # Every Function the run calls, compiled (for C) into one library: the chunk
         # Functions call the same filter and truth steps, whose code is then built once.
+        forms = "vm" if backend == Backend.VM else "c"  # the chunk form this run calls
         functions = {"measure": exp.truth_model.measure.map(
             f"{exp.truth_model.measure.name()}_x{self.n_meas}", "serial", self.n_meas, [], [])}
         if exp.truth is not None and exp.truth.method == "dop853":
             ctrl = exp.controller.function if self.feedback_on_truth else None
-            functions["truth"] = truth_steps_function(exp.truth, self.chunk, ctrl)
+            functions["truth"] = truth_steps_function(exp.truth, self.chunk, ctrl,
+                                                     forms=forms)
         if self.feedback_on_truth:
             functions["controller"] = exp.controller.function
         if self.filtering:
-            functions["filter"] = filter_steps_function(exp, self.chunk)
+            functions["filter"] = filter_steps_function(exp, self.chunk, forms=forms)
         if exp.mode == "filtered" and "truth" in functions:
             self.closed_steps = me * max(1, round(CLOSED_CHUNK_STEPS / nx_f / me))
-            functions["closed"] = closed_steps_function(exp, self.closed_steps)
+            functions["closed"] = closed_steps_function(exp, self.closed_steps,
+                                                        forms=forms)
         last = list(functions.values())[-1]  # the most specific: names the library
         kernels = {label: Kernel(f) for label, f in
                    select(functions, backend, name=f"{last.name()}_run").items()}
@@ -281,8 +305,7 @@ class _Loop:
         # The reference law at every step, from the law's own Function (its operations are
         # those of the law evaluated at a float).
         nus = np.arange(steps + 1) * h
-        law = exp.scenario.problem.current.function
-        self.u_ref = np.asarray(law.map(nus.size)(nus[None, :])).reshape(-1)
+        self.u_ref = _law_at(exp.scenario.problem.current.function, nus)
         self.use_law = (np.arange(steps + 1) >= exp.feedback_step).astype(float) \
             if exp.controller is not None else np.zeros(steps + 1)
         self.nus = nus
