@@ -9,6 +9,7 @@ sparsity as the originals, so callers swap one for the other without further cha
 Cache layout (one entry per content hash; ``<stem>`` is ``<name>-<hash16>``)::
 
     <cache_dir>/<stem>.c        generated source (0o600)
+    <cache_dir>/<stem>.cpp      its lane kernels, when it has any (:mod:`.lanes`)
     <cache_dir>/<stem>.so       shared library (0o600: dlopen needs only read access)
     <cache_dir>/<stem>.sha256   sha256 of the .so, written after it (sha256sum format)
     <cache_dir>/<stem>.lock     flock target that serialises builds of this entry
@@ -50,6 +51,8 @@ from pathlib import Path
 
 import casadi as ca
 
+from tetherocp.codegen import lanes
+
 __all__ = [
     "DEFAULT_BACKEND",
     "Backend",
@@ -70,7 +73,7 @@ __all__ = [
 
 #: Bumped whenever the way a library is built changes (command layout, options of the
 #: code generator, file naming), so entries built by an older recipe are not reused.
-_RECIPE_VERSION = "2"
+_RECIPE_VERSION = "3"
 
 #: Options of casadi.CodeGenerator. ``with_mem`` and ``main`` would add a memory-managed
 #: API and a ``main`` function that the loader does not need; ``with_header`` only matters
@@ -87,6 +90,10 @@ _FIXED_FLAGS = ("-fPIC", "-shared")
 #: symbol may be interposed), which costs ~15 % in arithmetic-heavy kernels.
 _VISIBILITY_FLAGS = ("-fvisibility=hidden",
                      '-DCASADI_SYMBOL_EXPORT=__attribute__((visibility("default")))')
+
+#: Added when the library has lane kernels (C++, built by the same command): they use no
+#: exceptions, so the library needs no C++ runtime.
+_LANES_FLAGS = ("-fno-exceptions",)
 
 #: The compilers tried, in order, when $CC is not set.
 _COMPILER_CANDIDATES = ("cc", "gcc", "clang")
@@ -473,7 +480,8 @@ def _generate_source(functions: Sequence[ca.Function], name: str) -> str:
     return source
 
 
-def _cache_key(source: str, command: Sequence[str], flags: Sequence[str], version: str) -> str:
+def _cache_key(source: str, command: Sequence[str], flags: Sequence[str], version: str,
+               lanes_source: str = "") -> str:
     h = hashlib.sha256()
     # Length-prefixed fields so that no two different inputs concatenate to the same bytes.
     fields = [
@@ -483,6 +491,7 @@ def _cache_key(source: str, command: Sequence[str], flags: Sequence[str], versio
         "flags=" + "\0".join(flags),
         f"compiler-version={version}",
         source,
+        "lanes=" + lanes_source,
     ]
     for field in fields:
         data = field.encode()
@@ -564,12 +573,15 @@ def _locked(lock_path: Path):
         os.close(fd)
 
 
-def _build(command: Sequence[str], flags: Sequence[str], source: str, directory: Path, stem: str) -> float:
+def _build(command: Sequence[str], flags: Sequence[str], source: str, directory: Path, stem: str,
+           lanes_source: str = "") -> float:
     """Compile ``source`` into ``<directory>/<stem>.so`` (plus .c and .sha256); return seconds.
 
+    ``lanes_source``, when not empty, is the C++ of the lane kernels the C calls
+    (:mod:`tetherocp.codegen.lanes`), built into the same library and kept as ``.cpp``.
     Everything is produced in a private temporary directory and moved into place with
-    os.replace in the order .c, .so, .sha256, so no reader sees a partial file and an
-    interrupted build leaves at worst a library without a sidecar (which is rebuilt).
+    os.replace in the order .c (.cpp), .so, .sha256, so no reader sees a partial file and
+    an interrupted build leaves at worst a library without a sidecar (which is rebuilt).
     """
     # Leftovers of builds that were killed: safe to remove because we hold this entry's
     # lock, so no live process is building it.
@@ -579,9 +591,15 @@ def _build(command: Sequence[str], flags: Sequence[str], source: str, directory:
     try:
         c_name, so_name = f"{stem}.c", f"{stem}.so"
         _write_private(work / c_name, source.encode())
+        sources, suffixes = [c_name], [".c"]
+        if lanes_source:
+            _write_private(work / f"{stem}.cpp", lanes_source.encode())
+            sources.append(f"{stem}.cpp")
+            suffixes.append(".cpp")
         # Compile with relative names inside ``work`` so that nothing in the output (e.g.
         # the STT_FILE symbol) depends on the temporary directory's random name.
-        cmd = [*command, *flags, *_FIXED_FLAGS, "-o", so_name, c_name, "-lm"]
+        cmd = [*command, *flags, *_FIXED_FLAGS, *(_LANES_FLAGS if lanes_source else ()),
+               "-o", so_name, *sources, "-lm"]
         t0 = time.perf_counter()
         try:
             proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True)
@@ -602,7 +620,7 @@ def _build(command: Sequence[str], flags: Sequence[str], source: str, directory:
         os.chmod(so_tmp, 0o600)
         digest = _sha256_file(so_tmp)
         _write_private(work / f"{stem}.sha256", f"{digest}  {so_name}\n".encode())
-        for suffix in (".c", ".so", ".sha256"):
+        for suffix in (*suffixes, ".so", ".sha256"):
             os.replace(work / f"{stem}{suffix}", directory / f"{stem}{suffix}")
         return seconds
     finally:
@@ -707,10 +725,13 @@ def compile_functions(
             f"or use backend='vm'"
         )
     source = _generate_source(functions, name)
+    lanes_source = ""
+    if lanes.cxx_available(tuple(command)):
+        source, lanes_source = lanes.rewrite(source, [codegen_form(f) for f in functions], name)
     # only when the source marks its API with the macro, else nothing would be exported
     if "CASADI_SYMBOL_EXPORT" in source:
         flags = (*flags, *_VISIBILITY_FLAGS)
-    key = _cache_key(source, command, flags, _compiler_version(command))
+    key = _cache_key(source, command, flags, _compiler_version(command), lanes_source)
     directory = cache_dir()
     stem = f"{name}-{key[:16]}"
     so_path = directory / f"{stem}.so"
@@ -728,7 +749,7 @@ def compile_functions(
                 # looking current.
                 for stale in (sidecar, so_path):
                     _drop(stale)
-                build_seconds = _build(command, flags, source, directory, stem)
+                build_seconds = _build(command, flags, source, directory, stem, lanes_source)
                 from_cache = False
                 data = _verified(so_path, sidecar)
                 if data is None:

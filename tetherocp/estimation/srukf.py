@@ -62,6 +62,7 @@ import casadi as ca
 import numpy as np
 
 from tetherocp.codegen.compile import StructuredFunction, expand_exactly
+from tetherocp.codegen.lanes import lane_map
 from tetherocp.estimation.factorizations import (
     DEFAULT_RTOL,
     chol,
@@ -208,8 +209,8 @@ def _mapped(fun: ca.Function, inputs: list, shared: Sequence[int], columns):
     Returns
     -------
     MX
-        The outputs side by side, one column per entry of ``columns`` (a map, i.e. a loop
-        in generated C, that reads the shared inputs in place).
+        The outputs side by side, one column per entry of ``columns``: a map, which the
+        generated C runs two points at a time (:func:`tetherocp.codegen.lanes.lane_map`).
     """
     columns = list(columns)
     args = []
@@ -219,7 +220,7 @@ def _mapped(fun: ca.Function, inputs: list, shared: Sequence[int], columns):
         else:
             args.append(ca.horzcat(*[a[:, j] for j in columns]))
     n = len(columns)
-    return fun.map(f"map{n}_{fun.name()}", "serial", n, list(shared), [])(*args)
+    return lane_map(fun, n, shared)(*args)
 
 
 @functools.cache

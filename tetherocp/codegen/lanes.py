@@ -1,0 +1,269 @@
+"""Maps over points, run two points at a time in the lanes of a vector register.
+
+The SR-UKF evaluates its model at every sigma point: the same instructions on different
+data. In the generated C a ``Function.map`` is a loop of scalar calls, which the
+compilers do not vectorise. This module gives such maps a two-lane form:
+
+* :func:`lane_map` is the map to build graphs with (a ``serial`` map under a name that
+  marks it, so the VM and every other use see an ordinary map);
+* :func:`rewrite` (called by :func:`tetherocp.codegen.compile_functions`) finds the marked
+  maps of the Functions being compiled, generates their point Function once more as C++
+  with ``casadi_real`` a two-lane vector type, and replaces each map's loop in the C
+  source by one that packs two points into the lanes, calls that kernel and unpacks.
+
+Each lane performs the point Function's operations in the same order; elementary
+arithmetic on a vector register is IEEE arithmetic per lane, and every libm function is
+called lane by lane, so the results equal the scalar loop's bit for bit (tested). No
+``-march`` is needed: two doubles are what the x86-64 baseline (SSE2) and AArch64 (NEON)
+registers hold. Without a C++ compiler the maps stay scalar loops.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import re
+import subprocess
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import casadi as ca
+
+__all__ = ["LANE_HEADER", "PREFIX", "cxx_available", "lane_map", "rewrite"]
+
+#: Name prefix of the maps :func:`rewrite` gives two lanes.
+PREFIX = "lanes"
+
+#: The C++ lane type and the operations CasADi's generated point code uses on it.
+LANE_HEADER = r"""
+#include <math.h>
+typedef double tetherocp_lane_vec __attribute__((vector_size(16)));
+struct tetherocp_lane {
+  tetherocp_lane_vec v;
+  tetherocp_lane() = default;
+  constexpr tetherocp_lane(double x) : v{x, x} {}
+  constexpr tetherocp_lane(tetherocp_lane_vec x) : v(x) {}
+};
+typedef tetherocp_lane TL;
+static inline TL operator+(TL a, TL b) { return a.v + b.v; }
+static inline TL operator-(TL a, TL b) { return a.v - b.v; }
+static inline TL operator*(TL a, TL b) { return a.v * b.v; }
+static inline TL operator/(TL a, TL b) { return a.v / b.v; }
+static inline TL operator-(TL a) { return -a.v; }
+static inline TL operator+(TL a) { return a; }
+static inline TL& operator+=(TL& a, TL b) { a.v += b.v; return a; }
+static inline TL& operator-=(TL& a, TL b) { a.v -= b.v; return a; }
+static inline TL& operator*=(TL& a, TL b) { a.v *= b.v; return a; }
+static inline TL& operator/=(TL& a, TL b) { a.v /= b.v; return a; }
+#define TETHEROCP_LANEWISE(F) \
+  static inline TL F(TL a) { return tetherocp_lane_vec{::F(a.v[0]), ::F(a.v[1])}; }
+TETHEROCP_LANEWISE(sin) TETHEROCP_LANEWISE(cos) TETHEROCP_LANEWISE(tan)
+TETHEROCP_LANEWISE(asin) TETHEROCP_LANEWISE(acos) TETHEROCP_LANEWISE(atan)
+TETHEROCP_LANEWISE(sinh) TETHEROCP_LANEWISE(cosh) TETHEROCP_LANEWISE(tanh)
+TETHEROCP_LANEWISE(exp) TETHEROCP_LANEWISE(log) TETHEROCP_LANEWISE(sqrt)
+TETHEROCP_LANEWISE(floor) TETHEROCP_LANEWISE(ceil)
+static inline TL atan2(TL a, TL b) {
+  return tetherocp_lane_vec{::atan2(a.v[0], b.v[0]), ::atan2(a.v[1], b.v[1])};
+}
+static inline TL pow(TL a, TL b) {
+  return tetherocp_lane_vec{::pow(a.v[0], b.v[0]), ::pow(a.v[1], b.v[1])};
+}
+#define casadi_real tetherocp_lane
+"""
+
+#: SX operations the lane type provides: a point Function with any other (a comparison,
+#: a conditional, fmin/fmax, or fabs, which CasADi writes as a conditional) keeps its
+#: scalar loop.
+_LANE_OPS = frozenset(getattr(ca, f"OP_{op}") for op in (
+    "INPUT", "OUTPUT", "CONST", "ASSIGN", "ADD", "SUB", "MUL", "DIV", "NEG", "SQ", "TWICE",
+    "SIN", "COS", "TAN", "ASIN", "ACOS", "ATAN", "SINH", "COSH", "TANH", "EXP", "LOG",
+    "SQRT", "FLOOR", "CEIL", "ATAN2", "POW", "CONSTPOW"))
+
+
+@dataclass(frozen=True)
+class _LaneMap:
+    """A marked map found in a graph: its point Function, size and shared inputs."""
+
+    name: str
+    point: ca.Function
+    n: int
+    shared: tuple[int, ...]
+
+
+def lane_map(point: ca.Function, n: int, shared: Sequence[int]) -> ca.Function:
+    """``point.map(..., "serial", n, shared, [])``, marked for two lanes in generated C.
+
+    Parameters
+    ----------
+    point : casadi.Function
+        The per-point Function (an SXFunction; others keep the scalar loop).
+    n : int
+        Number of points.
+    shared : sequence of int
+        Inputs given once for all points.
+
+    Returns
+    -------
+    casadi.Function
+        The map, named ``lanes<n>_<point>_<hash>`` (the hash of the point Function keeps
+        maps of different Functions of one name apart in a library).
+    """
+    digest = hashlib.sha256(point.serialize().encode()).hexdigest()[:10]
+    name = f"{PREFIX}{int(n)}_{point.name()}_{digest}"
+    return point.map(name, "serial", int(n), list(shared), [])
+
+
+_MARKED = re.compile(rf"{PREFIX}\d+_\w+_[0-9a-f]{{10}}\Z")
+
+
+def _marked_maps(functions: Sequence[ca.Function]) -> list[_LaneMap]:
+    """The marked maps called by ``functions`` that two lanes can run, by name."""
+    found: dict[str, _LaneMap] = {}
+    for f in functions:
+        for g in [f, *f.find_functions()]:
+            name = g.name()
+            if name in found or not _MARKED.match(name):
+                continue
+            points = [h for h in g.find_functions() if h.is_a("SXFunction")]
+            if len(points) != 1:
+                continue
+            point = points[0]
+            n = int(name[len(PREFIX):name.index("_")])
+            if n < 2 or g.n_in() != point.n_in() or g.n_out() != point.n_out():
+                continue
+            dense = all(point.sparsity_in(i).is_dense() for i in range(point.n_in())) and \
+                all(point.sparsity_out(i).is_dense() for i in range(point.n_out()))
+            if not dense:
+                continue
+            shared = tuple(i for i in range(g.n_in()) if g.nnz_in(i) == point.nnz_in(i))
+            mapped_ok = all(g.nnz_in(i) == n * point.nnz_in(i)
+                            for i in range(g.n_in()) if i not in shared)
+            if mapped_ok and all(g.nnz_out(i) == n * point.nnz_out(i) for i in range(g.n_out())):
+                found[name] = _LaneMap(name, point, n, shared)
+    return list(found.values())
+
+
+def _kernel_source(point: ca.Function, kernel: str) -> str:
+    """C++ of ``point`` on the lane type, exported as ``kernel``.
+
+    CasADi names the exported function and its API after the Function; rebuilding the
+    Function under another name would re-trace its instructions (``2 x`` may come back
+    as ``x * 2``), so the generated text is renamed instead. The generator holds this one
+    flat Function, so every identifier that starts with its name belongs to it.
+    """
+    gen = ca.CodeGenerator(kernel, {"cpp": True, "with_header": False, "with_mem": False,
+                                    "main": False, "casadi_real": "tetherocp_lane"})
+    gen.add(point)
+    code = re.sub(rf"\b{re.escape(point.name())}(?=[_(])", kernel, gen.dump())
+    return code + "\n#undef CASADI_PREFIX\n"
+
+
+def _driver(m: _LaneMap, kernel: str) -> str:
+    """C body of the map ``m``: points in pairs through ``kernel`` (the last one twice when
+    ``n`` is odd, only its first lane kept)."""
+    p = m.point
+    nnz_in = [p.nnz_in(i) for i in range(p.n_in())]
+    nnz_out = [p.nnz_out(i) for i in range(p.n_out())]
+    off_in = [sum(nnz_in[:i]) for i in range(len(nnz_in))]
+    off_out = [sum(nnz_out[:i]) for i in range(len(nnz_out))]
+    lines = [
+        f"  /* {m.n} points, two per call of the lane kernel {kernel} */",
+        f"  extern int {kernel}(const casadi_real** arg, casadi_real** res, casadi_int* iw, "
+        "casadi_real* w, int mem);",
+        f"  casadi_real lin[{2 * max(1, sum(nnz_in))}] __attribute__((aligned(16)));",
+        f"  casadi_real lout[{2 * max(1, sum(nnz_out))}] __attribute__((aligned(16)));",
+        f"  casadi_real lw[{2 * max(1, p.sz_w())}] __attribute__((aligned(16)));",
+        f"  casadi_int liw[{max(1, p.sz_iw())}];",
+        f"  const casadi_real* larg[{max(1, p.sz_arg())}];",
+        f"  casadi_real* lres[{max(1, p.sz_res())}];",
+        "  casadi_int j, k, l, jj;",
+        "  const casadi_real* src;",
+    ]
+    for i, off in enumerate(off_in):
+        lines.append(f"  larg[{i}] = lin + {2 * off};")
+    for o, off in enumerate(off_out):
+        lines.append(f"  lres[{o}] = lout + {2 * off};")
+    for i in m.shared:  # the same in both lanes and for every pair
+        lines += [f"  src = arg[{i}];",
+                  f"  for (k = 0; k < {nnz_in[i]}; ++k) "
+                  f"lin[{2 * off_in[i]} + 2 * k] = lin[{2 * off_in[i]} + 2 * k + 1] = "
+                  "src ? src[k] : 0;"]
+    lines += [f"  for (j = 0; j < {m.n}; j += 2) {{",
+              "    for (l = 0; l < 2; ++l) {",
+              f"      jj = j + l < {m.n} ? j + l : {m.n - 1};"]
+    for i in range(p.n_in()):
+        if i in m.shared:
+            continue
+        lines += [f"      src = arg[{i}] ? arg[{i}] + {nnz_in[i]} * jj : 0;",
+                  f"      for (k = 0; k < {nnz_in[i]}; ++k) "
+                  f"lin[{2 * off_in[i]} + 2 * k + l] = src ? src[k] : 0;"]
+    lines += ["    }",
+              f"    if ({kernel}(larg, lres, liw, lw, 0)) return 1;",
+              f"    for (l = 0; l < 2 && j + l < {m.n}; ++l) {{"]
+    for o in range(p.n_out()):
+        lines.append(f"      if (res[{o}]) for (k = 0; k < {nnz_out[o]}; ++k) "
+                     f"res[{o}][{nnz_out[o]} * (j + l) + k] = lout[{2 * off_out[o]} + 2 * k + l];")
+    lines += ["    }", "  }", "  return 0;"]
+    return "\n".join(lines)
+
+
+def _replace_body(source: str, name: str, body: str) -> str | None:
+    """``source`` with the body of the generated function commented ``/* name:...`` replaced,
+    or None if it is not found exactly once."""
+    header = re.compile(rf"^/\* {re.escape(name)}:\(.*\*/\n(static int \w+\(.*\) {{)\n",
+                        re.MULTILINE)
+    hits = list(header.finditer(source))
+    if len(hits) != 1:
+        return None
+    start = hits[0].end()
+    end = source.find("\n}\n", start)
+    if end < 0:
+        return None
+    return source[:start] + body + source[end:]
+
+
+@functools.lru_cache(maxsize=8)
+def cxx_available(command: tuple[str, ...]) -> bool:
+    """Whether the C compiler ``command`` also compiles C++ (``-x c++``)."""
+    try:
+        proc = subprocess.run([*command, "-x", "c++", "-fsyntax-only", "-"],
+                              input="struct a { int b; };\n", capture_output=True,
+                              text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return False
+    return proc.returncode == 0
+
+
+def rewrite(source: str, functions: Sequence[ca.Function], library: str) -> tuple[str, str]:
+    """Give the marked maps of ``functions`` two lanes in ``source``.
+
+    Parameters
+    ----------
+    source : str
+        The C that :class:`casadi.CodeGenerator` wrote for ``functions``.
+    functions : sequence of casadi.Function
+        The (codegen forms of the) Functions of the library.
+    library : str
+        Library name: prefixes the lane kernels' symbols.
+
+    Returns
+    -------
+    (str, str)
+        The C source with each marked map's loop replaced, and the C++ source of the lane
+        kernels it calls (empty when no map qualified: ``source`` is then unchanged).
+    """
+    kernels = []
+    for m in _marked_maps(functions):
+        p = m.point
+        ops = {p.instruction_id(k) for k in range(p.n_instructions())}
+        if not ops <= _LANE_OPS:
+            continue
+        kernel = f"{library}_lane{len(kernels)}"
+        new = _replace_body(source, m.name, _driver(m, kernel))
+        if new is None:
+            continue
+        source = new
+        kernels.append(_kernel_source(p, kernel))
+    if not kernels:
+        return source, ""
+    return source, LANE_HEADER + "".join(kernels)
