@@ -36,12 +36,20 @@ CLI = [sys.executable, "-m", "tetherocp.cli"]
 
 
 def timed_command(args, cwd=None, pythonpath=None) -> tuple[float, float]:
-    """Wall time (s) and peak resident memory (MiB) of one command in a child process."""
+    """Wall time (s) and peak resident memory (MiB) of one command in a child process.
+
+    With ``pythonpath`` (another tree's package) the child runs outside this repository:
+    ``python -c`` puts its working directory first on ``sys.path``, which from the
+    repository root would import this tree's package instead.
+    """
     env = dict(os.environ)
     if pythonpath is not None:
         env["PYTHONPATH"] = str(pythonpath)
+        cwd = cwd or tempfile.gettempdir()
     # the child reports its own peak: getrusage of the children would be the largest so far
-    code = ("import resource, sys\nfrom tetherocp.cli import main\ncode = main(sys.argv[1:])\n"
+    code = ("import resource, sys\nimport tetherocp\n"
+            "print('PACKAGE', tetherocp.__file__, file=sys.stderr)\n"
+            "from tetherocp.cli import main\ncode = main(sys.argv[1:])\n"
             "print('PEAK_KIB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,"
             " file=sys.stderr)\nsys.exit(code)\n")
     t0 = time.perf_counter()
@@ -50,6 +58,11 @@ def timed_command(args, cwd=None, pythonpath=None) -> tuple[float, float]:
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(args)} failed:\n{proc.stderr[-2000:]}")
+    package = [line.split(None, 1)[1] for line in proc.stderr.splitlines()
+               if line.startswith("PACKAGE")]
+    want = Path(pythonpath or ROOT).resolve()
+    if not package or not Path(package[-1]).resolve().is_relative_to(want):
+        raise RuntimeError(f"{' '.join(args)} ran the package at {package}, not under {want}")
     peak = [line for line in proc.stderr.splitlines() if line.startswith("PEAK_KIB")]
     return wall, int(peak[-1].split()[1]) / 1024.0 if peak else math.nan
 
