@@ -28,14 +28,18 @@ def cache(tmp_path, monkeypatch):
 
 
 def point_step(unsupported: bool = False) -> ca.Function:
-    """An RK4 step of a pendulum-like model with the kinds of operation lanes provide
+    """An RK4 step of a pendulum-like model with every kind of operation lanes provide
     (or, with ``unsupported``, fabs, which they do not)."""
     x, p, e = ca.SX.sym("x", 3), ca.SX.sym("p", 2), ca.SX.sym("e", 2)
 
     def f(z):
         dx = ca.vertcat(z[1], -p[0] * ca.sin(z[0]) + e[0] * ca.cos(z[2]),
                         ca.exp(-z[2] ** 2) * ca.tanh(z[1]) + ca.sqrt(1 + z[0] ** 2)
-                        - ca.atan2(z[1], 1 + z[2] ** 2) + (1 + z[1] ** 2) ** e[1] / 7)
+                        - ca.atan2(z[1], 1 + z[2] ** 2) + (1 + z[1] ** 2) ** e[1] / 7
+                        + 1e-3 * (ca.log(2 + ca.cos(z[0])) + ca.atan(z[1]) + ca.tan(0.1 * z[2])
+                                  + ca.asin(0.5 * ca.sin(z[0])) - ca.acos(0.5 * ca.cos(z[1]))
+                                  + ca.sinh(0.1 * z[2]) - ca.cosh(0.1 * z[0])
+                                  + ca.floor(3 * z[1]) - ca.ceil(2 * z[2]) + (1 + z[0] ** 2) ** 1.5))
         return ca.fabs(dx) if unsupported else dx
 
     h = 0.01
