@@ -725,9 +725,8 @@ def compile_functions(
             f"or use backend='vm'"
         )
     source = _generate_source(functions, name)
-    lanes_source = ""
-    if lanes.cxx_available(tuple(command)):
-        source, lanes_source = lanes.rewrite(source, [codegen_form(f) for f in functions], name)
+    source, lanes_source = lanes.rewrite(source, [codegen_form(f) for f in functions], name,
+                                         command)
     # only when the source marks its API with the macro, else nothing would be exported
     if "CASADI_SYMBOL_EXPORT" in source:
         flags = (*flags, *_VISIBILITY_FLAGS)

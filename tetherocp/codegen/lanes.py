@@ -114,6 +114,7 @@ def lane_map(point: ca.Function, n: int, shared: Sequence[int]) -> ca.Function:
 
 
 _MARKED = re.compile(rf"{PREFIX}\d+_\w+_[0-9a-f]{{10}}\Z")
+_MARKER = re.compile(rf"^/\* {PREFIX}\d+_\w+_[0-9a-f]{{10}}:", re.MULTILINE)
 
 
 def _marked_maps(functions: Sequence[ca.Function]) -> list[_LaneMap]:
@@ -234,7 +235,8 @@ def cxx_available(command: tuple[str, ...]) -> bool:
     return proc.returncode == 0
 
 
-def rewrite(source: str, functions: Sequence[ca.Function], library: str) -> tuple[str, str]:
+def rewrite(source: str, functions: Sequence[ca.Function], library: str,
+            command: Sequence[str]) -> tuple[str, str]:
     """Give the marked maps of ``functions`` two lanes in ``source``.
 
     Parameters
@@ -245,6 +247,8 @@ def rewrite(source: str, functions: Sequence[ca.Function], library: str) -> tupl
         The (codegen forms of the) Functions of the library.
     library : str
         Library name: prefixes the lane kernels' symbols.
+    command : sequence of str
+        The C compiler: without C++ support the source stays as it is.
 
     Returns
     -------
@@ -252,6 +256,10 @@ def rewrite(source: str, functions: Sequence[ca.Function], library: str) -> tupl
         The C source with each marked map's loop replaced, and the C++ source of the lane
         kernels it calls (empty when no map qualified: ``source`` is then unchanged).
     """
+    # the compiler is asked (a subprocess, ~40 ms once a process) only for a library
+    # with marked maps
+    if not _MARKER.search(source) or not cxx_available(tuple(command)):
+        return source, ""
     kernels = []
     for m in _marked_maps(functions):
         p = m.point
