@@ -211,16 +211,18 @@ def _driver(m: _LaneMap, kernel: str) -> str:
 def _replace_body(source: str, name: str, body: str) -> str | None:
     """``source`` with the body of the generated function commented ``/* name:...`` replaced,
     or None if it is not found exactly once."""
-    header = re.compile(rf"^/\* {re.escape(name)}:\(.*\*/\n(static int \w+\(.*\) {{)\n",
-                        re.MULTILINE)
-    hits = list(header.finditer(source))
-    if len(hits) != 1:
+    header = f"\n/* {name}:("
+    at = source.find(header)
+    if at < 0 or source.find(header, at + 1) >= 0:
         return None
-    start = hits[0].end()
-    end = source.find("\n}\n", start)
+    line_end = source.find("\n", at + 1)
+    opening = source.find("\n", line_end + 1)
+    if not re.fullmatch(r"static int \w+\(.*\) \{", source[line_end + 1:opening]):
+        return None
+    end = source.find("\n}\n", opening)
     if end < 0:
         return None
-    return source[:start] + body + source[end:]
+    return source[:opening + 1] + body + source[end:]
 
 
 @functools.lru_cache(maxsize=8)
