@@ -203,7 +203,8 @@ def filter_steps_function(experiment, steps: int, name: str | None = None,
 
     Returns
     -------
-    casadi.StructuredFunction
+    casadi.Function
+        A StructuredFunction for ``forms="both"``, else the one form asked for.
         The step of :func:`filter_step_graph` with the loop's control (the feedback on the
         updated estimate where ``use_law`` is non-zero in ``filtered`` mode, else the
         given control), mapped: ``(x_hat[nx], S[nx,nx], u_prev, Y[ny,N], has_y[1,N],
@@ -250,7 +251,8 @@ def closed_steps_function(experiment, steps: int, name: str | None = None,
 
     Returns
     -------
-    casadi.StructuredFunction
+    casadi.Function
+        A StructuredFunction for ``forms="both"``, else the one form asked for.
         ``(x_true[nt], x_hat[nx], S[nx,nx], u_prev, noise[ny,N], has_y[1,N], nu[1,N],
         u_given[1,N], use_law[1,N], gains[2], sqrtQ, sqrtR, noise_std[ny])`` to
         ``(X_true[nt,N], X_next, S_next, u, Y[ny,N], err[1,N], X_upd, S_upd, ok_update,
@@ -307,7 +309,8 @@ def truth_steps_function(truth, steps: int, controller=None,
 
     Returns
     -------
-    casadi.StructuredFunction
+    casadi.Function
+        A StructuredFunction for ``forms="both"``, else the one form asked for.
         ``(x0[nx], nu[1,N], u_given[1,N], use_law[1,N], gains[2]) -> (X[nx,N], err[1,N],
         u[1,N])``: the state at the end of each interval, the step's scaled error norm
         (acceptable when finite and <= 1) and the control held over the interval (the
