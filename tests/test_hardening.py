@@ -478,13 +478,19 @@ def test_cache_and_compiler_errors_are_one_line(tmp_path):
     open_cache.mkdir()
     open_cache.chmod(0o777)
     scenario = str(PROBLEMS / "estimate_dumbbell_fig6.toml")
-    proc = _cli("codegen", scenario, env={"TETHEROCP_CACHE": str(open_cache)})
+    proc = _cli("codegen", scenario, "-q", env={"TETHEROCP_CACHE": str(open_cache)})
     assert proc.returncode == 1 and "writable by group or others" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
     private = tmp_path / "private"
-    proc = _cli("codegen", scenario, env={"TETHEROCP_CACHE": str(private), "CC": "/bin/false"})
+    proc = _cli("codegen", scenario, "-q", env={"TETHEROCP_CACHE": str(private),
+                                                "CC": "/bin/false"})
     assert proc.returncode == 1 and "C compiler failed" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+    # Without -q the build was announced first; the failure is still the one last line.
+    proc = _cli("codegen", scenario, env={"TETHEROCP_CACHE": str(private), "CC": "/bin/false"})
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 1 and lines[-1].startswith("tetherocp: failed: C compiler failed")
+    assert "compiling 2 kernels" in lines[0] and "Traceback" not in proc.stderr
 
 
 def test_no_compiler_warns_once_on_one_line(tmp_path):

@@ -15,6 +15,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from tetherocp import progress
 from tetherocp.constants import NODES_RANGE
 from tetherocp.problem import ProblemError, load_problem
 from tetherocp.provenance import __version__
@@ -32,6 +33,10 @@ EXIT_BROKEN_PIPE = 141
 STEPS_RANGE = (1, 10_000)
 #: Most filter steps one closed-loop or estimation run may take (about 110 orbits of the
 #: paper's 6870 km orbit at 1 s); a run beyond it would take days.
+
+
+#: What ``-q`` turns off, for every command that has it.
+_QUIET_HELP = "print no progress on stderr (what is being built, compiled or solved, and how far)"
 
 
 class CommandError(RuntimeError):
@@ -435,7 +440,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out", help="output folder (default: out)")
     p.add_argument("--orbits", type=_orbits, help="override the scenario's duration, orbits "
                    "(0 to 1000)")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument("-q", "--quiet", action="store_true", help=_QUIET_HELP)
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser(
@@ -451,6 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--guess", help="orbit HDF5 to start from (default: the equilibrium)")
     p.add_argument("--no-integration", action="store_true",
                    help="skip the integrated monodromy (faster for large n)")
+    p.add_argument("-q", "--quiet", action="store_true", help=_QUIET_HELP)
     p.set_defaults(func=_cmd_periodic)
 
     p = sub.add_parser(
@@ -472,6 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "the dumbbell, the fixed-law orbit for the flexible model)")
     p.add_argument("--no-integration", action="store_true",
                    help="skip the integrated monodromy (faster for large n)")
+    p.add_argument("-q", "--quiet", action="store_true", help=_QUIET_HELP)
     p.set_defaults(func=_cmd_optimize)
 
     p = sub.add_parser(
@@ -494,7 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("natural", "arclength"), default="natural")
     p.add_argument("--guess", help="orbit HDF5 to start from")
     p.add_argument("-o", "--output", required=True, help="output branch HDF5 file")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument("-q", "--quiet", action="store_true", help=_QUIET_HELP)
     p.set_defaults(func=_cmd_continue)
 
     p = sub.add_parser("show", help="summarise an HDF5 file (orbit, branch, run or sweep)",
@@ -520,7 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("-o", "--output", required=True, help="output HDF5 run file")
         p.add_argument("--set", action="append", metavar="TABLE.KEY=VALUE",
                        help="override a scenario setting, e.g. --set sensors.tension_std_N=4")
-        p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+        p.add_argument("-q", "--quiet", action="store_true", help=_QUIET_HELP)
         p.add_argument("--backend", choices=("vm", "c", "auto"), default="auto",
                        help="where the per-step kernels run: compiled C (auto, the default, "
                        "when a C compiler is found; built once into the kernel cache, the "
@@ -553,7 +560,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_BAD_INPUT
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), progress.enabled(not getattr(args, "quiet", False)):
         warnings.showwarning = _one_line_warning({})
         try:
             _resolve_shipped(args)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tetherocp import progress as progress_messages
 from tetherocp.data import problems_dir
 from tetherocp.periodic.orbit import PeriodicOrbit, solve
 from tetherocp.plots import plot_orbit, plot_run
@@ -40,14 +41,19 @@ def run_demo(scenario_path: str | Path = DEFAULT_SCENARIO, out_dir: str | Path =
     nodes : int
         Polynomial degree of the orbit.
     progress : bool
-        Show a progress bar during the closed loop.
+        Show on stderr what is being solved, built and compiled, and a bar of the closed
+        loop's steps (:mod:`tetherocp.progress`).
 
     Returns
     -------
     dict
         The summary figures and the paths written.
     """
-    out = Path(out_dir)
+    with progress_messages.enabled(progress):
+        return _run_demo(scenario_path, Path(out_dir), orbits, nodes, progress)
+
+
+def _run_demo(scenario_path, out: Path, orbits, nodes: int, progress: bool) -> dict:
     scenario = load_scenario(scenario_path)
     if orbits is not None:
         scenario = scenario.with_value("run.orbits", orbits)
@@ -56,12 +62,14 @@ def run_demo(scenario_path: str | Path = DEFAULT_SCENARIO, out_dir: str | Path =
     start = time.perf_counter()
     orbit: PeriodicOrbit = solve(problem, nodes=nodes)
     orbit_seconds = time.perf_counter() - start
-    orbit_path = orbit.save(out / f"{problem.name}_orbit.h5")
-    orbit_png = plot_orbit(orbit, out / f"{problem.name}_orbit.png")
+    with progress_messages.task(f"{problem.name}: writing the orbit file and its figure"):
+        orbit_path = orbit.save(out / f"{problem.name}_orbit.h5")
+        orbit_png = plot_orbit(orbit, out / f"{problem.name}_orbit.png")
 
     result = run_scenario(scenario, progress=progress, reference=orbit)
-    run_path = save_run(result, out / f"{scenario.name}.h5")
-    run_png = plot_run(load_run(run_path), out / f"{scenario.name}.png")
+    with progress_messages.task(f"{scenario.name}: writing the run file and its figure"):
+        run_path = save_run(result, out / f"{scenario.name}.h5")
+        run_png = plot_run(load_run(run_path), out / f"{scenario.name}.png")
     dev = deviation_per_orbit(result) if result.nu[-1] >= 2 * np.pi else None
     return {
         "problem": problem.name,

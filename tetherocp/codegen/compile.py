@@ -51,6 +51,7 @@ from pathlib import Path
 
 import casadi as ca
 
+from tetherocp import progress
 from tetherocp.codegen import lanes
 
 __all__ = [
@@ -748,7 +749,10 @@ def compile_functions(
                 # looking current.
                 for stale in (sidecar, so_path):
                     _drop(stale)
-                build_seconds = _build(command, flags, source, directory, stem, lanes_source)
+                with progress.task(_building_text(functions, source, lanes_source, directory),
+                                   delay=0.0):
+                    build_seconds = _build(command, flags, source, directory, stem,
+                                           lanes_source)
                 from_cache = False
                 data = _verified(so_path, sidecar)
                 if data is None:
@@ -762,6 +766,18 @@ def compile_functions(
         from_cache=from_cache,
         functions=_load(directory, so_path.name, data, names),
     )
+
+
+def _building_text(functions: Sequence[ca.Function], source: str, lanes_source: str,
+                   directory: Path) -> str:
+    """What a build is about to do, for the progress line: a build of a large kernel takes
+    the compiler tens of seconds, and happens once per kernel and machine."""
+    lines = source.count("\n") + lanes_source.count("\n")
+    size = f"{lines / 1000:.0f}k lines of C" if lines >= 1000 else f"{lines} lines of C"
+    home = Path.home()
+    where = f"~/{directory.relative_to(home)}" if directory.is_relative_to(home) else directory
+    k = len(functions)
+    return f"compiling {k} kernel{'s' if k != 1 else ''}, {size} (first run only; cached in {where})"
 
 
 def compiled(f: ca.Function, flags: Sequence[str] = ("-O3",)) -> ca.Function:

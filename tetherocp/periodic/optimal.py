@@ -105,6 +105,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sps
 
+from tetherocp import progress
 from tetherocp.collocation.lgl import lgl
 from tetherocp.collocation.segmented import segmented_lgl
 from tetherocp.fourier import FourierSeries
@@ -388,6 +389,62 @@ def _basis(settings: _Settings, nu: np.ndarray) -> np.ndarray:
     return np.hstack([np.ones((nu.size, 1)), np.cos(np.outer(nu, k)), np.sin(np.outer(nu, k))])
 
 
+class _Iterations(ca.Callback):
+    """IPOPT's iteration callback: counts iterations and reports the iterate on the
+    progress line (:mod:`tetherocp.progress`), objective in its physical unit and the
+    largest constraint violation. Costs one pass over the constraints an iteration.
+
+    Parameters
+    ----------
+    nw, ng : int
+        Sizes of the NLP's unknowns and constraints.
+    tr : _Transcription
+        Whose bounds and objective scale the report reads.
+    """
+
+    def __init__(self, nw: int, ng: int, tr: _Transcription) -> None:
+        ca.Callback.__init__(self)
+        self.nw, self.ng, self.tr = nw, ng, tr
+        self.task = None  # the progress task of the solve in progress, if any
+        self.construct("optimal_current_iterations", {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "ret"
+
+    def get_sparsity_in(self, i):
+        name = ca.nlpsol_out(i)
+        if name == "f":
+            return ca.Sparsity.scalar()
+        if name in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.nw)
+        if name in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.ng)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        if self.task is not None:
+            tr = self.tr
+            f = float(arg[ca.nlpsol_out().index("f")])
+            g = np.asarray(arg[ca.nlpsol_out().index("g")]).ravel()
+            excess = np.maximum(tr.lbg - g, 0.0) + np.maximum(g - tr.ubg, 0.0)
+            if tr.s.objective == "libration":
+                what = f"amplitude {math.degrees(f):.5g} deg"
+            else:  # the objective is -F_y (drag) or F_y (thrust) over force_ref
+                what = f"{tr.s.objective} {-f * tr.force_ref:.6g} N"
+            self.task.update(1, note=f"{what}, constraint violation "
+                             f"{float(np.max(excess, initial=0.0)):.1e}")
+        return [0]
+
+
 class _Transcription:
     """The NLP of one problem and node count (built once, solved from any start)."""
 
@@ -519,6 +576,9 @@ class _Transcription:
         for key, val in {**IPOPT_OPTIONS, "tol": settings.tol, "max_iter": settings.max_iter,
                          **dict(settings.ipopt)}.items():
             opts["ipopt." + key] = val
+        # IPOPT calls it once per iteration: the progress line's count and objective.
+        self.iterations = _Iterations(zc.size1(), g.size1(), self)
+        opts["iteration_callback"] = self.iterations
         self.solver = ca.nlpsol("optimal_current", "ipopt", nlp, opts)
         self.diag = ca.Function("opt_diag", [zc], [mean_fy, mean_u, u_nodes, g])
         self.lbx = np.full(zc.size1(), -np.inf)
@@ -721,7 +781,9 @@ def optimize(problem: Problem, nodes: int | None = None, guess=None,
     settings = _settings(problem, nodes, terms, ipopt_options)
     _check_consistent(problem, settings)
     start = time.perf_counter()
-    tr = _transcription(problem, settings)
+    with progress.task(f"{problem.name}: building the NLP and its derivatives (N = "
+                       f"{settings.nodes})"):
+        tr = _transcription(problem, settings)
     x0, u0 = _start(problem, tr, guess)
     z0 = x0[1:].copy()
     z0[-1] = 0.5 * (x0[0] + x0[-1])
@@ -730,7 +792,14 @@ def optimize(problem: Problem, nodes: int | None = None, guess=None,
     if settings.objective == "libration":
         lib = np.asarray(problem.model.libration.map(tr.n + 1)(x0.T))
         w0.append([max(float(np.max(np.abs(lib[:2]))), 1e-3)])
-    sol = tr.solver(x0=np.concatenate(w0), lbg=tr.lbg, ubg=tr.ubg, lbx=tr.lbx, ubx=tr.ubx)
+    with progress.task(f"{problem.name}: IPOPT (N = {tr.n}, {tr.nx * tr.n + tr.nc} "
+                       "unknowns)", unit="iteration", delay=0.0) as task:
+        tr.iterations.task = task
+        try:
+            sol = tr.solver(x0=np.concatenate(w0), lbg=tr.lbg, ubg=tr.ubg, lbx=tr.lbx,
+                            ubx=tr.ubx)
+        finally:
+            tr.iterations.task = None
     stats = tr.solver.stats()
     status = str(stats.get("return_status", "unknown"))
     w = np.asarray(sol["x"]).ravel()

@@ -19,6 +19,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from tetherocp import progress
 from tetherocp.collocation.floquet import floquet_multipliers, monodromy_by_integration
 from tetherocp.collocation.lgl import interpolation_matrix
 from tetherocp.collocation.transcription import CollocationResult, PeriodicCollocation
@@ -271,6 +272,14 @@ def solve(problem: Problem, nodes: int = 150, guess=None, solver: str | None = N
     lo, hi = NODES_RANGE
     if isinstance(nodes, bool) or not isinstance(nodes, int | np.integer) or not lo <= nodes <= hi:
         raise ProblemError(f"nodes = {nodes!r} is not allowed; expected an integer from {lo} to {hi}")
+    with progress.task(f"{problem.name}: solving the periodic orbit (N = {nodes})"):
+        orbit, colloc, p = _solve(problem, nodes, guess, solver, homotopy_steps)
+    orbit.stability = compute_stability(orbit, colloc, p, stability)
+    return orbit
+
+
+def _solve(problem: Problem, nodes: int, guess, solver: str | None, homotopy_steps: int):
+    """The orbit of :func:`solve` without its stability, the transcription and parameters."""
     colloc = collocation_for(problem, nodes, solver)
     p = family_parameters(problem)
     nx = colloc.nx
@@ -305,9 +314,7 @@ def solve(problem: Problem, nodes: int = 150, guess=None, solver: str | None = N
             f"{result.max_residual:.2e})"
         )
     seconds = time.perf_counter() - start
-    orbit = _orbit_from(problem, result, iterations, seconds)
-    orbit.stability = compute_stability(orbit, colloc, p, stability)
-    return orbit
+    return _orbit_from(problem, result, iterations, seconds), colloc, p
 
 
 def _orbit_from(problem: Problem, result: CollocationResult, iterations: int,
@@ -336,13 +343,14 @@ def compute_stability(orbit: PeriodicOrbit, colloc: PeriodicCollocation | None =
     p = family_parameters(problem) if p is None else p
     out: dict[str, Stability] = {}
     for method in methods:
-        start = time.perf_counter()
-        if method == "collocation":
-            m = colloc.monodromy(orbit.x, p)
-        elif method == "integration":
-            m = monodromy_by_integration(colloc.rhs, orbit.x[0], p, PERIOD)
-        else:
+        if method not in ("collocation", "integration"):
             raise ValueError(f"unknown stability method {method!r}")
+        start = time.perf_counter()
+        with progress.task(f"{problem.name}: monodromy matrix by {method}"):
+            if method == "collocation":
+                m = colloc.monodromy(orbit.x, p)
+            else:
+                m = monodromy_by_integration(colloc.rhs, orbit.x[0], p, PERIOD)
         out[method] = Stability(method, np.asarray(m), floquet_multipliers(m),
                                 time.perf_counter() - start)
     return out

@@ -13,7 +13,15 @@ def run_scenario(scenario, progress: bool = False, reference=None,
     """Build and run a scenario; the result carries its metrics.
 
     ``backend`` is ``"vm"``, ``"c"`` or ``"auto"`` (see :func:`tetherocp.simulation.run`).
+    ``progress=True`` shows on stderr what is being built and compiled, then a bar of the
+    run's steps (see :mod:`tetherocp.progress`).
     """
-    result = run(build_experiment(scenario, reference), progress=progress, backend=backend)
+    from tetherocp import progress as _progress
+
+    with _progress.enabled(progress):
+        with _progress.task(f"{scenario.name}: building the models, the filter and the "
+                            "controller"):
+            exp = build_experiment(scenario, reference)
+        result = run(exp, progress=progress, backend=backend)
     result.metrics = compute_metrics(result)
     return result

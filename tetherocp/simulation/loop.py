@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import get_lapack_funcs
 
+from tetherocp import progress as _progress
 from tetherocp.codegen import Backend, select
 from tetherocp.codegen.kernel import Kernel
 from tetherocp.estimation import NonFiniteFilterError
@@ -213,7 +214,14 @@ def compile_kernels(exp: Experiment, backend: str = "auto") -> None:
     backend : str
         As for :func:`run`; nothing is compiled for ``"vm"``.
     """
-    _Loop(exp, Backend.resolve(backend))
+    _build_loop(exp, Backend.resolve(backend))
+
+
+def _build_loop(exp: Experiment, backend: str) -> _Loop:
+    """The run's state and its Functions, built (and compiled) under a progress line."""
+    with _progress.task(f"{exp.scenario.name}: building the run's Functions "
+                        f"({_describe(exp, backend)})"):
+        return _Loop(exp, backend)
 
 
 def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunResult:
@@ -249,9 +257,11 @@ def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunRe
     if exp.mode == "filtered" and not exp.scenario.filter.enabled:
         raise ValueError("control.mode = 'filtered' needs filter.enabled = true")
     start = time.perf_counter()
-    loop = _Loop(exp, backend)
+    with _progress.enabled(progress):
+        loop = _build_loop(exp, backend)
+        show_bar = _progress.is_enabled()
     bar = None
-    if progress:
+    if show_bar:
         from tqdm import tqdm
 
         bar = tqdm(total=exp.steps, desc=exp.scenario.name, unit="step", mininterval=0.5)
@@ -284,6 +294,18 @@ def run(exp: Experiment, progress: bool = False, backend: str = "auto") -> RunRe
         fallback_count=loop.fallbacks, update_count=loop.updates,
         wall_seconds=wall, backend=backend, status=status, divergence=divergence,
     )
+
+
+def _describe(exp: Experiment, backend: str) -> str:
+    """What a run's Functions are, in a few words for the progress line."""
+    parts = [f"truth n = {exp.truth_model.n}"]
+    if exp.scenario.filter.enabled:
+        parts.append(f"filter n = {exp.filter_model.n}")
+    if exp.mode != "open":
+        parts.append(f"{exp.mode} feedback")
+    if backend != Backend.C:
+        parts.append("CasADi's VM")
+    return ", ".join(parts)
 
 
 #: Points of the reference law evaluated per call (the law at every step of a run).

@@ -80,7 +80,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("vm", "c", "auto"), default=None,
                    help="per-step kernels in CasADi's VM or as compiled C (default: the sweep "
                    "file's backend, else vm)")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument("-q", "--quiet", action="store_true", help="print no progress on stderr "
+                   "(what is being built, compiled or run, and how far)")
     p.set_defaults(func=cmd_sweep)
     return p
 
@@ -235,7 +236,8 @@ def add_consistency_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("vm", "c", "auto"), default="auto",
                    help="per-step kernels in compiled C (auto: when a compiler is found) or "
                    "CasADi's VM")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument("-q", "--quiet", action="store_true", help="print no progress on stderr "
+                   "(what is being built, compiled or run, and how far)")
     p.set_defaults(func=cmd_consistency)
     return p
 
@@ -355,7 +357,8 @@ def add_tune_parser(subparsers) -> argparse.ArgumentParser:
                    help="Dask worker processes (default: one per core); 0 runs serially")
     p.add_argument("--backend", choices=("vm", "c", "auto"), default="auto",
                    help="per-step kernels in compiled C (auto) or CasADi's VM")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument("-q", "--quiet", action="store_true", help="print no progress on stderr "
+                   "(what is being built, compiled or run, and how far)")
     p.set_defaults(func=cmd_tune)
     return p
 

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tetherocp import progress as progress_messages
 from tetherocp.problem import ProblemError
 from tetherocp.sweep.spec import Sweep
 from tetherocp.sweep.store import SweepStore
@@ -179,7 +180,9 @@ def run_sweep(sweep: Sweep, output: str | Path, workers: int | None = None,
         summary.skipped = len(done)
         tasks = _tasks(sweep, done)
         if tasks and sweep.kind == "runs":
-            _compile_once(tasks[0][1])
+            with progress_messages.enabled(progress), progress_messages.task(
+                    f"{sweep.name}: building the runs' kernels once, before the workers start"):
+                _compile_once(tasks[0][1])
         bar = _progress_bar(sweep, summary, progress)
         try:
             def record(value, client):
@@ -200,7 +203,8 @@ def run_sweep(sweep: Sweep, output: str | Path, workers: int | None = None,
                 summary.workers = 0
                 with _interrupt_flag() as interrupted:
                     for fn, spec, _ in tasks:
-                        value = fn(spec)
+                        with progress_messages.silenced():  # the sweep's bar says how far it is
+                            value = fn(spec)
                         if interrupted:
                             # Ctrl-C during a CasADi call (e.g. CVODES) can come back as that
                             # run's failure rather than as KeyboardInterrupt: drop the run
@@ -208,7 +212,7 @@ def run_sweep(sweep: Sweep, output: str | Path, workers: int | None = None,
                             raise KeyboardInterrupt
                         record(value, None)
             else:
-                _run_dask(tasks, sweep, summary, record, workers, scheduler)
+                _run_dask(tasks, sweep, summary, record, workers, scheduler, progress)
             finished = True
         finally:
             if bar is not None:
@@ -288,7 +292,8 @@ def _progress_bar(sweep: Sweep, summary: SweepSummary, progress: bool):
                 file=sys.stderr, mininterval=0.5, smoothing=0.1)
 
 
-def _run_dask(tasks, sweep: Sweep, summary: SweepSummary, record, workers, scheduler) -> None:
+def _run_dask(tasks, sweep: Sweep, summary: SweepSummary, record, workers, scheduler,
+              show: bool = False) -> None:
     try:
         from distributed import Client, LocalCluster, as_completed
     except ImportError:
@@ -312,10 +317,12 @@ def _run_dask(tasks, sweep: Sweep, summary: SweepSummary, record, workers, sched
 
             stack.enter_context(dask.config.set({"distributed.worker.memory.target": False,
                                                  "distributed.worker.memory.spill": False}))
-            cluster = stack.enter_context(LocalCluster(
-                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                host="127.0.0.1"))
-            client = stack.enter_context(Client(cluster))
+            with progress_messages.enabled(show), progress_messages.task(
+                    f"{sweep.name}: starting {n} Dask worker process{'es' if n != 1 else ''}"):
+                cluster = stack.enter_context(LocalCluster(
+                    n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                    host="127.0.0.1"))
+                client = stack.enter_context(Client(cluster))
             summary.workers = n
         # Unique keys: a submission never picks up a result an earlier sweep (say, the one
         # before --resume) left on a shared scheduler.

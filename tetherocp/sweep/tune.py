@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tetherocp import progress as progress_messages
 from tetherocp.problem import ProblemError
 
 __all__ = ["GROUPS", "TunedScenario", "tune_scenario", "write_tuned"]
@@ -101,6 +102,19 @@ def _start_values(scenario, keys) -> dict:
     return out
 
 
+def _compile_once(base, backend: str) -> None:
+    """Build the runs' kernels before the candidates' bar starts, under a progress line of
+    their own (every candidate's runs then load them from the cache)."""
+    from tetherocp.codegen import Backend
+    from tetherocp.simulation import build_experiment
+    from tetherocp.simulation.loop import compile_kernels
+
+    if Backend.resolve(backend) != "c":
+        return
+    with progress_messages.task(f"tune {base.name}: building the runs' kernels once"):
+        compile_kernels(build_experiment(base), "c")
+
+
 def tune_scenario(scenario: str | Path, group: str | None = None, runs: int = 20,
                   budget: int = 30, overrides=(), seed: int = 0, workers: int | None = None,
                   backend: str = "auto", progress: bool = True) -> TunedScenario:
@@ -163,6 +177,8 @@ def tune_scenario(scenario: str | Path, group: str | None = None, runs: int = 20
                            "from a positive value (--set)")
     log0 = np.log10([start[k] for k in keys])
     bounds = [(v - SPAN_DECADES, v + SPAN_DECADES) for v in log0]
+    with progress_messages.enabled(progress):
+        _compile_once(base, backend)
     bar = None
     if progress:
         import sys
@@ -173,8 +189,9 @@ def tune_scenario(scenario: str | Path, group: str | None = None, runs: int = 20
 
     def evaluate(log_q):
         settings = [*overrides, *zip(keys, (float(10 ** v) for v in log_q), strict=True)]
-        r = run_consistency(path, runs, settings, seed=seed, workers=workers,
-                            progress=False, backend=backend)
+        with progress_messages.silenced():  # the candidates' bar says how far it is
+            r = run_consistency(path, runs, settings, seed=seed, workers=workers,
+                                progress=False, backend=backend)
         c, nx = r.stats, r.stats.state_dim
         return (c.anees / nx, c.nees_band.lower / nx, c.nees_band.upper / nx,
                 r.position_error_m, c.diverged / runs)
