@@ -15,9 +15,9 @@ built-in closed loop, or with --stdin reads lines "nu y_1 ... y_ny has_y" and pr
 control u per line). FILE is a scenario, or a problem (then default filter settings,
 closed loop when its stored reference orbit exists).
 
-Without --onboard: compile the scenario's per-step kernels (filter predict and update,
+Without --onboard: compile the kernels a run of the scenario calls (filter predict and update,
 sensors, controller, truth step) into the kernel cache, so later runs with
---backend c start at once, and print the build times.
+--backend c (or auto) start at once, and print the time it took.
 """
 
 
@@ -41,6 +41,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("file", metavar="PROBLEM_OR_SCENARIO", help="problem or scenario TOML")
     p.add_argument("--onboard", action="store_true", help="write the standalone C package")
     p.add_argument("-o", "--output", metavar="DIR", help="output directory (with --onboard)")
+    p.add_argument("-q", "--quiet", action="store_true", help="print no progress on stderr "
+                   "(what is being built or compiled)")
     p.set_defaults(func=cmd_codegen)
     return p
 
@@ -77,26 +79,17 @@ def cmd_codegen(args) -> int:
 
 
 def _warm_cache(path) -> int:
-    from tetherocp.codegen.compile import Backend, compiled
+    from tetherocp.codegen.compile import Backend
     from tetherocp.scenario import load_scenario
     from tetherocp.simulation import build_experiment
+    from tetherocp.simulation.loop import compile_kernels
 
     if Backend.resolve("auto") != "c":
         raise ProblemError("no C compiler found; nothing to build (runs use CasADi's VM)")
     scenario = load_scenario(path)
-    exp = build_experiment(scenario)
-    kernels = {"filter predict": exp.ukf.predict, "filter update": exp.ukf.update,
-               "sensors": exp.truth_model.measure}
-    if exp.controller is not None:
-        kernels["controller"] = exp.controller.function
-    if exp.truth is not None and getattr(exp.truth, "method", "cvodes") != "cvodes":
-        kernels["truth step"] = exp.truth.step_function()
-    total = 0.0
-    for label, f in kernels.items():
-        t0 = time.perf_counter()
-        compiled(f)
-        dt = time.perf_counter() - t0
-        total += dt
-        print(f"  {label:<15} {f.name():<32} {dt:7.2f} s")
-    print(f"{scenario.name}: {len(kernels)} kernels ready in {total:.1f} s")
+    t0 = time.perf_counter()
+    # The library a run loads is built from the run's own chunk Functions (filter, truth,
+    # sensors and controller over many steps): build exactly that one.
+    compile_kernels(build_experiment(scenario), "c")
+    print(f"{scenario.name}: the run's kernels are in the cache ({time.perf_counter() - t0:.1f} s)")
     return 0
