@@ -45,6 +45,18 @@ def test_arclength_follows_the_same_branch(dumbbell):
     np.testing.assert_allclose([p.max_modulus for p in arc.points[1:-1]], interp, rtol=1e-2)
 
 
+def test_arclength_points_fall_on_round_values_and_end_at_the_target(dumbbell):
+    # Away from folds the arclength points are the round values start + k (to - start) / K,
+    # and the last one is the target itself, not a point past it.
+    arc = continue_orbit(dumbbell, "orbit.inclination_deg", 54.0, steps=3, nodes=60,
+                         method="arclength", locate=False)
+    assert arc.values.tolist() == [45.0, 48.0, 51.0, 54.0]
+    natural = continue_orbit(dumbbell, "orbit.inclination_deg", 54.0, steps=3, nodes=60,
+                             locate=False)
+    # Both end on the same orbit, converged to the Newton tolerances (1e-10 on the step).
+    np.testing.assert_allclose(arc.points[-1].x, natural.points[-1].x, atol=1e-8)
+
+
 def test_stability_change_is_located_between_its_brackets(dumbbell):
     branch = continue_orbit(dumbbell, "orbit.inclination_deg", 0.0, steps=3, nodes=60)
     # The equatorial orbit is an equilibrium (the field has no in-plane component there)

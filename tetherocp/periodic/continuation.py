@@ -21,6 +21,7 @@ multipliers, max |μ|, the libration amplitudes and the orbit states at the node
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg as sla
 
+from tetherocp import progress as progress_messages
 from tetherocp.collocation.floquet import floquet_multipliers
 from tetherocp.io import FileFormatError, atomic_h5, open_h5, read_array
 from tetherocp.periodic.family import family_parameters, parameter_index
@@ -162,7 +164,8 @@ def continue_orbit(problem: Problem, key: str, to: float, steps: int = 20, nodes
     locate : bool
         Locate stability changes and folds by bisection.
     progress : bool
-        Show a progress bar.
+        Show on stderr a bar of the points and what is being computed
+        (:mod:`tetherocp.progress`).
 
     Raises
     ------
@@ -171,6 +174,11 @@ def continue_orbit(problem: Problem, key: str, to: float, steps: int = 20, nodes
     SolveError
         If the first orbit cannot be found; later failures end the branch early.
     """
+    with progress_messages.enabled(progress):
+        return _continue(problem, key, to, steps, nodes, method, guess, locate, progress)
+
+
+def _continue(problem, key, to, steps, nodes, method, guess, locate, progress) -> Branch:
     if method not in ("natural", "arclength"):
         raise ProblemError(f"continuation method must be 'natural' or 'arclength', got {method!r}")
     if steps < 1:
@@ -194,23 +202,20 @@ def continue_orbit(problem: Problem, key: str, to: float, steps: int = 20, nodes
     params.derivative = np.zeros_like(p0)  # dp/dλ
     params.derivative[index] = factor
 
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=steps, desc=f"continue {key}", unit="point")
-    try:
+    with progress_messages.task(f"continue {key} to {to:g} ({method})", total=steps,
+                                unit="points", delay=0.0) as bar:
         if method == "natural":
             xs, vals = _natural(colloc, params, first.x, start_value, to, steps, bar)
         else:
             xs, vals = _arclength(colloc, params, first.x, start_value, to, steps, bar)
-    finally:
-        if bar is not None:
-            bar.close()
-    for x, v in zip(xs, vals, strict=True):
-        branch.points.append(_point(problem, nodes + 1, v, x, key))
+    with progress_messages.task(f"continue {key}: Floquet multipliers of the points",
+                                total=len(xs), unit="points") as task:
+        for x, v in zip(xs, vals, strict=True):
+            branch.points.append(_point(problem, nodes + 1, v, x, key))
+            task.update(1)
     if locate:
-        branch.events = _locate_events(branch, colloc, params)
+        with progress_messages.task(f"continue {key}: locating stability changes and folds"):
+            branch.events = _locate_events(branch, colloc, params)
     branch.seconds = time.perf_counter() - t0
     return branch
 
@@ -228,14 +233,20 @@ def _natural(colloc, params, x0, start, to, steps, bar):
             break
         xs.append(res.x)
         vals.append(float(v))
-        if bar is not None:
-            bar.update(1)
+        bar.update(1, note=f"last point at {vals[-1]:.6g}")
     return xs, vals
 
 
-def _bordered_newton(colloc, params, z, lam, tangent, z_prev, lam_prev, ds, tol=1e-10, iters=12):
-    """Correct (z, λ) onto the branch with the arclength condition; None if it fails."""
-    for _ in range(iters):
+def _bordered_newton(colloc, params, z, lam, tangent, z_prev, lam_prev, ds, tol=1e-10, iters=12,
+                     bar=None):
+    """Correct (z, λ) onto the branch with the arclength condition; None if it fails.
+
+    ``bar`` (a progress task) hears of every iteration: a dense step of a flexible orbit
+    takes seconds.
+    """
+    for it in range(iters):
+        if bar is not None:
+            bar.set_note(f"correcting the point, Newton iteration {it + 1}")
         r, jz, jp = colloc.linearization(colloc.nodes_from(z), params(lam))
         jl = jp @ params.derivative
         g = tangent[:-1] @ (z - z_prev).ravel() + tangent[-1] * (lam - lam_prev) - ds
@@ -265,33 +276,80 @@ def _tangent(colloc, params, z, lam, previous=None):
 
 
 def _arclength(colloc, params, x0, start, to, steps, bar):
+    """Pseudo-arclength continuation whose points fall on the round values of λ.
+
+    The points are λ_k = start + k (to − start) / steps where the branch moves in λ: the
+    predictor follows the tangent to λ_k and the corrector holds λ = λ_k (the bordered
+    system with the row e_λ). Where the branch turns (a λ-step would be much longer in
+    arclength than the current step, near a fold), the step is a plain arclength step
+    and λ lands where the branch takes it. The last point is λ = to exactly: a step that
+    would pass it is shortened to end there.
+    """
     z = colloc.unknowns_from(x0)
     lam = start
     direction = np.sign(to - start)
+    grid = (to - start) / steps
     t = _tangent(colloc, params, z, lam)
     if np.sign(t[-1]) != direction:
         t = -t
     # Arclength in the unknowns' norm; the first step advances λ by (to − start)/steps.
-    ds = abs(to - start) / steps / max(abs(t[-1]), 1e-12)
+    ds = ds0 = abs(grid) / max(abs(t[-1]), 1e-12)
+    e_lam = np.zeros_like(t)
+    e_lam[-1] = 1.0
     xs, vals = [x0], [start]
     for _ in range(10 * steps):
-        pred_z = z + ds * t[:-1].reshape(z.shape)
-        pred_l = lam + ds * t[-1]
-        out = _bordered_newton(colloc, params, pred_z, pred_l, t, z, lam, ds)
+        target = _next_round(lam, start, to, grid, np.sign(t[-1]))
+        out = None
+        if target is not None and abs(target - lam) <= _ROUND_STEP_SLACK * ds * abs(t[-1]):
+            # A λ-step: predictor along the tangent to λ = target, corrector at that λ.
+            ds_l = (target - lam) / t[-1]
+            out = _bordered_newton(colloc, params, z + ds_l * t[:-1].reshape(z.shape), target,
+                                   e_lam, z, lam, target - lam, bar=bar)
+            if out is not None:
+                out = (out[0], target)  # exactly: the corrector holds λ to round-off
+        if out is None:
+            out = _bordered_newton(colloc, params, z + ds * t[:-1].reshape(z.shape),
+                                   lam + ds * t[-1], t, z, lam, ds, bar=bar)
+            if out is not None and (out[1] - to) * direction > 0 and (lam - to) * direction < 0:
+                # Past the target: shorten the step to end at λ = to.
+                ds_l = (to - lam) / t[-1] if t[-1] * direction > 0 else ds
+                out = _bordered_newton(colloc, params, z + ds_l * t[:-1].reshape(z.shape), to,
+                                       e_lam, z, lam, to - lam, bar=bar)
+                if out is not None:
+                    out = (out[0], float(to))
         if out is None:
             ds *= 0.5
             if ds < 1e-6 * abs(to - start):
                 break
             continue
         z, lam = out
+        ds = min(2.0 * ds, ds0)  # a step that was halved grows back after a success
         xs.append(colloc.nodes_from(z))
         vals.append(float(lam))
-        if bar is not None:
-            bar.update(1)
-        if (lam - to) * direction >= 0 or len(xs) > steps * 10:
+        bar.update(1, note=f"last point at {vals[-1]:.6g}")
+        if lam == to or (lam - to) * direction > 0 or len(xs) > steps * 10:
             break
         t = _tangent(colloc, params, z, lam, previous=t)
     return xs, vals
+
+
+#: A λ-step to the next round value is taken when its arclength is at most this many times
+#: the current arclength step; beyond it the branch is turning (near a fold), where a fixed
+#: λ has no nearby solution or a singular Jacobian.
+_ROUND_STEP_SLACK = 1.5
+
+
+def _next_round(lam: float, start: float, to: float, grid: float, moving: float) -> float | None:
+    """The next value start + k·grid beyond λ in the direction the branch moves, clipped to
+    ``to``; None when that direction leads away from the interval's far end."""
+    if moving == 0 or moving != np.sign(to - start):
+        return None  # moving back towards the start: no round target ahead
+    k = (lam - start) / grid
+    nxt = math.floor(k + 1e-9) + 1  # grid > 0 or < 0 alike: k grows along the direction
+    value = start + nxt * grid
+    if (value - to) * np.sign(grid) >= -1e-12 * max(1.0, abs(to)):
+        return float(to)
+    return float(value)
 
 
 def _locate_events(branch: Branch, colloc, params) -> list[Event]:
