@@ -138,7 +138,7 @@ def test_cli_estimate_show_plot(tmp_path, capsys):
     out = tmp_path / "run.h5"
     assert main(["estimate", str(PROBLEMS / "estimate_dumbbell_fig6.toml"), "-o", str(out),
                  "--set", "run.orbits=0.1", "--set", "sensors.tension_std_N=2", "-q"]) == 0
-    assert "mean position error" in capsys.readouterr().out
+    assert "estimation error, mean over the whole run" in capsys.readouterr().out
     run = load_run(out)
     assert run["truth/x"].shape[1] == 4 and np.isfinite(run["estimate/x"]).all()
     assert "tension_std_N = 2.0" in run.attrs["scenario"]  # the settings actually used
@@ -148,3 +148,46 @@ def test_cli_estimate_show_plot(tmp_path, capsys):
     assert (tmp_path / "run.png").stat().st_size > 10_000
     # a closed-loop scenario is not an estimation run
     assert main(["estimate", str(PROBLEMS / "simulate_dumbbell_fig8.toml"), "-o", str(out)]) == 2
+
+
+def test_a_run_without_a_filter_reports_only_what_applies(tmp_path, capsys):
+    # Exact feedback needs no filter: no estimation metrics, no estimate or measurement
+    # datasets, no NaN anywhere in what is printed, and a verdict in words.
+    out = tmp_path / "exact.h5"
+    assert main(["simulate", str(PROBLEMS / "simulate_dumbbell_fig8.toml"), "-o", str(out), "-q",
+                 "--backend", "vm", "--set", "run.orbits=0.05", "--set", "control.mode=exact",
+                 "--set", "filter.enabled=false"]) == 0
+    printed = capsys.readouterr().out
+    assert "nan" not in printed and "no filter" in printed
+    assert "exact feedback, back to the reference orbit: aim not met in 0.05 orbits" in printed
+    assert "estimation error" not in printed and "fallback" not in printed
+    run = load_run(out)
+    assert run.attrs["filter_enabled"] == 0 or run.attrs["filter_enabled"] is np.False_
+    assert not any(k.startswith(("estimate/", "measurements/")) for k in run.data)
+    m = run.metrics
+    assert "tip_error_mean_m" not in m and "updates" not in m and "within_99_bounds" not in m
+    assert {"tip_settled_orbits", "tip_deviation_end_m", "current_convergence_orbits"} <= set(m)
+    assert main(["show", str(out)]) == 0
+    shown = capsys.readouterr().out
+    assert "no filter" in shown and "tip_error" not in shown
+    # a settling time that never came reads "never", not nan
+    assert "nan" not in shown.replace("never", "")
+
+
+def test_summary_words_follow_the_metrics():
+    from tetherocp.simulation.metrics import settled_orbits, summary_lines
+
+    nu = 2 * np.pi * np.linspace(0.0, 2.0, 201)
+    dist = 400.0 * np.exp(-nu / (2 * np.pi))  # 400 m decaying by e per orbit
+    # within 5 % of 400 m from ln(20) = 3.0 orbits: not within these 2 orbits
+    assert np.isnan(settled_orbits(nu, dist, 20.0))
+    assert settled_orbits(nu, dist, 60.0) == pytest.approx(np.log(400 / 60), abs=0.01)
+    m = {"orbits": 2.0, "tip_settled_orbits": 1.9, "tip_settle_tolerance_m": 20.0,
+         "current_convergence_orbits": 0.5, "tip_deviation_end_m": 10.0,
+         "tip_deviation_final_m": 20.0}
+    lines = summary_lines(m, "exact")
+    assert lines[0].startswith("exact feedback, back to the reference orbit: aim met")
+    assert "after 1.90 orbits" in lines[0] and "after 0.50 orbits" in lines[0]
+    lines = summary_lines({**m, "tip_settled_orbits": float("nan")}, "exact")
+    assert "aim not met in 2.00 orbits" in lines[0] and "did not come back" in lines[0]
+    assert summary_lines({"orbits": 1.0}, "open") == []

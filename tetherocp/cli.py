@@ -253,15 +253,33 @@ def _cmd_show(args) -> int:
 
         with _Reading(args.file):
             run = load_run(args.file)
+        from tetherocp.simulation.metrics import summary_lines
+
         a = run.attrs
-        print(f"{args.file}: run ({schema}) of scenario {a.get('scenario_name')}")
-        print(f"  mode {a.get('mode')}, truth n = {a.get('truth_n')}, filter n = {a.get('filter_n')}, "
-              f"filter step {a.get('step_s')} s, measurements every {a.get('measurement_interval_s')} s")
+        filtering = "estimate/x" in run
+        print(f"{args.file}: run ({schema}) of scenario {a.get('scenario_name')}, status "
+              f"{a.get('status', 'ok')}")
+        if filtering:
+            print(f"  mode {a.get('mode')}, truth n = {a.get('truth_n')}, filter n = "
+                  f"{a.get('filter_n')}, filter step {a.get('step_s')} s, measurements every "
+                  f"{a.get('measurement_interval_s')} s")
+        else:
+            print(f"  mode {a.get('mode')}, truth n = {a.get('truth_n')}, no filter, control "
+                  f"step {a.get('step_s')} s")
+        for line in summary_lines(run.metrics, str(a.get("mode")),
+                                  f"over the final {float(run.metrics.get('metric_orbits', 0)):g} "
+                                  "orbits"):
+            print(f"  {line}")
+        print("  metrics:")
         for key, value in sorted(run.metrics.items()):
             try:
-                print(f"  {key}: {float(value):.6g}")
+                v = float(value)
             except (TypeError, ValueError):
-                print(f"  {key}: {value}")
+                print(f"    {key}: {value}")
+                continue
+            # NaN is how a settling time says "never" (the run ended before it settled)
+            text = "never" if math.isnan(v) and key.endswith("_orbits") else f"{v:.6g}"
+            print(f"    {key}: {text}")
         return 0
     if schema.startswith("tetherocp.sweep"):
         from tetherocp.sweep.report import show_sweep
@@ -339,23 +357,28 @@ def _cmd_run(args) -> int:
         d = result.divergence
         raise CommandError(f"{scenario.name}: diverged at step {d['step']} ({d['stage']}): "
                            f"{d['reason']}; wrote {args.output} with status 'diverged'")
+    from tetherocp.simulation.metrics import summary_lines
+
     m = result.metrics
-    print(f"{scenario.name}: {m['orbits']:.2f} orbits in {m['wall_seconds']:.1f} s, "
-          f"{int(m['updates'])} updates, {int(m['fallbacks'])} factorisation fallbacks")
-    print(f"  mean position error {_metric_window(scenario, m)}: "
-          f"tip {m['tip_error_mean_m']:.3f} m, midpoint {m['midpoint_error_mean_m']:.3f} m")
-    if "theta_error_mean_deg" in m:
-        print(f"  mean angle error: in-plane {m['theta_error_mean_deg']:.3f} deg, out-of-plane "
-              f"{m['phi_error_mean_deg']:.3f} deg; {100 * m['within_99_bounds']:.1f} % of state "
-              "errors within the filter's 99 % bounds")
-    if "current_convergence_orbits" in m:
-        settled = m["current_convergence_orbits"]
-        if math.isfinite(settled):
-            print(f"  current within 5 % of the reference after {settled:.2f} orbits")
-        else:
-            print("  the current never settled within 5 % of the reference")
+    print(f"{scenario.name}: {m['orbits']:.2f} orbits in {m['wall_seconds']:.1f} s "
+          f"({_run_kind(scenario)})")
+    for line in summary_lines(m, scenario.control.mode, _metric_window(scenario, m)):
+        print(f"  {line}")
     print(f"wrote {args.output}")
     return 0
+
+
+def _run_kind(scenario) -> str:
+    """What a run is, in a few words: its truth, filter and feedback."""
+    parts = [f"truth n = {scenario.truth_problem().model.n}"]
+    if scenario.filter.enabled:
+        parts.append(f"SR-UKF n = {scenario.filter_problem().model.n}")
+    else:
+        parts.append("no filter")
+    parts.append({"open": "open loop", "exact": "exact-state feedback",
+                  "filtered": "feedback on the estimate"}.get(scenario.control.mode,
+                                                            scenario.control.mode))
+    return ", ".join(parts)
 
 
 def _metric_window(scenario, metrics) -> str:

@@ -18,7 +18,7 @@ from tetherocp.periodic.orbit import PeriodicOrbit, solve
 from tetherocp.plots import plot_orbit, plot_run
 from tetherocp.scenario import load_scenario
 from tetherocp.simulation import run_scenario
-from tetherocp.simulation.metrics import deviation_per_orbit
+from tetherocp.simulation.metrics import deviation_per_orbit, summary_lines
 from tetherocp.simulation.runfile import load_run, save_run
 
 # The shipped copy, so the demo runs from an installed package as from the checkout.
@@ -79,6 +79,7 @@ def _run_demo(scenario_path, out: Path, orbits, nodes: int, progress: bool) -> d
         "multipliers": {k: s.max_modulus for k, s in orbit.stability.items()},
         "amplitudes": orbit.amplitudes_deg(),
         "scenario": scenario.name,
+        "mode": scenario.control.mode,
         "metrics": result.metrics,
         "deviation_per_orbit": dev,
         "files": [str(orbit_path), str(orbit_png), str(run_path), str(run_png)],
@@ -103,15 +104,16 @@ def print_summary(s: dict) -> None:
     a = s["amplitudes"]
     print(f"     tip libration amplitude: in-plane {a['in_plane_deg']:.2f} deg, out-of-plane "
           f"{a['out_of_plane_deg']:.2f} deg")
-    print(f"2. closed loop '{s['scenario']}': {m['orbits']:.2f} orbits in {m['wall_seconds']:.1f} s, "
-          f"{int(m['updates'])} measurement updates, {int(m['fallbacks'])} fallbacks")
-    print(f"     estimation error (mean, final part): subsatellite {m['tip_error_mean_m']:.2f} m, "
-          f"tether midpoint {m['midpoint_error_mean_m']:.2f} m (midpoint never measured)")
-    if "within_99_bounds" in m:
-        print(f"     {100 * m['within_99_bounds']:.1f} % of the state errors within the filter's "
-              "99 % bounds")
+    print(f"2. closed loop '{s['scenario']}': {m['orbits']:.2f} orbits in {m['wall_seconds']:.1f} s "
+          "(SR-UKF on the tension at the main satellite and GPS on the subsatellite, "
+          "energy-rate feedback of the current on the estimate)")
+    ran, window = float(m["orbits"]), float(m.get("metric_orbits", m["orbits"]))
+    span = (f"over the whole run ({ran:.2f} orbits)" if window >= ran - 1e-9
+            else f"over the final {window:g} orbits")
+    for line in summary_lines(m, s.get("mode", "filtered"), span):
+        print(f"     {line}")
     if s["deviation_per_orbit"] is not None:
-        print(f"     tip distance from the reference, largest per orbit: "
+        print(f"     tip distance from the reference orbit, largest in each orbit: "
               f"{', '.join(f'{v:.0f}' for v in s['deviation_per_orbit']['tip'])} m")
     print("3. files:")
     for f in s["files"]:

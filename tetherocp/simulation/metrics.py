@@ -19,6 +19,15 @@
   nearest the truth (e(θ + π, π − φ) = e(θ, φ)).
 * The current converges at the first time after which the one-orbit running mean of
   |u − u_ref| / |u_ref| stays below 5 %.
+* A closed loop's aim is to bring the tether back to its reference orbit after a
+  disturbance. Like a step response's settling time: the tip settles at the first time
+  after which its distance from the reference's tip stays within 5 % of the largest
+  distance it had in the run (``tip_settled_orbits``, NaN if it never does;
+  ``tip_settle_tolerance_m`` the band); the distance at the last sample and its largest
+  value over the last orbit say where it ended.
+* Only what applies is computed: a run without a filter has no estimation metrics (errors,
+  bounds, NEES, updates, fallbacks), a run without a reference no deviations from it, and
+  an open-loop run no settling times. :func:`summary_lines` says the result in words.
 """
 
 from __future__ import annotations
@@ -29,10 +38,14 @@ from tetherocp.simulation.angles import align_aliases, wrap
 from tetherocp.simulation.loop import RunResult
 
 __all__ = ["align_aliases", "compute_metrics", "current_convergence_orbits",
-           "deviation_per_orbit", "mapped", "positions", "wrap"]
+           "deviation_per_orbit", "mapped", "positions", "settled_orbits", "summary_lines",
+           "wrap"]
 
 #: Threshold of the relative current deviation that counts as converged.
 CURRENT_TOLERANCE = 0.05
+#: The tip counts as back on its reference within this fraction of its largest distance from
+#: it in the run (the disturbance it recovers from).
+TIP_TOLERANCE = 0.05
 #: 99 % two-sided bound of a Gaussian, in standard deviations.
 BOUND_99 = 2.5758293035489
 
@@ -87,35 +100,78 @@ def current_convergence_orbits(nu: np.ndarray, u: np.ndarray, u_ref: np.ndarray,
     return float(orbits[first_ok])
 
 
+def settled_orbits(nu: np.ndarray, distance: np.ndarray, tolerance: float) -> float:
+    """Orbits until ``distance`` stays within ``tolerance`` to the end of the run.
+
+    Parameters
+    ----------
+    nu : numpy.ndarray
+        True anomaly of the samples, rad.
+    distance : numpy.ndarray
+        A distance at the samples (e.g. of the tip from its reference), m.
+    tolerance : float
+        The distance that counts as arrived, m.
+
+    Returns
+    -------
+    float
+        The time of the first sample from which on every sample is within ``tolerance``,
+        orbits; 0 when all are; NaN when the last one is not.
+    """
+    outside = np.flatnonzero(~(np.asarray(distance) <= tolerance))
+    if outside.size == 0:
+        return 0.0
+    if outside[-1] + 1 >= len(nu):
+        return float("nan")
+    return float(nu[outside[-1] + 1] / (2 * np.pi))
+
+
 def compute_metrics(result: RunResult) -> dict[str, float]:
-    """All scalar metrics of a run (see the module notes)."""
+    """The scalar metrics that apply to a run (see the module notes).
+
+    Parameters
+    ----------
+    result : RunResult
+        A finished (or diverged) run.
+
+    Returns
+    -------
+    dict of str to float
+        Units in the key names (``_m``, ``_deg``, ``_orbits``, ``_s``); ``*_error_std`` of
+        the tip are nondimensional (by the tether length), ``within_99_bounds`` is a
+        fraction, counts are floats.
+    """
     exp = result.experiment
     run_cfg = exp.scenario.run
+    filtering = exp.scenario.filter.enabled
     orbits = result.nu / (2 * np.pi)
+    counts = {"fallbacks": float(result.fallback_count),
+              "updates": float(result.update_count)} if filtering else {}
     if orbits.size == 0:  # diverged before the first sample
         return {"orbits": 0.0, "metric_orbits": 0.0, "wall_seconds": float(result.wall_seconds),
-                "fallbacks": float(result.fallback_count), "updates": float(result.update_count)}
+                **counts}
     final = orbits >= orbits[-1] - run_cfg.metric_orbits - 1e-9
     pos = positions(result)
-    tip_diff, mid_diff = pos["tip_est"] - pos["tip_true"], pos["mid_est"] - pos["mid_true"]
-    tip_err = np.linalg.norm(tip_diff, axis=1)
-    mid_err = np.linalg.norm(mid_diff, axis=1)
     out = {
         "metric_orbits": float(min(run_cfg.metric_orbits, orbits[-1])),
-        "tip_error_mean_m": float(np.mean(tip_err[final])),
-        "midpoint_error_mean_m": float(np.mean(mid_err[final])),
-        "tip_error_abs_mean_m": float(np.mean(np.abs(tip_diff[final, 1:]))),
-        "midpoint_error_abs_mean_m": float(np.mean(np.abs(mid_diff[final, 1:]))),
-        "tip_error_max_m": float(np.max(tip_err[final])),
-        "fallbacks": float(result.fallback_count),
-        "updates": float(result.update_count),
+        **counts,
         "wall_seconds": float(result.wall_seconds),
         "orbits": float(orbits[-1]),
     }
-    cart = cartesian_tip_errors(result)
-    for name, col in zip(("x", "y", "z", "dx", "dy", "dz"), cart.T, strict=True):
-        out[f"tip_{name}_error_std"] = float(np.std(col[final]))
-    if exp.scenario.filter.enabled:
+    if filtering:
+        tip_diff, mid_diff = pos["tip_est"] - pos["tip_true"], pos["mid_est"] - pos["mid_true"]
+        tip_err = np.linalg.norm(tip_diff, axis=1)
+        mid_err = np.linalg.norm(mid_diff, axis=1)
+        out.update({
+            "tip_error_mean_m": float(np.mean(tip_err[final])),
+            "midpoint_error_mean_m": float(np.mean(mid_err[final])),
+            "tip_error_abs_mean_m": float(np.mean(np.abs(tip_diff[final, 1:]))),
+            "midpoint_error_abs_mean_m": float(np.mean(np.abs(mid_diff[final, 1:]))),
+            "tip_error_max_m": float(np.max(tip_err[final])),
+        })
+        cart = cartesian_tip_errors(result)
+        for name, col in zip(("x", "y", "z", "dx", "dy", "dz"), cart.T, strict=True):
+            out[f"tip_{name}_error_std"] = float(np.std(col[final]))
         n = exp.filter_model.n
         x_true = result.x_true_at_filter
         err = align_aliases(result.x_est, x_true, n) - x_true
@@ -132,14 +188,95 @@ def compute_metrics(result: RunResult) -> dict[str, float]:
         ref = exp.reference
         ref_tip = mapped(ref.problem.model.tip, ref.interpolate(result.nu))
         ref_mid = mapped(ref.problem.model.midpoint, ref.interpolate(result.nu))
-        out["tip_deviation_final_m"] = float(np.max(np.linalg.norm(
-            pos["tip_true"] - ref_tip, axis=1)[orbits >= orbits[-1] - 1]))
+        tip_dev = np.linalg.norm(pos["tip_true"] - ref_tip, axis=1)
+        last = orbits >= orbits[-1] - 1
+        out["tip_deviation_final_m"] = float(np.max(tip_dev[last]))
         out["midpoint_deviation_final_m"] = float(np.max(np.linalg.norm(
-            pos["mid_true"] - ref_mid, axis=1)[orbits >= orbits[-1] - 1]))
+            pos["mid_true"] - ref_mid, axis=1)[last]))
+        out["tip_deviation_end_m"] = float(tip_dev[-1])
+        if exp.mode != "open":
+            tolerance = TIP_TOLERANCE * float(np.max(tip_dev))
+            out["tip_settle_tolerance_m"] = float(tolerance)
+            out["tip_settled_orbits"] = settled_orbits(result.nu, tip_dev, tolerance)
     if exp.mode != "open":
         out["current_convergence_orbits"] = current_convergence_orbits(
             result.nu, result.u, result.u_ref)
     return out
+
+
+def _orbits_text(v: float) -> str:
+    return f"{v:.2f} orbit{'' if abs(v - 1) < 5e-3 else 's'}"
+
+
+def summary_lines(metrics: dict, mode: str, window: str = "") -> list[str]:
+    """A run's result in words: what it aimed at and whether it got there.
+
+    Parameters
+    ----------
+    metrics : dict
+        From :func:`compute_metrics` (or a run file's ``/metrics``).
+    mode : str
+        ``control.mode``: ``"open"``, ``"exact"`` or ``"filtered"``.
+    window : str, optional
+        The words for the span the mean errors cover (e.g. "over the final 4 orbits").
+
+    Returns
+    -------
+    list of str
+        One line per finding, without indentation: the closed loop's verdict (tip and
+        current back on the reference, and where the tip ended), then the estimation's
+        errors and consistency. Only what the run computed is mentioned.
+    """
+    m = metrics
+    lines = []
+    ran = float(m.get("orbits", 0.0))
+    if mode != "open":
+        tip = m.get("tip_settled_orbits")
+        tol = m.get("tip_settle_tolerance_m")
+        cur = m.get("current_convergence_orbits")
+        tip_ok = tip is not None and np.isfinite(tip)
+        cur_ok = cur is not None and np.isfinite(cur)
+        parts = []
+        if tip is not None:
+            band = f"within 5 % of its largest distance from the reference ({tol:.3g} m of " \
+                   f"{tol / TIP_TOLERANCE:.4g} m)"
+            parts.append(f"the tip came back {band} after {_orbits_text(tip)} and stayed "
+                         "there" if tip_ok else f"the tip did not come back {band}")
+        if cur is not None:
+            if cur_ok:
+                parts.append(f"the current settled within 5 % of the reference law after "
+                             f"{_orbits_text(cur)}")
+            elif ran < 1.0:
+                parts.append("the current's settling is judged over a whole orbit: the run "
+                             "is too short to tell")
+            else:
+                parts.append("the current never settled within 5 % of the reference law")
+        judged = [ok for ok, v in ((tip_ok, tip), (cur_ok, cur if ran >= 1.0 else None))
+                  if v is not None]
+        verdict = ("aim met" if judged and all(judged) else
+                   f"aim not met in {_orbits_text(ran)}")
+        lines.append(f"{mode} feedback, back to the reference orbit: {verdict}: "
+                     + "; ".join(parts))
+    if mode != "open" and "tip_deviation_end_m" in m:
+        lines.append(f"at the end the tip is {m['tip_deviation_end_m']:.1f} m from its place "
+                     f"on the reference orbit (largest over the last orbit: "
+                     f"{m['tip_deviation_final_m']:.1f} m)")
+    if "tip_error_mean_m" in m:
+        lines.append(f"estimation error, mean {window or 'over the final orbits'}: tip "
+                     f"{m['tip_error_mean_m']:.3f} m, midpoint {m['midpoint_error_mean_m']:.3f} "
+                     "m (the midpoint is not measured)")
+    if "theta_error_mean_deg" in m:
+        lines.append(f"mean angle error: in-plane {m['theta_error_mean_deg']:.3f} deg, "
+                     f"out-of-plane {m['phi_error_mean_deg']:.3f} deg; "
+                     f"{100 * m['within_99_bounds']:.1f} % of the state errors within the "
+                     "filter's 99 % bounds (a consistent filter: about 99 %)")
+    if "updates" in m:
+        fb = int(m.get("fallbacks", 0))
+        lines.append(f"{int(m['updates'])} measurements fused; {fb} factorisation "
+                     f"fallback{'s' if fb != 1 else ''} (square-root covariance downdates "
+                     "that would have lost positive definiteness, redone from the explicit "
+                     "covariance: a sign of trouble when frequent)")
+    return lines
 
 
 def deviation_per_orbit(result: RunResult) -> dict[str, np.ndarray]:

@@ -11,7 +11,8 @@ Layout::
     /time             nu (rad), t_s (s), step
     /truth            x, tip_m, midpoint_m
     /estimate         x, p_diag, tip_m, midpoint_m, state_error and nees (against the truth
-                      resampled to the filter's n where the two differ)
+                      resampled to the filter's n where the two differ); only in runs with
+                      a filter (root attr filter_enabled), like /measurements
     /control          u, u_ref  (attr unit: "1 (eps)" or "A")
     /measurements     y (NaN rows where nothing was fused); nis_step and nis: every fused
                       measurement's step and its NIS per sensor and for all rows
@@ -54,12 +55,17 @@ def run_arrays(result: RunResult) -> dict[str, np.ndarray]:
         "time/nu": result.nu, "time/t_s": result.t_s, "time/step": result.step,
         "truth/x": result.x_true, "truth/tip_m": pos["tip_true"],
         "truth/midpoint_m": pos["mid_true"],
-        "estimate/x": result.x_est, "estimate/p_diag": result.p_diag,
-        "estimate/tip_m": pos["tip_est"], "estimate/midpoint_m": pos["mid_est"],
-        "control/u": result.u, "control/u_ref": result.u_ref, "measurements/y": result.y,
-        "measurements/nis_step": result.nis_step, "measurements/nis": result.nis,
+        "control/u": result.u, "control/u_ref": result.u_ref,
     }
     if exp.scenario.filter.enabled:
+        # Without a filter nothing is measured or estimated: no such groups, rather than
+        # groups of NaN.
+        out.update({
+            "estimate/x": result.x_est, "estimate/p_diag": result.p_diag,
+            "estimate/tip_m": pos["tip_est"], "estimate/midpoint_m": pos["mid_est"],
+            "measurements/y": result.y, "measurements/nis_step": result.nis_step,
+            "measurements/nis": result.nis,
+        })
         x_true = result.x_true_at_filter
         out["estimate/state_error"] = align_aliases(result.x_est, x_true,
                                                     exp.filter_model.n) - x_true
@@ -111,6 +117,7 @@ def save_run(result: RunResult, path: str | Path) -> Path:
         f.attrs["control_unit"] = unit
         f.attrs["truth_n"] = exp.truth_model.n
         f.attrs["filter_n"] = exp.filter_model.n
+        f.attrs["filter_enabled"] = bool(sc.filter.enabled)
         f.attrs["step_s"] = sc.filter.step_s
         f.attrs["measurement_interval_s"] = sc.filter.measurement_interval_s
         for name, data in run_arrays(result).items():
@@ -118,9 +125,10 @@ def save_run(result: RunResult, path: str | Path) -> Path:
             ds = f.create_dataset(name, data=data, **(_GZIP if data.ndim > 1 else {}))
             ds.attrs.update(_DATASET_ATTRS.get(name, {}))
         f["truth"].attrs["state_names"] = list(exp.truth_model.state_names)
-        f["estimate"].attrs["state_names"] = list(exp.filter_model.state_names)
         f["control/u"].attrs["unit"] = f["control/u_ref"].attrs["unit"] = unit
-        f["measurements/nis"].attrs["columns"] = list(result.nis_names)
+        if sc.filter.enabled:
+            f["estimate"].attrs["state_names"] = list(exp.filter_model.state_names)
+            f["measurements/nis"].attrs["columns"] = list(result.nis_names)
         if exp.reference is not None:
             f["reference"].attrs["problem_name"] = exp.reference.problem.name
         g = f.create_group("metrics")
@@ -145,12 +153,16 @@ class RunFile:
         return key in self.data
 
 
-#: Members every run file has: (path, trailing shape); "x" stands for the state width of
-#: truth_n or filter_n (4 n), None for any width. All share the first dimension.
+#: Members every run file has: (path, trailing shape); "truth" and "filter" stand for the
+#: state width of truth_n or filter_n (4 n), None for any width. All share the first
+#: dimension.
 _RUN_MEMBERS = (("time/nu", ()), ("time/t_s", ()), ("truth/x", ("truth",)),
-                ("truth/tip_m", (3,)), ("truth/midpoint_m", (3,)), ("estimate/x", ("filter",)),
-                ("estimate/p_diag", ("filter",)), ("estimate/tip_m", (3,)),
-                ("estimate/midpoint_m", (3,)), ("control/u", ()), ("control/u_ref", ()))
+                ("truth/tip_m", (3,)), ("truth/midpoint_m", (3,)), ("control/u", ()),
+                ("control/u_ref", ()))
+#: Members a run with a filter has besides (files without ``filter_enabled``, written
+#: before runs without a filter left them out, have them too).
+_FILTER_MEMBERS = (("estimate/x", ("filter",)), ("estimate/p_diag", ("filter",)),
+                   ("estimate/tip_m", (3,)), ("estimate/midpoint_m", (3,)))
 _RUN_OPTIONAL = (("estimate/state_error", ("filter",)), ("measurements/y", (None,)),
                  ("reference/x", (None,)), ("reference/tip_m", (3,)),
                  ("reference/midpoint_m", (3,)))
@@ -179,7 +191,9 @@ def check_run_members(f, path) -> None:
     if nu is None or not hasattr(nu, "shape") or len(nu.shape) != 1:
         raise FileFormatError(f"{path}: missing dataset /time/nu")
     k = nu.shape[0]
-    for members, required in ((_RUN_MEMBERS, True), (_RUN_OPTIONAL, False)):
+    filtering = bool(f.attrs.get("filter_enabled", True))
+    for members, required in ((_RUN_MEMBERS, True), (_FILTER_MEMBERS, filtering),
+                              (_RUN_OPTIONAL, False)):
         for name, tail in members:
             ds = f.get(name)
             if ds is None and not required:
