@@ -422,7 +422,7 @@ def plot_consistency(path: str | Path, out: str | Path) -> Path:
     ax.axhspan(a["anees_lower"], a["anees_upper"], color="C2", alpha=0.25,
                label="95 % band")
     ax.axhline(a["state_dim"], color="k", lw=0.8, ls=":", label=f"nx = {a['state_dim']}")
-    ax.set(xlabel="time, s", ylabel="ANEES",
+    ax.set(xlabel="time, s", ylabel="ANEES (dimensionless)",
            title=f"{a['scenario_name']}: {a['runs']} runs, ANEES {a['anees']:.2f} "
                  f"({a['verdict']}), inside the band {100 * a['inside']:.0f} % of the time")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
@@ -431,7 +431,7 @@ def plot_consistency(path: str | Path, out: str | Path) -> Path:
         ax.plot(d[f"nis/{name}/time_s"], d[f"nis/{name}/anis"], ".", ms=3, color="C1",
                 label=f"ANIS {name}")
         ax.axhspan(attrs["lower"], attrs["upper"], color="C2", alpha=0.25, label="95 % band")
-        ax.set(xlabel="time, s", ylabel=f"ANIS ({attrs['dof']} rows)",
+        ax.set(xlabel="time, s", ylabel=f"ANIS, dimensionless ({attrs['dof']} rows)",
                title=f"NIS of {name}: {attrs['anis']:.2f}, inside {100 * attrs['inside']:.0f} %")
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     ax = axes[-1]
@@ -443,5 +443,6 @@ def plot_consistency(path: str | Path, out: str | Path) -> Path:
     ax.axhspan(lo, hi, color="C2", alpha=0.2)
     ax.axhline(1.0, color="k", lw=0.8, ls=":")
     ax.set_xticks(np.arange(rms.size), names, rotation=90, fontsize=7)
-    ax.set(ylabel="rms of error / σ", title="per state: red overconfident, blue conservative")
+    ax.set(xlabel="state", ylabel="rms of error / σ (dimensionless)",
+           title="per state: red overconfident, blue conservative")
     return save(fig, out)

@@ -20,28 +20,30 @@ _MAIN_METRICS = (
 _LABELS = {
     "sensors.tension_std_N": "tension noise σ, N",
     "orbit.inclination_deg": "inclination, deg",
-    "current.mean_eps": "mean current ε̄",
+    "current.mean_eps": "mean current ε̄ (dimensionless)",
     "current.mean_A": "mean current, A",
-    "current.amplitude_eps": "current amplitude ε̄",
+    "current.amplitude_eps": "current amplitude ε̄ (dimensionless)",
     "current.amplitude_A": "current amplitude, A",
-    "control.k1": "gain k1",
-    "control.k2": "gain k2",
-    "filter.segments": "filter segments n",
+    "control.k1": "gain k1 (dimensionless)",
+    "control.k2": "gain k2 (dimensionless)",
+    "filter.segments": "filter segments n (count)",
     "tip_error_mean_m": "mean tip error, m",
     "midpoint_error_mean_m": "mean midpoint error, m",
     "theta_error_mean_deg": "mean |θ error|, deg",
     "phi_error_mean_deg": "mean |φ error|, deg",
-    "within_99_bounds": "fraction within 99 % bounds",
+    "within_99_bounds": "fraction within 99 % bounds (0 to 1)",
     "tip_deviation_final_m": "final tip deviation from reference, m",
     "current_convergence_orbits": "current convergence, orbits",
-    "max_multiplier": "max |μ|",
+    "max_multiplier": "max |μ| (dimensionless)",
     "in_plane_deg": "in-plane amplitude, deg",
     "out_of_plane_deg": "out-of-plane amplitude, deg",
 }
 
 
 def _label(key: str) -> str:
-    return _LABELS.get(key, key)
+    from tetherocp.plots import _key_label
+
+    return _LABELS.get(key, _key_label(key))
 
 
 def _fmt(v) -> str:
@@ -191,7 +193,7 @@ def _title(res: SweepResults) -> str:
 
 
 def _plot_versus(res: SweepResults, x_axes: list[str], out_png) -> Path:
-    from tetherocp.plots import plt, save
+    from tetherocp.plots import legend_outside, plt, save
 
     xkey = x_axes[0]
     skey = x_axes[1] if len(x_axes) > 1 else None
@@ -211,11 +213,12 @@ def _plot_versus(res: SweepResults, x_axes: list[str], out_png) -> Path:
         panels.append(("final tip deviation from reference, m", ["tip_deviation_final_m"]))
     if "current_convergence_orbits" in res.metrics:
         panels.append(("current convergence, orbits", ["current_convergence_orbits"]))
-    panels.append(("fraction of runs", ["__failed", "__stable"]))
+    panels.append(("fraction of runs (0 to 1)", ["__failed", "__stable"]))
     panels = panels[:6]
     ncol = 2 if len(panels) > 1 else 1
     nrow = (len(panels) + ncol - 1) // ncol
-    fig, axs = plt.subplots(nrow, ncol, figsize=(6 * ncol, 3.8 * nrow), squeeze=False)
+    fig, axs = plt.subplots(nrow, ncol, figsize=(6 * ncol, 4.2 * nrow), squeeze=False,
+                            layout="constrained")
     xs = np.unique(x)
     for ax, (ylabel, names) in zip(axs.flat, panels, strict=False):
         for s_i, s in enumerate(series):
@@ -247,12 +250,11 @@ def _plot_versus(res: SweepResults, x_axes: list[str], out_png) -> Path:
         ax.set_xlabel(_label(xkey))
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
+        legend_outside(ax, ncol=3)
     for ax in list(axs.flat)[len(panels):]:
         ax.set_visible(False)
     spread = "; bands: min–max over the other axes" if res.n_done > xs.size else ""
     fig.suptitle(_title(res) + spread, fontsize=10)
-    fig.tight_layout()
     return save(fig, out_png)
 
 
@@ -264,7 +266,7 @@ def _short(name: str) -> str:
 
 
 def _plot_histograms(res: SweepResults, out_png) -> Path:
-    from tetherocp.plots import plt, save
+    from tetherocp.plots import legend_outside, plt, save
 
     ok = res.ok
     names = [m for m in ("tip_error_mean_m", "midpoint_error_mean_m", "theta_error_mean_deg",
@@ -273,16 +275,17 @@ def _plot_histograms(res: SweepResults, out_png) -> Path:
     names = [n for n in names if np.any(np.isfinite(res.metrics[n][ok]))][:6] or ["wall_seconds"]
     ncol = min(3, len(names))
     nrow = (len(names) + ncol - 1) // ncol
-    fig, axs = plt.subplots(nrow, ncol, figsize=(4.5 * ncol, 3.5 * nrow), squeeze=False)
+    fig, axs = plt.subplots(nrow, ncol, figsize=(4.5 * ncol, 3.8 * nrow), squeeze=False,
+                            layout="constrained")
     for ax, name in zip(axs.flat, names, strict=False):
         v = res.metrics[name][ok] if name in res.metrics else res.table[name][ok]
         v = v[np.isfinite(v)]
         ax.hist(v, bins=max(5, min(30, int(np.sqrt(max(v.size, 1))) * 2)), color="C0", alpha=0.8)
         if v.size:
             ax.axvline(np.mean(v), color="k", lw=1, ls="--", label=f"mean {np.mean(v):.4g}")
-            ax.legend(fontsize=7)
+            legend_outside(ax, ncol=1)
         ax.set_xlabel(_label(name))
-        ax.set_ylabel("runs")
+        ax.set_ylabel("runs (count)")
         ax.grid(True, alpha=0.3)
     for ax in list(axs.flat)[len(names):]:
         ax.set_visible(False)
@@ -291,17 +294,17 @@ def _plot_histograms(res: SweepResults, out_png) -> Path:
     if np.isfinite(stable).any():
         extra = f", stable {int(np.sum(stable == 1.0))} of {int(np.isfinite(stable).sum())}"
     fig.suptitle(_title(res) + extra, fontsize=10)
-    fig.tight_layout()
     return save(fig, out_png)
 
 
 def _plot_chart(res: SweepResults, out_png) -> Path:
-    from tetherocp.plots import plt, save
+    from tetherocp.plots import legend_outside, plt, save
 
     keys = list(res.axes)
-    names = [("max_multiplier", "max |μ|"), ("in_plane_deg", "in-plane amplitude, deg"),
+    names = [("max_multiplier", "max |μ| (dimensionless)"),
+             ("in_plane_deg", "in-plane amplitude, deg"),
              ("out_of_plane_deg", "out-of-plane amplitude, deg")]
-    fig, axs = plt.subplots(1, 3, figsize=(16, 4.6))
+    fig, axs = plt.subplots(1, 3, figsize=(16, 5.0), layout="constrained")
     if len(keys) == 1:
         x = res.axes[keys[0]].astype(float)
         for ax, (name, label) in zip(axs, names, strict=True):
@@ -327,16 +330,18 @@ def _plot_chart(res: SweepResults, out_png) -> Path:
             else:
                 mesh = ax.pcolormesh(cc, rr, z, shading="nearest", cmap="viridis")
                 fig.colorbar(mesh, ax=ax, label=label)
-            ax.plot(cc[failed], rr[failed], "rx", ms=6, label="no orbit")
-            if name == "max_multiplier":
-                ax.plot(cc[stable], rr[stable], "o", mfc="none", mec="w", ms=5,
-                        label="|μ| ≤ 1 + 1e-6")
+            if failed.any():
+                ax.plot(cc[failed], rr[failed], "rx", ms=6, label="no orbit")
+            if name == "max_multiplier" and stable.any():
+                ax.plot(cc[stable], rr[stable], "o", mfc="none", mec="w", ms=5)
+                # white circles on the chart; the legend's background is white
+                ax.plot([], [], "o", mfc="none", mec="k", ms=5, label="stable: |μ| ≤ 1 + 1e-6")
             ax.set_xlabel(_label(keys[1]))
             ax.set_ylabel(_label(keys[0]))
-            ax.set_title(label, fontsize=10)
             if failed.any() or (name == "max_multiplier" and stable.any()):
-                ax.legend(fontsize=7, loc="upper left")
+                legend_outside(ax, ncol=2)
+            else:
+                ax.set_title(label, fontsize=10)
     fig.suptitle(f"stability chart {res.attrs.get('sweep_name')}: {res.n_done} of "
                  f"{res.n_total} points, {res.n_failed} without an orbit", fontsize=10)
-    fig.tight_layout()
     return save(fig, out_png)
