@@ -365,3 +365,48 @@ def test_cli(tmp_path, capsys):
         args.func(args)
     with pytest.raises(SystemExit):
         parser.parse_args(["sweep", str(path), "-o", str(out), "--workers", "-1"])
+
+
+@pytest.mark.slow
+def test_ctrl_c_on_a_sweep_says_one_line_and_resume_is_quiet(tmp_path):
+    # Ctrl-C reaches the terminal's whole process group, the Dask workers with it.
+    pytest.importorskip("distributed")
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    exe = Path(sys.executable).parent / "tetherocp"
+    path = _write(tmp_path, f"""
+name = "long"
+scenario = "{FIG6}"
+backend = "vm"
+[axes]
+"run.orbits" = [0.2, 15.0, 15.5]
+""", "long.toml")
+    out = tmp_path / "long.h5"
+    # The short run ends first; then both workers are inside a 15-orbit run (seconds).
+    proc = subprocess.Popen([str(exe), "sweep", str(path), "-o", str(out), "--workers", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    err: list[str] = []
+    reader = threading.Thread(target=lambda: err.extend(iter(lambda: proc.stderr.read(1), "")))
+    reader.start()
+    deadline = time.monotonic() + 120
+    while " 1/3 " not in "".join(err) and time.monotonic() < deadline:
+        assert proc.poll() is None, "".join(err)
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    assert proc.wait(timeout=60) == 130
+    reader.join(timeout=10)
+    text = "".join(err)
+    last = text.replace("\r", "\n").strip().splitlines()[-1]
+    assert last.startswith("tetherocp sweep: interrupted; 1 of 3 runs kept"), text
+    assert last.endswith("--resume")
+    for noise in ("Traceback", "KeyboardInterrupt", "CancelledError", "distributed.",
+                  "Error"):
+        assert noise not in text, text
+    done = subprocess.run([str(exe), "sweep", str(path), "-o", str(out), "--workers", "2",
+                           "--resume", "-q"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    assert load_results(out).n_done == 3

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 
 from tetherocp.problem import ProblemError
@@ -77,6 +78,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    "sweep definition stored in the file must match SWEEP.toml)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing RESULTS.h5 (default: refuse)")
+    p.add_argument("--set", action="append", metavar="TABLE.KEY=VALUE",
+                   help="override a setting in every run, after the sweep file's "
+                   "[overrides] (e.g. --set run.orbits=0.5 to shorten the runs); not an axis; "
+                   "--resume needs the same ones")
     p.add_argument("--backend", choices=("vm", "c", "auto"), default=None,
                    help="per-step kernels in CasADi's VM or as compiled C (default: the sweep "
                    "file's backend, else vm)")
@@ -111,8 +116,9 @@ def cmd_sweep(args) -> int:
         raise ProblemError("--workers sets the size of the embedded cluster; with --scheduler "
                            "the scheduler's workers are used (start them with `dask worker`)")
     from tetherocp.io import check_output
+    from tetherocp.scenario import parse_overrides
 
-    sweep = load_sweep(args.sweep)
+    sweep = load_sweep(args.sweep, parse_overrides(args.set))
     check_output(args.output, sweep.inputs)
     if args.backend:
         sweep = replace(sweep, backend=args.backend)
@@ -134,9 +140,10 @@ def cmd_sweep(args) -> int:
             kept = load_results(args.output).n_done
         except Exception:  # noqa: BLE001 - a damaged file: report none kept
             kept = 0
+        again = "".join(f" --set {shlex.quote(item)}" for item in args.set or ())
         print(f"tetherocp sweep: interrupted; {kept} of {sweep.size} runs kept in "
-              f"{args.output}; complete it with: tetherocp sweep {args.sweep} -o {args.output} "
-              "--resume", file=sys.stderr)
+              f"{args.output}; complete it with: tetherocp sweep {shlex.quote(str(args.sweep))} "
+              f"-o {shlex.quote(str(args.output))}{again} --resume", file=sys.stderr)
         return 130
     where = "serially" if summary.workers == 0 else f"on {summary.workers} worker(s)"
     unit = "points" if sweep.kind == "stability" else "runs"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import signal
 import sys
@@ -183,7 +184,12 @@ def run_sweep(sweep: Sweep, output: str | Path, workers: int | None = None,
             with progress_messages.enabled(progress), progress_messages.task(
                     f"{sweep.name}: building the runs' kernels once, before the workers start"):
                 _compile_once(tasks[0][1])
-        bar = _progress_bar(sweep, summary, progress)
+        # The bar starts once the runs do (after the cluster's start-up line, not across it).
+        bars: list = []
+
+        def start_bar():
+            bars.append(_progress_bar(sweep, summary, progress))
+
         try:
             def record(value, client):
                 recs = [r for r in _records(value) if r["index"] not in done]
@@ -191,6 +197,7 @@ def run_sweep(sweep: Sweep, output: str | Path, workers: int | None = None,
                 done.update(r["index"] for r in recs)
                 summary.executed += len(recs)
                 summary.failed += sum(r["status"] != "ok" for r in recs)
+                bar = bars[0] if bars else None
                 if bar is not None:
                     bar.update(len(recs))
                     bar.set_postfix(failed=summary.failed, refresh=False)
@@ -201,6 +208,7 @@ def run_sweep(sweep: Sweep, output: str | Path, workers: int | None = None,
                 pass
             elif scheduler is None and workers == 0:
                 summary.workers = 0
+                start_bar()
                 with _interrupt_flag() as interrupted:
                     for fn, spec, _ in tasks:
                         with progress_messages.silenced():  # the sweep's bar says how far it is
@@ -212,11 +220,12 @@ def run_sweep(sweep: Sweep, output: str | Path, workers: int | None = None,
                             raise KeyboardInterrupt
                         record(value, None)
             else:
-                _run_dask(tasks, sweep, summary, record, workers, scheduler, progress)
+                _run_dask(tasks, sweep, summary, record, workers, scheduler, progress,
+                          on_ready=start_bar)
             finished = True
         finally:
-            if bar is not None:
-                bar.close()
+            if bars and bars[0] is not None:
+                bars[0].close()
     finally:
         store.close()
         summary.seconds = time.perf_counter() - start
@@ -293,13 +302,16 @@ def _progress_bar(sweep: Sweep, summary: SweepSummary, progress: bool):
 
 
 def _run_dask(tasks, sweep: Sweep, summary: SweepSummary, record, workers, scheduler,
-              show: bool = False) -> None:
+              show: bool = False, on_ready=None) -> None:
     try:
         from distributed import Client, LocalCluster, as_completed
     except ImportError:
         raise ProblemError("parallel sweeps need Dask: pip install 'tetherocp[sweep]' "
                            "(or run serially with --workers 0)") from None
     with contextlib.ExitStack() as stack:
+        # Restored last, after the cluster is down (the stack unwinds in reverse).
+        stack.callback(_set_dask_log_levels, _dask_log_levels())
+        cluster, worker_pids = None, {}
         if scheduler is not None:
             try:
                 client = stack.enter_context(Client(scheduler, timeout="10s"))
@@ -318,12 +330,22 @@ def _run_dask(tasks, sweep: Sweep, summary: SweepSummary, record, workers, sched
             stack.enter_context(dask.config.set({"distributed.worker.memory.target": False,
                                                  "distributed.worker.memory.spill": False}))
             with progress_messages.enabled(show), progress_messages.task(
-                    f"{sweep.name}: starting {n} Dask worker process{'es' if n != 1 else ''}"):
+                    f"{sweep.name}: starting {n} Dask worker process{'es' if n != 1 else ''}"), \
+                    _children_ignore_sigint():
+                # The scheduler's HTTP endpoints (health, metrics) are served even without a
+                # dashboard, on the dashboard's port 8787 unless told otherwise: any free
+                # loopback port, or a second cluster on the machine prints a warning.
                 cluster = stack.enter_context(LocalCluster(
                     n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                    host="127.0.0.1"))
+                    host="127.0.0.1", scheduler_kwargs={"dashboard_address": ":0"}))
                 client = stack.enter_context(Client(cluster))
+                worker_pids = client.run(os.getpid)
             summary.workers = n
+        # First thing on the way out: a cluster being shut down logs every cancelled task
+        # and closed connection (CancelledError, CommClosedError), none of it news.
+        stack.callback(_set_dask_log_levels, dict.fromkeys(_DASK_LOGGERS, logging.CRITICAL + 1))
+        if on_ready is not None:
+            on_ready()
         # Unique keys: a submission never picks up a result an earlier sweep (say, the one
         # before --resume) left on a shared scheduler.
         futures = {}
@@ -345,9 +367,63 @@ def _run_dask(tasks, sweep: Sweep, summary: SweepSummary, record, workers, sched
                 finally:
                     fut.release()
                 record(value, client)
+        except KeyboardInterrupt:
+            if cluster is not None:
+                _stop_workers(cluster, worker_pids)
+            raise
         finally:
             for fut in futures.values():
                 fut.cancel()
+
+
+#: The loggers of Dask's cluster machinery.
+_DASK_LOGGERS = ("distributed", "tornado", "asyncio")
+
+
+def _dask_log_levels() -> dict[str, int]:
+    return {name: logging.getLogger(name).level for name in _DASK_LOGGERS}
+
+
+def _set_dask_log_levels(levels: dict[str, int]) -> None:
+    for name, level in levels.items():
+        logging.getLogger(name).setLevel(level)
+
+
+def _stop_workers(cluster, pids: dict) -> None:
+    """Stop the embedded cluster's worker processes at once, on Ctrl-C.
+
+    A worker asked to close in the middle of a run (a long CasADi call) cancels it with a
+    warning and is killed by its nanny after seconds anyway; its run is lost either way
+    (``--resume`` runs it again). Killed outright, it says nothing; its nanny is told not
+    to start another.
+    """
+    _set_dask_log_levels(dict.fromkeys(_DASK_LOGGERS, logging.CRITICAL + 1))
+    for nanny in getattr(cluster, "workers", {}).values():
+        if hasattr(nanny, "auto_restart"):
+            nanny.auto_restart = False
+    for pid in pids.values():
+        with contextlib.suppress(OSError):
+            os.kill(int(pid), signal.SIGKILL)
+
+
+@contextlib.contextmanager
+def _children_ignore_sigint():
+    """Ignore SIGINT while the worker processes are started, so that they inherit it.
+
+    Ctrl-C signals the terminal's whole process group: without this every worker would
+    stop with a KeyboardInterrupt traceback of its own while this process, which keeps the
+    finished runs and shuts the cluster down, reports the interruption once. An ignored
+    signal stays ignored across the exec of a spawned interpreter (Python installs its
+    handler only over the default one). A Ctrl-C in those seconds is lost; press it again.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 def _task_key(sweep: Sweep, fn, spec: dict) -> str:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tetherocp.data import resolve, resolve_reference, wrong_kind
 from tetherocp.problem import PROBLEM_TABLES, Problem, ProblemError, load_problem
 from tetherocp.settings import Table, parse_table, setting
 
@@ -410,30 +411,42 @@ def _apply(base_scenario, base_problem: Problem, target: str, key: str, value):
     return base_scenario, base_problem.with_value(key, value)
 
 
-def load_sweep(path: str | Path) -> Sweep:
+def load_sweep(path: str | Path, overrides=()) -> Sweep:
     """Read and validate a sweep file.
 
     Every axis value and override is applied to the base scenario or problem once, so an
     unknown key or an out-of-range value is reported before anything runs.
 
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        A sweep file, or the name of a shipped one (``"sweep_fig6_sigma"``).
+    overrides : iterable of (str, object)
+        Settings applied to every run after the file's ``[overrides]`` (the command
+        line's ``--set``; :func:`tetherocp.scenario.parse_overrides` reads those): they
+        replace a file override of the same key, and may not name an axis. They are part
+        of the sweep's definition, so ``--resume`` needs the same ones.
+
     Raises
     ------
     ProblemError
         On a missing or unreadable file, invalid TOML, or a missing, unknown or malformed
-        key; the message names the file and the key.
+        key; the message names the file (or the ``--set`` option) and the key.
     """
-    path = Path(path)
+    path = resolve(path)
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ProblemError(f"{path}: cannot read sweep file ({exc})") from None
-    return parse_sweep(text, path)
+    return parse_sweep(text, path, overrides)
 
 
-def parse_sweep(text: str, path: str | Path) -> Sweep:
-    """Validate sweep TOML ``text`` as if read from ``path`` (relative paths resolve beside
-    it); see :func:`load_sweep`."""
+def parse_sweep(text: str, path: str | Path, overrides=()) -> Sweep:
+    """Validate sweep TOML ``text`` as if read from ``path`` (relative paths and shipped
+    names resolve as in a scenario file); see :func:`load_sweep`."""
     from tetherocp.scenario import load_scenario
+
+    extra = list(overrides)
 
     path = Path(path)
     src = str(path)
@@ -441,6 +454,9 @@ def parse_sweep(text: str, path: str | Path) -> Sweep:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(f"{src}: not valid TOML ({exc})") from None
+    wrong = wrong_kind(src, data, "sweep")
+    if wrong:
+        raise ProblemError(wrong)
     for table in _TABLES_READ_APART:
         if table in data and not isinstance(data[table], dict):
             raise ProblemError(f"{src}: {table} = {data[table]!r} must be a table [{table}]")
@@ -457,7 +473,7 @@ def parse_sweep(text: str, path: str | Path) -> Sweep:
     if base_key not in data:
         raise ProblemError(f"{src}: missing key {base_key!r} (path of the base {base_key} "
                            "TOML, relative to the sweep file)")
-    base_path = (path.parent / data[base_key]).resolve()
+    base_path = resolve_reference(path, data[base_key]).resolve()
     if not base_path.is_file():
         raise ProblemError(f"{src}: {base_key} = {data[base_key]!r}: no such file "
                            f"({base_path})")
@@ -485,6 +501,20 @@ def parse_sweep(text: str, path: str | Path) -> Sweep:
         except ProblemError as exc:
             raise ProblemError(f"{src}: [overrides] {key!r} = {value!r}: {exc}") from None
         overrides.append((key, value))
+    # The command line's (--set), after the file's: the same key is replaced, not repeated.
+    for key, value in extra:
+        if key in data.get("axes", {}):
+            raise ProblemError(f"--set {key}: {key!r} is an axis of {src}; an axis is set "
+                               "by the sweep, not overridden")
+        target = _target(f"--set {key}={value!r}", "setting", key, kind)
+        try:
+            scenario, problem = _apply(scenario, problem, target, key, value)
+        except ProblemError as exc:
+            message = str(exc)
+            for prefix in (f"{base_path}: ", f"{problem.source}: "):
+                message = message.removeprefix(prefix)
+            raise ProblemError(f"--set {key}={value!r}: {message}") from None
+        overrides = [(k, v) for k, v in overrides if k != key] + [(key, value)]
 
     raw_axes = data.get("axes", {})
     if not raw_axes:

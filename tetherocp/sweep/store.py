@@ -163,8 +163,8 @@ class SweepStore:
             keys = sorted(k for k in set(stored) | set(current) if stored.get(k) != current.get(k))
             raise ProblemError(
                 f"{path}: cannot resume: the file was written for another sweep definition "
-                f"(differs in: {', '.join(keys)}); use a new output file, or the sweep file and "
-                "base files the results were started with"
+                f"(differs in: {', '.join(keys)}); use a new output file, or the sweep file, "
+                "base files and --set options the results were started with"
             )
         return cls(path, h5py.File(path, "r+"), sweep)
 
