@@ -55,7 +55,7 @@ def run_scenario(scenario, progress: bool = False, reference=None, backend: str 
 
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
-    scenario = scenario.with_values(overrides or {})
+    scenario = scenario.with_values(overrides or {}, origin="override")
     return _run_scenario(scenario, progress=progress, reference=reference, backend=backend)
 
 

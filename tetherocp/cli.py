@@ -199,8 +199,9 @@ class _Reading:
     def __exit__(self, kind, exc, tb):
         from tetherocp.io import FileFormatError
 
-        if exc is None or isinstance(exc, ProblemError | FileFormatError | CommandError):
-            return False
+        if exc is None or isinstance(exc, ProblemError | FileFormatError | CommandError
+                                     | BrokenPipeError):
+            return False  # a reader that went away (`| head`) says nothing about the file
         if isinstance(exc, OSError) and exc.filename not in (None, str(self.path)):
             return False  # an output could not be written: a failure, not a bad input
         if isinstance(exc, KeyError | TypeError | IndexError | ValueError | RuntimeError
@@ -342,7 +343,7 @@ def _cmd_run(args) -> int:
     from tetherocp.simulation import run_scenario
     from tetherocp.simulation.runfile import save_run
 
-    scenario = load_scenario(args.scenario).with_values(parse_overrides(args.set))
+    scenario = load_scenario(args.scenario).with_values(parse_overrides(args.set), origin="--set")
     if args.command == "estimate" and scenario.control.mode != "open":
         raise ProblemError(f"{args.scenario}: control.mode = {scenario['control']['mode']!r}; "
                            "'tetherocp estimate' runs open-loop scenarios (use 'simulate')")
@@ -403,6 +404,15 @@ def _scenario_inputs(scenario) -> list[tuple[str, object]]:
 def _cmd_problems(args) -> int:
     from tetherocp.data import problems_dir, shipped_files, solutions_dir
 
+    if args.keys:
+        from tetherocp.scenario import settings_reference
+
+        print(settings_reference(), end="")
+        return 0
+    if args.copy:
+        return _copy_shipped(args.copy, args.dest)
+    if args.dest:
+        raise ProblemError(f"{args.dest}: a destination is given with --copy NAME [DEST]")
     files = shipped_files()
     width = max(len(f.name) for f in files)
     titles = {"problem": f"problems ({problems_dir()})", "scenario": "scenarios",
@@ -414,6 +424,51 @@ def _cmd_problems(args) -> int:
             for f in group:
                 print(f"  {f.name:<{width}}  {f.description}")
     print("Name any of these without a path, e.g. 'tetherocp periodic flexible_n8_fig9 -o x.h5'.")
+    return 0
+
+
+def _copy_shipped(name: str, dest: str | None) -> int:
+    """``tetherocp problems --copy NAME [DEST]``: a shipped file, copied to edit."""
+    import difflib
+
+    from tetherocp.data import shipped, shipped_files
+    from tetherocp.io import atomic_write_bytes, check_output
+
+    source = shipped(name, "toml") or shipped(name, "orbit")
+    if source is None:
+        names = [f.name for f in shipped_files()]
+        close = difflib.get_close_matches(Path(name).stem, names, n=3, cutoff=0.6)
+        hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+        raise ProblemError(f"{name}: no shipped file of that name{hint} (tetherocp problems "
+                           "lists them)")
+    target = Path(dest) if dest else Path(source.name)
+    if target.is_dir():
+        target = target / source.name
+    if target.exists():
+        raise ProblemError(f"{target}: exists; not overwritten (give another DEST, or remove "
+                           "it first)")
+    check_output(target, [("shipped file", source)], allow_existing=False)
+    atomic_write_bytes(target, source.read_bytes())
+    print(f"copied {source} to {target}")
+    if source.suffix == ".toml":
+        import shlex
+        import tomllib
+
+        from tetherocp.data import toml_kind
+
+        data = tomllib.loads(source.read_text(encoding="utf-8"))
+        kind = toml_kind(data)
+        mode = data.get("control", {}).get("mode", "open") if kind == "scenario" else ""
+        command = {"problem": "periodic", "sweep": "sweep",
+                   "scenario": "estimate" if mode == "open" else "simulate"}.get(kind)
+        if command:
+            out = {"periodic": "orbit.h5", "sweep": "results.h5"}.get(command, "run.h5")
+            print(f"edit it, then: tetherocp {command} {shlex.quote(str(target))} -o {out}")
+        if kind in ("scenario", "sweep"):
+            # What a copy names (its problem, reference orbit or base scenario) is looked up
+            # beside it first, then among the shipped files: it runs where it was copied to.
+            print("the files it names still resolve to the shipped ones (copy those too to "
+                  "change them, beside it)")
     return 0
 
 
@@ -561,7 +616,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("problems", help="list the problem, scenario, sweep and orbit files that ship",
                        description="List the shipped problem, scenario and sweep files and "
                        "reference orbits with their description line. Any command takes "
-                       "their names without a path; a path that exists wins.")
+                       "their names without a path; a path that exists wins. With --copy, "
+                       "copy one into the current folder (or DEST) to edit it; with --keys, "
+                       "list every key of problem and scenario files with its default and "
+                       "what it allows.")
+    p.add_argument("--copy", metavar="NAME", help="copy the shipped file NAME to DEST "
+                   "(default: the current folder); an existing file is not overwritten")
+    p.add_argument("dest", nargs="?", metavar="DEST", help="with --copy: the file or folder "
+                   "to copy to")
+    p.add_argument("--keys", action="store_true", help="print every key of problem and "
+                   "scenario files (tables of key, type, default, allowed values)")
     p.set_defaults(func=_cmd_problems)
 
     from tetherocp.onboard.cli import add_parser as add_codegen_parser
@@ -637,10 +701,11 @@ def _run(args) -> int:
 
 
 def _first_line(exc: BaseException) -> str:
-    """The first line of an exception's message (CasADi's run to dozens of lines)."""
+    """The first line of an exception's message (CasADi's run to dozens of lines), at most
+    1000 characters (our own, listing a table's keys, stay below)."""
     text = str(exc).strip()
     line = text.splitlines()[0] if text else type(exc).__name__
-    return line if len(line) <= 500 else line[:497] + "..."
+    return line if len(line) <= 1000 else line[:997] + "..."
 
 
 def _say(kind: str, message: str) -> None:

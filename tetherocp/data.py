@@ -22,7 +22,7 @@ from importlib import resources
 from pathlib import Path
 
 __all__ = ["ShippedFile", "problems_dir", "resolve", "resolve_reference", "shipped",
-           "shipped_files", "solutions_dir"]
+           "shipped_files", "solutions_dir", "toml_kind", "wrong_kind"]
 
 # What each kind of name looks for: the shipped folder and the file suffix.
 _KINDS = {"toml": ("problems", ".toml"), "orbit": ("solutions", ".h5")}
@@ -129,15 +129,19 @@ def resolve(name: str | Path, kind: str = "toml") -> Path:
     return found if found is not None else path
 
 
-def resolve_reference(base: str | Path, reference: str | Path) -> Path:
-    """Resolve a file named inside another file (a scenario's problem or reference orbit).
+def resolve_reference(base: str | Path, reference: str | Path, kind: str = "toml") -> Path:
+    """Resolve a file named inside another file (a scenario's problem or reference orbit,
+    a sweep's scenario or problem).
 
     Parameters
     ----------
     base : str or pathlib.Path
         The file that holds the reference (e.g. a scenario TOML).
     reference : str or pathlib.Path
-        The path written in it, relative to ``base``'s folder (or absolute).
+        The path written in it, relative to ``base``'s folder (or absolute), or the name of
+        a shipped file (``"estimate_dumbbell_fig6"``, ``"flexible_n8_fig9"``).
+    kind : {"toml", "orbit"}
+        Which shipped folder a bare name is looked up in.
 
     Returns
     -------
@@ -145,7 +149,8 @@ def resolve_reference(base: str | Path, reference: str | Path) -> Path:
         ``base``'s folder joined with ``reference`` if that exists; otherwise, if the same
         relative path exists from the shipped problems folder (where the shipped scenarios
         live, e.g. ``"flexible_n8_fig9.toml"`` or ``"../solutions/flexible_n8_fig9.h5"``),
-        that shipped file; otherwise the joined path unchanged.
+        that shipped file; otherwise the shipped file of that name (:func:`shipped`);
+        otherwise the joined path unchanged (for the caller's message).
     """
     joined = Path(base).parent / reference
     if joined.exists() or Path(reference).is_absolute():
@@ -153,7 +158,8 @@ def resolve_reference(base: str | Path, reference: str | Path) -> Path:
     candidate = problems_dir() / reference
     if candidate.is_file():
         return candidate
-    return joined
+    found = shipped(reference, kind)
+    return found if found is not None else joined
 
 
 @dataclass(frozen=True)
@@ -178,14 +184,59 @@ class ShippedFile:
     description: str
 
 
-def _toml_kind(data: dict) -> str:
-    # The same distinction the loaders make: a sweep has axes (and a kind), a problem has
-    # a [tether] table, a scenario names a problem.
+def toml_kind(data: dict) -> str:
+    """What kind of file a parsed TOML document is, by the keys that only it has.
+
+    Parameters
+    ----------
+    data : dict
+        The document as read by :mod:`tomllib`.
+
+    Returns
+    -------
+    str
+        ``"sweep"`` (it has ``[axes]`` or ``kind``), ``"problem"`` (a ``[tether]`` table),
+        ``"scenario"`` (it names a ``problem``), or ``"unknown"``.
+    """
     if "axes" in data or "kind" in data:
         return "sweep"
     if "tether" in data:
         return "problem"
     return "scenario" if "problem" in data else "unknown"
+
+
+#: What each kind of file is for, for messages about a file of the wrong kind.
+_KIND_USE = {
+    "problem": "a problem file (a tether, its orbit and current law) is solved by "
+               "'tetherocp periodic', 'continue' or 'optimize'",
+    "scenario": "a scenario file (a run of a problem: truth, sensors, filter, control) runs "
+                "with 'tetherocp estimate' or 'simulate'",
+    "sweep": "a sweep file runs with 'tetherocp sweep'",
+}
+
+
+def wrong_kind(source: str, data: dict, expected: str) -> str | None:
+    """The message for a file of another kind than ``expected``, or None when it fits.
+
+    Parameters
+    ----------
+    source : str
+        The file, for the message.
+    data : dict
+        Its parsed TOML.
+    expected : {"problem", "scenario", "sweep"}
+        The kind the caller reads.
+
+    Returns
+    -------
+    str or None
+        "FILE: this is a scenario file, not a problem file; …" with what the file is for.
+    """
+    found = toml_kind(data)
+    if found in (expected, "unknown"):
+        return None
+    return (f"{source}: this is a {found} file, not a {expected} file; "
+            f"{_KIND_USE[found]} (see 'tetherocp problems')")
 
 
 def _orbit_description(path: Path) -> str:
@@ -216,7 +267,7 @@ def shipped_files() -> list[ShippedFile]:
             data = tomllib.loads(path.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
             data = {}
-        files.append(ShippedFile(_toml_kind(data), path.stem, path,
+        files.append(ShippedFile(toml_kind(data), path.stem, path,
                                  str(data.get("description", ""))))
     files.sort(key=lambda f: (order[f.kind], f.name))
     for path in sorted(solutions_dir().glob("*.h5")):

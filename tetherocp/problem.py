@@ -48,10 +48,17 @@ import casadi as ca
 import numpy as np
 
 from tetherocp.constants import DIPOLE_T_M3, F_E_UNIFORM, MU_EARTH_M3_S2
-from tetherocp.data import resolve
+from tetherocp.data import resolve, wrong_kind
 from tetherocp.fourier import FourierSeries
 from tetherocp.models import TetherModel, TetherParameters, build_model
-from tetherocp.settings import REQUIRED, ProblemError, Table, parse_table, setting
+from tetherocp.settings import (
+    REQUIRED,
+    ProblemError,
+    Table,
+    parse_table,
+    setting,
+    unknown_key,
+)
 
 
 # Every check also requires a finite value (the validator refuses inf and nan, which TOML
@@ -327,9 +334,7 @@ class Problem:
         """
         table, _, name = key.partition(".")
         if table not in _ALL_TABLES or name not in _ALL_TABLES[table].keys_declared():
-            allowed = ", ".join(f"{t}.{k}" for t, cls in _ALL_TABLES.items()
-                                for k in cls.keys_declared())
-            raise ProblemError(f"unknown parameter {key!r}; allowed: {allowed}")
+            raise unknown_key(key, _ALL_TABLES, "problem parameter")
         data = copy.deepcopy(self.data)
         data.setdefault(table, {})[name] = value
         if self.name:
@@ -407,6 +412,9 @@ def _table(source: str, data: dict, name: str) -> dict:
 def _from_data(data: dict, text: str, source: str) -> Problem:
     if not isinstance(data, dict):
         raise ProblemError(f"{source}: a problem file must be a TOML document of tables")
+    wrong = wrong_kind(source, data, "problem")
+    if wrong:
+        raise ProblemError(wrong)
     for key, value in data.items():
         if key in _ALL_TABLES:
             continue

@@ -73,9 +73,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from tetherocp.data import resolve, resolve_reference
+from tetherocp.data import resolve, resolve_reference, wrong_kind
 from tetherocp.problem import PROBLEM_TABLES, Problem, ProblemError, load_problem, to_toml
-from tetherocp.settings import Table, describe, parse_table, replace_value, setting
+from tetherocp.settings import Table, describe, parse_table, replace_value, setting, unknown_key
 
 
 def _noise_model(value: str) -> str:
@@ -294,9 +294,7 @@ class Scenario:
         """
         table, _, name = key.partition(".")
         if table not in TABLES or name not in TABLES[table].keys_declared():
-            allowed = ", ".join(f"{t}.{k}" for t, cls in TABLES.items()
-                                for k in cls.keys_declared())
-            raise ProblemError(f"unknown scenario setting {key!r}; allowed: {allowed}")
+            raise unknown_key(key, _settable_tables(), "scenario setting")
         changed = replace_value(getattr(self, table), name, value, self.source, table)
         value = getattr(changed, name)
         data = tomllib.loads(self.text)
@@ -311,7 +309,7 @@ class Scenario:
         return replace(self, **{table: changed}, text=to_toml(data),
                        overrides=(*self.overrides, f"{key}={value!r}"))
 
-    def with_values(self, items) -> Scenario:
+    def with_values(self, items, origin: str | None = None) -> Scenario:
         """A copy with every ``table.key`` setting applied in order.
 
         The one way overrides are applied (``--set``, sweeps, :func:`tetherocp.run_scenario`):
@@ -323,18 +321,35 @@ class Scenario:
         ----------
         items : mapping or iterable of (str, object)
             ``{"sensors.tension_std_N": 4.0}`` or ``[("orbit.inclination_deg", 30.0)]``.
+        origin : str, optional
+            Where the settings come from (``"--set"``): an error then names the setting as
+            given there (``--set run.orbits=-1: [run] orbits = -1.0 is not allowed; …``)
+            rather than the scenario file, which is not at fault.
         """
         scenario = self
         for key, value in (items.items() if isinstance(items, Mapping) else items):
-            if key.partition(".")[0] in PROBLEM_TABLES:
-                problem = scenario.problem.with_value(key, value)
-                tables = {t: getattr(scenario, t) for t in TABLES}
-                _check_together(problem, tables, scenario.reference_path, scenario.source)
-                scenario = replace(scenario, problem=problem,
-                                   overrides=(*scenario.overrides, f"{key}={value!r}"))
-            else:
-                scenario = scenario.with_value(key, value)
+            try:
+                scenario = scenario._with_one(key, value)
+            except ProblemError as exc:
+                if origin is None:
+                    raise
+                raise ProblemError(f"{origin} {key}={_toml_text(value)}: "
+                                   f"{_without_source(str(exc), scenario)}") from None
         return scenario
+
+    def _with_one(self, key: str, value) -> Scenario:
+        table = key.partition(".")[0]
+        if table not in PROBLEM_TABLES:
+            return self.with_value(key, value)
+        name = key.partition(".")[2]
+        from tetherocp.problem import _ALL_TABLES
+
+        if name not in _ALL_TABLES[table].keys_declared():
+            raise unknown_key(key, _settable_tables(), "scenario setting")
+        problem = self.problem.with_value(key, value)
+        tables = {t: getattr(self, t) for t in TABLES}
+        _check_together(problem, tables, self.reference_path, self.source)
+        return replace(self, problem=problem, overrides=(*self.overrides, f"{key}={value!r}"))
 
     def truth_problem(self) -> Problem:
         """The truth model's problem (``truth.segments`` applied)."""
@@ -349,6 +364,31 @@ class Scenario:
         if n is None or n == self.problem.params.segments:
             return self.problem
         return self.problem.with_value("tether.segments", n)
+
+
+def _settable_tables() -> dict[str, type]:
+    """The tables a scenario setting may name: the scenario's, then its problem's."""
+    from tetherocp.problem import _ALL_TABLES
+
+    return {**TABLES, **{t: _ALL_TABLES[t] for t in PROBLEM_TABLES}}
+
+
+def _toml_text(value) -> str:
+    """A value as it would be written after ``--set KEY=`` (TOML)."""
+    from tetherocp.problem import _toml_value
+
+    try:
+        return _toml_value(value)
+    except (TypeError, ValueError):
+        return str(value)
+
+
+def _without_source(message: str, scenario: Scenario) -> str:
+    """``message`` without the leading "FILE: " of the scenario's or its problem's file."""
+    for source in (scenario.source, scenario.problem.source):
+        if source and message.startswith(f"{source}: "):
+            return message[len(source) + 2:]
+    return message
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -376,6 +416,9 @@ def load_scenario(path: str | Path) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(f"{path}: not valid TOML ({exc})") from None
+    wrong = wrong_kind(str(path), data, "scenario")
+    if wrong:
+        raise ProblemError(wrong)
     for key, value in data.items():
         if key not in _TOP and key not in TABLES:
             allowed = ", ".join(list(_TOP) + [f"[{t}]" for t in TABLES])
@@ -385,7 +428,8 @@ def load_scenario(path: str | Path) -> Scenario:
     if "problem" not in data:
         raise ProblemError(f"{path}: missing key 'problem' (path of the problem TOML)")
     problem = load_problem(resolve_reference(path, data["problem"]))
-    reference = resolve_reference(path, data["reference"]) if "reference" in data else None
+    reference = resolve_reference(path, data["reference"], "orbit") if "reference" in data \
+        else None
     tables = {t: parse_table(cls, data.get(t), str(path), t) for t, cls in TABLES.items()}
     tables["filter"] = _fold_older_names(tables["filter"], str(path),
                                          both="process_noise" in data.get("filter", {}))

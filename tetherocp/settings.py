@@ -20,14 +20,18 @@ for a key that has a value).
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import types
 import typing
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
-__all__ = ["REQUIRED", "ProblemError", "Table", "describe", "finite_number", "parse_table",
-           "replace_value", "setting"]
+__all__ = ["KEYS_HELP", "REQUIRED", "ProblemError", "Table", "describe", "finite_number",
+           "parse_table", "replace_value", "setting", "unknown_key"]
+
+#: Where every key of every table is listed, for messages about an unknown key.
+KEYS_HELP = "every key: tetherocp problems --keys"
 
 
 class ProblemError(ValueError):
@@ -150,6 +154,39 @@ def _checked(source: str, table: str, cls: type, f: dataclasses.Field, value: An
     return value
 
 
+def _close(word: str, candidates) -> str:
+    """ "; did you mean 'x'?" for the closest candidates (difflib), or ""."""
+    close = difflib.get_close_matches(word, list(candidates), n=2, cutoff=0.6)
+    return f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+
+
+def unknown_key(key: str, tables: Mapping[str, type], what: str = "setting") -> ProblemError:
+    """The error for an unknown dotted key: the closest known keys, and the table's keys.
+
+    Parameters
+    ----------
+    key : str
+        ``"table.key"`` as given (``"run.orbit"``).
+    tables : mapping of str to type
+        The tables the key may name, each a :class:`Table` class.
+    what : str
+        What the key is, for the message ("scenario setting", "problem parameter").
+
+    Returns
+    -------
+    ProblemError
+        "unknown scenario setting 'run.orbit'; did you mean 'run.orbits'? (every key:
+        tetherocp problems --keys; [run] has orbits, metric_orbits, …)".
+    """
+    table, _, _name = key.partition(".")
+    keys = [f"{t}.{k}" for t, cls in tables.items() for k in cls.keys_declared()]
+    if table in tables:
+        listing = f"[{table}] has {', '.join(tables[table].keys_declared())}"
+    else:
+        listing = f"the tables are {', '.join(tables)}"
+    return ProblemError(f"unknown {what} {key!r}{_close(key, keys)} ({KEYS_HELP}; {listing})")
+
+
 def describe(cls: type) -> list[tuple[str, str, str, str]]:
     """Rows (key, type, default, allowed) of a table class, in declaration order.
 
@@ -211,8 +248,8 @@ def parse_table(cls: type, raw: Any, source: str, table: str, missing_ok: bool =
     for key in raw:
         if key not in fields:
             what = f"[{table}] {key}" if table else repr(key)
-            raise ProblemError(f"{source}: unknown key {what}; allowed keys: "
-                               f"{', '.join(fields)}")
+            raise ProblemError(f"{source}: unknown key {what}{_close(key, fields)}; allowed "
+                               f"keys: {', '.join(fields)}")
     values = {}
     for name, f in fields.items():
         if name in raw:
@@ -246,6 +283,7 @@ def replace_value(settings, key: str, value: Any, source: str, table: str):
     """
     fields = {f.name: f for f in dataclasses.fields(settings)}
     if key not in fields:
-        raise ProblemError(f"unknown setting [{table}] {key}; allowed keys: {', '.join(fields)}")
+        raise ProblemError(f"unknown setting [{table}] {key}{_close(key, fields)}; allowed "
+                           f"keys: {', '.join(fields)}")
     checked = _checked(source, table, type(settings), fields[key], value)
     return dataclasses.replace(settings, **{key: checked})

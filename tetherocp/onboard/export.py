@@ -111,6 +111,16 @@ def _scenario_for_problem(problem: Problem, tmp: Path) -> Scenario:
     return load_scenario(path)
 
 
+def _given_source(item, scenario: Scenario) -> str:
+    """The file the caller named (a scenario's, or a problem's), for messages."""
+    if isinstance(item, Scenario):
+        return item.source
+    if isinstance(item, Problem):
+        return item.source
+    path = Path(item)
+    return str(path) if path.exists() else scenario.problem.source
+
+
 def _as_scenario(item, tmp: Path) -> Scenario:
     """A Scenario from a Scenario, a Problem, or the path of either's TOML file."""
     if isinstance(item, Scenario):
@@ -610,19 +620,21 @@ def export_onboard(scenario_or_problem, out_dir, truth_substeps: int = TRUTH_SUB
     with tempfile.TemporaryDirectory(prefix="tetherocp-onboard-") as tmpname:
         tmp = Path(tmpname)
         scenario = _as_scenario(scenario_or_problem, tmp)
+        # A problem is wrapped in a scenario written to the temporary folder: messages name
+        # the file the caller gave, never that one.
+        where = _given_source(scenario_or_problem, scenario)
         if scenario.problem.current.is_fourier:
             # onboard_data.c tabulates only mean + amplitude sin(harmonic nu): refuse rather
             # than export a law without its Fourier terms.
-            raise ProblemError(f"{scenario.source}: current.law = 'fourier' cannot be "
-                               "exported onboard (the C tables hold only the constant and "
-                               "harmonic laws)")
+            raise ProblemError(f"{where}: current.law = 'fourier' cannot be exported onboard "
+                               "(the C tables hold only the constant and harmonic laws)")
         exp = build_experiment(scenario, reference)
         if exp.mode == "exact":
-            raise ProblemError(f"{scenario.source}: control.mode = 'exact' feeds back the truth; "
-                               "an onboard export needs 'filtered' or 'open'")
+            raise ProblemError(f"{where}: control.mode = 'exact' feeds back the truth; an "
+                               "onboard export needs 'filtered' or 'open'")
         if not exp.scenario.filter.enabled:
-            raise ProblemError(f"{scenario.source}: filter.enabled = false; the onboard "
-                               "export is the filter and controller")
+            raise ProblemError(f"{where}: filter.enabled = false; the onboard export is the "
+                               "filter and controller")
         fns = _functions(exp, int(truth_substeps))
         gen = ca.CodeGenerator(_KERNELS, {"with_header": True, "casadi_real": "double",
                                           "with_mem": False, "main": False})

@@ -108,6 +108,7 @@ import scipy.sparse as sps
 from tetherocp import progress
 from tetherocp.collocation.lgl import lgl
 from tetherocp.collocation.segmented import segmented_lgl
+from tetherocp.data import resolve
 from tetherocp.fourier import FourierSeries
 from tetherocp.io import FileFormatError, open_h5, read_array
 from tetherocp.models.geometry import dipole_direction
@@ -1044,13 +1045,14 @@ def load_optimum(path: str | Path) -> OptimalOrbit:
     Parameters
     ----------
     path : str or pathlib.Path
-        The HDF5 file.
+        The HDF5 file, or the name of a shipped one (``"optimal_dumbbell_fig8"``).
 
     Raises
     ------
     FileFormatError
         If it is no orbit file or has no valid ``/optimum`` group.
     """
+    path = resolve(path, "orbit")
     orbit = load(path)
     with open_h5(path, "tetherocp.orbit") as f:
         if "optimum" not in f:

@@ -24,6 +24,7 @@ from tetherocp.collocation.floquet import floquet_multipliers, monodromy_by_inte
 from tetherocp.collocation.lgl import interpolation_matrix
 from tetherocp.collocation.transcription import CollocationResult, PeriodicCollocation
 from tetherocp.constants import NODES_RANGE
+from tetherocp.data import resolve
 from tetherocp.io import FileFormatError, atomic_h5, ipopt_version, open_h5, read_array
 from tetherocp.periodic.family import family_parameters, family_rhs, structure_key
 from tetherocp.problem import Problem, ProblemError, parse_problem
@@ -529,6 +530,12 @@ def read_stability_group(g, nx: int | None = None, path="<file>") -> dict[str, S
 def load(path: str | Path) -> PeriodicOrbit:
     """Read an orbit file written by :func:`save`.
 
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        An orbit file, or the name of a shipped reference orbit (``"flexible_n8_fig9"``,
+        see ``tetherocp problems``); a path that exists wins.
+
     Raises
     ------
     FileFormatError
@@ -536,6 +543,7 @@ def load(path: str | Path) -> PeriodicOrbit:
         do not fit its problem (shapes, node set) or are not finite. Everything is checked
         before the arrays are used, so a damaged orbit is never shown, plotted or tracked.
     """
+    path = resolve(path, "orbit")
     with open_h5(path, "tetherocp.orbit") as f:
         try:
             text = f.attrs.get("problem")

@@ -152,7 +152,7 @@ def consistency_sweep(scenario: str | Path, runs: int = DEFAULT_RUNS, overrides=
     if not isinstance(runs, int) or runs < 2:
         raise ProblemError(f"a consistency check needs at least 2 runs (M = {runs!r})")
     path = resolve(scenario)
-    base = load_scenario(path).with_values(list(overrides))
+    base = load_scenario(path).with_values(list(overrides), origin="override")
     if not base.filter.enabled:
         raise ProblemError(f"{path}: filter.enabled = false: a consistency check needs a filter")
     name = f"consistency_{base.name}"

@@ -160,7 +160,7 @@ def tune_scenario(scenario: str | Path, group: str | None = None, runs: int = 20
     path = resolve(scenario)
     overrides = tuple(overrides)
     consistency_sweep(path, runs, overrides, seed)  # checks the scenario, M and the filter
-    base = load_scenario(path).with_values(list(overrides))
+    base = load_scenario(path).with_values(list(overrides), origin="override")
     kind = base.filter_problem().model.kind
     group = group or ("libration_shape" if kind == "flexible" else "angles_rates")
     if group not in GROUPS:
