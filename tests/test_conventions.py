@@ -203,7 +203,7 @@ def _toml_files():
 
 @pytest.mark.parametrize("path", _toml_files(), ids=lambda p: p.name)
 def test_every_shipped_file_loads(path):
-    kind = data._toml_kind(tomllib.loads(path.read_text(encoding="utf-8")))
+    kind = data.toml_kind(tomllib.loads(path.read_text(encoding="utf-8")))
     if kind == "problem":
         problem = tetherocp.load_problem(path)
         assert problem.name

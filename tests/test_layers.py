@@ -26,7 +26,7 @@ PACKAGE = ROOT / "tetherocp"
 # holds one layer, so the patterns name folders and top-level modules.
 LAYERS = [
     ("base", ["tetherocp.constants", "tetherocp.io", "tetherocp.provenance", "tetherocp.data",
-              "tetherocp.integrators", "tetherocp.progress",
+              "tetherocp.integrators", "tetherocp.progress", "tetherocp.h5attrs",
               "tetherocp.fourier", "tetherocp.plots", "tetherocp.problems", "tetherocp.solutions"]),
     ("models", ["tetherocp.models", "tetherocp.models.*"]),
     ("settings", ["tetherocp.settings", "tetherocp.problem", "tetherocp.scenario"]),

@@ -206,13 +206,13 @@ def plot_run(run, path) -> Path:
 
 
 def _key_label(key: str) -> str:
-    """An axis label for a settings key, with the unit its name ends with."""
-    units = {"_deg": "deg", "_A": "A", "_eps": "dimensionless", "_m": "m", "_kg": "kg",
-             "_N": "N", "_s": "s"}
-    for suffix, unit in units.items():
-        if key.endswith(suffix):
-            return f"{key[: -len(suffix)].replace('_', ' ')} ({key}), {unit}"
-    return key
+    """An axis label for a settings key or metric, with the unit its name ends with."""
+    from tetherocp.h5attrs import unit_of_name
+
+    unit = unit_of_name(key, default="")
+    if not unit:
+        return f"{key} (dimensionless)"
+    return f"{key}, {'dimensionless' if unit == '1' else unit}"
 
 
 def plot_branch(branch, path) -> Path:

@@ -113,6 +113,14 @@ class TetherModel:
             groups["gps"] = tuple(range(3, self.ny))
         return groups
 
+    @property
+    def measurement_names(self) -> tuple[str, ...]:
+        """Name of each row of :attr:`measure`, with its unit: ``tension_x_N`` …
+        ``tension_z_N`` (and ``gps_x_m`` … ``gps_z_m``), by :attr:`measurement_groups`."""
+        units = {"tension": "N", "gps": "m"}
+        return tuple(f"{group}_{axis}_{units[group]}" for group, rows in
+                     self.measurement_groups.items() for axis in "xyz"[:len(rows)])
+
     def equilibrium(self) -> np.ndarray:
         """Straight tether on the local vertical at rest: the zero state."""
         return np.zeros(self.nx)

@@ -31,6 +31,15 @@ import scipy.linalg as sla
 
 from tetherocp import progress as progress_messages
 from tetherocp.collocation.floquet import floquet_multipliers
+from tetherocp.h5attrs import (
+    DIMENSIONLESS,
+    TEXT,
+    label,
+    mark_frame,
+    state_unit,
+    state_units,
+    unit_of_name,
+)
 from tetherocp.io import FileFormatError, atomic_h5, open_h5, read_array
 from tetherocp.periodic.family import family_parameters, parameter_index
 from tetherocp.periodic.orbit import (
@@ -412,26 +421,40 @@ def save_branch(branch: Branch, path: str | Path) -> Path:
     pathlib.Path
         ``path``.
     """
+    names = branch.problem.model.state_names
+    unit = unit_of_name(branch.key)
     with atomic_h5(path, BRANCH_SCHEMA, branch.problem.text) as f:
         f.attrs["key"] = branch.key
         f.attrs["method"] = branch.method
         f.attrs["nodes"] = branch.nodes
         f.attrs["seconds"] = branch.seconds
         f.attrs["problem_name"] = branch.problem.name
+        mark_frame(f)
         g = f.create_group("branch")
-        g.create_dataset("value", data=branch.values).attrs["key"] = branch.key
-        g.create_dataset("max_multiplier", data=branch.max_moduli)
-        g.create_dataset("multipliers", data=np.array([pt.multipliers for pt in branch.points]))
-        g.create_dataset("amplitude_in_plane_deg",
-                         data=[pt.amplitude_in_deg for pt in branch.points])
-        g.create_dataset("amplitude_out_of_plane_deg",
-                         data=[pt.amplitude_out_deg for pt in branch.points])
-        g.create_dataset("x", data=np.array([pt.x for pt in branch.points]),
-                         compression="gzip")
+        label(g.create_dataset("value", data=branch.values), unit, key=branch.key,
+              note="the continued parameter at each point")
+        label(g.create_dataset("max_multiplier", data=branch.max_moduli), DIMENSIONLESS,
+              note="largest Floquet multiplier modulus of each point")
+        mults = np.array([pt.multipliers for pt in branch.points])
+        label(g.create_dataset("multipliers", data=mults), DIMENSIONLESS,
+              [f"mu_{i + 1}" for i in range(mults.shape[1])], rows="points",
+              note="Floquet multipliers of each point (complex)")
+        label(g.create_dataset("amplitude_in_plane_deg",
+                               data=[pt.amplitude_in_deg for pt in branch.points]), "deg")
+        label(g.create_dataset("amplitude_out_of_plane_deg",
+                               data=[pt.amplitude_out_deg for pt in branch.points]), "deg")
+        label(g.create_dataset("x", data=np.array([pt.x for pt in branch.points]),
+                               compression="gzip"), state_unit(), names,
+              column_units=state_units(names), axes=["point", "LGL node", "state"],
+              note="each point's orbit at its nodes")
         e = f.create_group("events")
-        e.create_dataset("kind", data=[ev.kind for ev in branch.events] or [""])
-        e.create_dataset("value", data=[ev.value for ev in branch.events] or [np.nan])
-        e.create_dataset("max_multiplier", data=[ev.max_modulus for ev in branch.events] or [np.nan])
+        label(e.create_dataset("kind", data=[ev.kind for ev in branch.events] or [""]), TEXT,
+              note="'stability' (max |mu| crosses 1) or 'fold'")
+        label(e.create_dataset("value", data=[ev.value for ev in branch.events] or [np.nan]),
+              unit, key=branch.key)
+        label(e.create_dataset("max_multiplier",
+                               data=[ev.max_modulus for ev in branch.events] or [np.nan]),
+              DIMENSIONLESS)
         e.attrs["count"] = len(branch.events)
     return Path(path)
 

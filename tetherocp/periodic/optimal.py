@@ -110,6 +110,7 @@ from tetherocp.collocation.lgl import lgl
 from tetherocp.collocation.segmented import segmented_lgl
 from tetherocp.data import resolve
 from tetherocp.fourier import FourierSeries
+from tetherocp.h5attrs import COUNT, TEXT, label
 from tetherocp.io import FileFormatError, open_h5, read_array
 from tetherocp.models.geometry import dipole_direction
 from tetherocp.periodic.orbit import (
@@ -1016,19 +1017,39 @@ def save_optimum(orbit: OptimalOrbit, path: str | Path) -> Path:
             g.attrs[key] = float(getattr(opt, key))
         for key in ("harmonics", "iterations", "segments"):
             g.attrs[key] = int(getattr(opt, key))
-        g.create_dataset("nlp_nu", data=opt.nlp_nu).attrs["unit"] = "rad"
-        g.create_dataset("force_N", data=opt.force_N).attrs["unit"] = "N"
-        g.create_dataset("lam_g", data=opt.lam_g)
-        g.create_dataset("lam_x", data=opt.lam_x)
-        g.create_dataset("g_names", data=np.array(opt.g_names, dtype=h5_str()))
+        current = "1 (eps)" if orbit.problem.kind == "dumbbell" else "A"
+        # Constraint rows are in their group's own unit: rad for the tip-line angles, the
+        # current's unit for limits and means, m^2 for the squared midpoint deflection, N
+        # for the drag, rad per unit nu for the dynamics residuals.
+        own = (f"each row in its constraint's unit (rad: angles; {current}: current; m^2: "
+               "squared midpoint deflection; N: drag; rad per unit true anomaly: dynamics)")
+        per = ("objective per unit of the constraint: the objective is scaled by the "
+               "vertical tether's force at I_max (see optimal.py)")
+        label(g.create_dataset("nlp_nu", data=opt.nlp_nu), "rad",
+              note="true anomaly of the NLP's nodes")
+        label(g.create_dataset("force_N", data=opt.force_N), "N", ["F_x_N", "F_y_N", "F_z_N"],
+              note="electrodynamic force on the system at the orbit's nodes")
+        label(g.create_dataset("lam_g", data=opt.lam_g), per,
+              note="IPOPT's constraint multipliers, one per row of g_names")
+        label(g.create_dataset("lam_x", data=opt.lam_x), per,
+              note="IPOPT's bound multipliers of the unknowns")
+        label(g.create_dataset("g_names", data=np.array(opt.g_names, dtype=h5_str())), TEXT,
+              note="the constraint group of each row")
         act = g.create_group("active")
         rows = opt.constraints
-        act.create_dataset("name", data=np.array([r["name"] for r in rows], dtype=h5_str()))
-        act.create_dataset("bound", data=np.array([r["bound"] for r in rows], dtype=h5_str()))
-        for key in ("node",):
-            act.create_dataset(key, data=np.array([r[key] for r in rows], dtype=int))
-        for key in ("value", "limit", "multiplier"):
-            act.create_dataset(key, data=np.array([r[key] for r in rows], dtype=float))
+        label(act.create_dataset("name", data=np.array([r["name"] for r in rows],
+                                                       dtype=h5_str())), TEXT)
+        label(act.create_dataset("bound", data=np.array([r["bound"] for r in rows],
+                                                        dtype=h5_str())), TEXT,
+              note="upper, lower or equality")
+        label(act.create_dataset("node", data=np.array([r["node"] for r in rows], dtype=int)),
+              COUNT, note="NLP node index (1 ... N), -1 for a constraint on the whole orbit")
+        for key in ("value", "limit"):
+            label(act.create_dataset(key, data=np.array([r[key] for r in rows], dtype=float)),
+                  own)
+        label(act.create_dataset("multiplier", data=np.array([r["multiplier"] for r in rows],
+                                                             dtype=float)), per,
+              note=">= 0 at a valid optimum")
     return path
 
 

@@ -25,6 +25,7 @@ from tetherocp.collocation.lgl import interpolation_matrix
 from tetherocp.collocation.transcription import CollocationResult, PeriodicCollocation
 from tetherocp.constants import NODES_RANGE
 from tetherocp.data import resolve
+from tetherocp.h5attrs import DIMENSIONLESS, label, mark_frame, state_unit, state_units
 from tetherocp.io import FileFormatError, atomic_h5, ipopt_version, open_h5, read_array
 from tetherocp.periodic.family import family_parameters, family_rhs, structure_key
 from tetherocp.problem import Problem, ProblemError, parse_problem
@@ -374,9 +375,11 @@ def orbit_file(orbit: PeriodicOrbit, path: str | Path) -> Iterator[h5py.File]:
     with atomic_h5(Path(path), ORBIT_SCHEMA, orbit.problem.text) as f:
         f.attrs["ipopt_version"] = ipopt_version()
         f.attrs["problem_name"] = orbit.problem.name
+        mark_frame(f)
         write_orbit_group(f.create_group("orbit"), orbit)
         if orbit.stability:
-            write_stability_group(f.create_group("stability"), orbit.stability)
+            write_stability_group(f.create_group("stability"), orbit.stability,
+                                  orbit.problem.model.state_names)
         yield f
 
 
@@ -397,12 +400,14 @@ def save(orbit: PeriodicOrbit, path: str | Path) -> Path:
 
 def write_orbit_group(g, orbit: PeriodicOrbit) -> None:
     """Datasets and attributes of one orbit into HDF5 group ``g``."""
-    g.create_dataset("nu", data=orbit.nu).attrs["unit"] = "rad"
-    g.create_dataset("tau", data=orbit.tau).attrs["unit"] = "1"
-    ds = g.create_dataset("x", data=orbit.x)
-    ds.attrs["unit"] = "rad (angles), rad per unit true anomaly (rates)"
-    cur = g.create_dataset("current", data=orbit.current)
-    cur.attrs["unit"] = "1 (eps)" if orbit.problem.kind == "dumbbell" else "A"
+    names = orbit.problem.model.state_names
+    label(g.create_dataset("nu", data=orbit.nu), "rad", note="true anomaly at the LGL nodes")
+    label(g.create_dataset("tau", data=orbit.tau), DIMENSIONLESS, note="LGL nodes on [-1, 1]")
+    label(g.create_dataset("x", data=orbit.x), state_unit(), names,
+          column_units=state_units(names), note="state at each node (rows)")
+    label(g.create_dataset("current", data=orbit.current),
+          "1 (eps)" if orbit.problem.kind == "dumbbell" else "A",
+          note="current law at the nodes (dimensionless eps for the dumbbell)")
     g.attrs["nodes"] = orbit.nodes
     g.attrs["ipopt_status"] = orbit.status
     g.attrs["solver"] = orbit.solver
@@ -412,19 +417,30 @@ def write_orbit_group(g, orbit: PeriodicOrbit) -> None:
     g.attrs["state_names"] = list(orbit.problem.model.state_names)
 
 
-def write_stability_group(g, stability: dict[str, Stability]) -> None:
+def write_stability_group(g, stability: dict[str, Stability],
+                          state_names: tuple[str, ...] | None = None) -> None:
     """The first method's monodromy and multipliers at the group level, each method in a
     subgroup of its own."""
     first = next(iter(stability.values()))
+    nx = first.monodromy.shape[0]
+    names = list(state_names) if state_names is not None else [f"x{i}" for i in range(nx)]
+
+    def write(group, s):
+        # Φ(2π) maps a perturbation of x(0) to x(2π): rows are final states, columns
+        # initial ones; the units of entry (i, j) are those of state i over state j.
+        label(group.create_dataset("monodromy", data=s.monodromy),
+              "unit of row state / unit of column state", names, rows=names,
+              note="monodromy matrix: d x(2 pi) / d x(0)")
+        label(group.create_dataset("multipliers", data=s.multipliers.astype(complex)),
+              DIMENSIONLESS, note="Floquet multipliers (eigenvalues of the monodromy)")
+
     g.attrs["method"] = first.method
-    g.create_dataset("monodromy", data=first.monodromy)
-    g.create_dataset("multipliers", data=first.multipliers.astype(complex))
+    write(g, first)
     for s in stability.values():
         sub = g.create_group(s.method)
         sub.attrs["method"] = s.method
         sub.attrs["seconds"] = s.seconds
-        sub.create_dataset("monodromy", data=s.monodromy)
-        sub.create_dataset("multipliers", data=s.multipliers.astype(complex))
+        write(sub, s)
     if len(stability) > 1:
         mus = [np.sort_complex(s.multipliers) for s in stability.values()]
         g.attrs["max_multiplier_difference"] = float(np.max(np.abs(mus[0] - mus[1])))

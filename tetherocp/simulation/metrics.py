@@ -34,12 +34,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from tetherocp.h5attrs import COUNT, DIMENSIONLESS, unit_of_name
 from tetherocp.simulation.angles import align_aliases, wrap
 from tetherocp.simulation.loop import RunResult
 
 __all__ = ["align_aliases", "compute_metrics", "current_convergence_orbits",
-           "deviation_per_orbit", "mapped", "positions", "settled_orbits", "summary_lines",
-           "wrap"]
+           "deviation_per_orbit", "mapped", "metric_unit", "positions", "settled_orbits",
+           "summary_lines", "wrap"]
 
 #: Threshold of the relative current deviation that counts as converged.
 CURRENT_TOLERANCE = 0.05
@@ -48,6 +49,36 @@ CURRENT_TOLERANCE = 0.05
 TIP_TOLERANCE = 0.05
 #: 99 % two-sided bound of a Gaussian, in standard deviations.
 BOUND_99 = 2.5758293035489
+
+
+#: Units of the metrics whose names do not end with their unit.
+_METRIC_UNITS = {
+    "within_99_bounds": "1 (fraction of the state errors)",
+    "nees_mean": DIMENSIONLESS, "nx": COUNT, "updates": COUNT, "fallbacks": COUNT,
+    "metric_orbits": "orbits", "orbits": "orbits",
+    "max_multiplier": DIMENSIONLESS, "iterations": COUNT,
+    "max_residual": "rad per unit true anomaly (collocation residual)",
+}
+
+
+def metric_unit(name: str) -> str:
+    """The unit of a metric of :func:`compute_metrics` (or of a stability chart's point).
+
+    Parameters
+    ----------
+    name : str
+        The metric's name.
+
+    Returns
+    -------
+    str
+        ``tip_x_error_std`` … ``tip_dz_error_std`` are nondimensional (errors of the tip
+        coordinates over the tether length, and of their rates per unit true anomaly);
+        the other names end with their unit or are listed in ``_METRIC_UNITS``.
+    """
+    if name.startswith("tip_") and name.endswith("_error_std"):
+        return "1 (nondimensional: by the tether length L; rates per unit true anomaly)"
+    return _METRIC_UNITS.get(name) or unit_of_name(name)
 
 
 def mapped(fn, states: np.ndarray, out: int = 0) -> np.ndarray:

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tetherocp.h5attrs import COUNT, DIMENSIONLESS, XYZ_M, label, mark_frame, state_unit, state_units
 from tetherocp.io import atomic_h5, open_h5
 from tetherocp.simulation.loop import RunResult
 from tetherocp.simulation.metrics import align_aliases, mapped, positions
@@ -79,17 +80,69 @@ def run_arrays(result: RunResult) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in out.items()}
 
 
-#: Attributes of the datasets (units and notes).
-_DATASET_ATTRS = {
-    "time/nu": {"unit": "rad"},
-    "time/t_s": {"unit": "s"},
-    "estimate/state_error": {"note": "estimate - truth on the angle branch nearest the truth "
-                                     "(the truth resampled to the filter's n where they differ)"},
-    "estimate/nees": {"note": "normalised estimation error squared, e^T P^-1 e (expected: nx)"},
-    "measurements/nis": {"note": "normalised innovation squared of each fused measurement, "
-                                 "per sensor and for all rows (expected: their number)"},
-    "measurements/nis_step": {"note": "filter step of each fused measurement"},
-}
+def run_attrs(result: RunResult) -> dict[str, dict]:
+    """The attributes of every dataset :func:`run_arrays` returns: unit, columns, notes.
+
+    Parameters
+    ----------
+    result : RunResult
+        The run the datasets are of.
+
+    Returns
+    -------
+    dict
+        ``{"group/name": {"unit": …, "columns": […], …}}`` for every name of
+        :func:`run_arrays`.
+    """
+    exp = result.experiment
+    truth_names = list(exp.truth_model.state_names)
+    filter_names = list(exp.filter_model.state_names)
+    control = "1 (eps)" if exp.filter_model.kind == "dumbbell" else "A"
+
+    def states(names, squared=False, **notes):
+        return {"unit": state_unit(squared), "columns": names,
+                "column_units": state_units(names, squared), **notes}
+
+    def xyz(note):
+        return {"unit": "m", "columns": XYZ_M, "note": note}
+
+    attrs = {
+        "time/nu": {"unit": "rad", "note": "true anomaly since the start"},
+        "time/t_s": {"unit": "s", "note": "time since the start"},
+        "time/step": {"unit": COUNT, "note": "filter step of each sample"},
+        "truth/x": states(truth_names, note="true state"),
+        "truth/tip_m": xyz("true position of the tip (subsatellite)"),
+        "truth/midpoint_m": xyz("true position of the tether midpoint"),
+        "control/u": {"unit": control, "note": "current applied over the step from the sample"},
+        "control/u_ref": {"unit": control, "note": "the reference law's current"},
+        "estimate/x": states(filter_names, note="the filter's estimate"),
+        "estimate/p_diag": states(filter_names, squared=True,
+                                  note="diagonal of the filter covariance"),
+        "estimate/tip_m": xyz("estimated position of the tip"),
+        "estimate/midpoint_m": xyz("estimated position of the tether midpoint"),
+        "estimate/state_error": states(filter_names, note="estimate - truth on the angle branch "
+                                       "nearest the truth (the truth resampled to the filter's "
+                                       "n where they differ)"),
+        "estimate/nees": {"unit": DIMENSIONLESS, "note": "normalised estimation error squared, "
+                          "e^T P^-1 e (expected: nx)"},
+        "measurements/y": {"unit": "N (tension rows), m (gps rows): see column_units",
+                           "columns": list(exp.truth_model.measurement_names),
+                           "column_units": [n.rsplit("_", 1)[1]
+                                            for n in exp.truth_model.measurement_names],
+                           "note": "measurement fused at the sample, NaN where none was"},
+        "measurements/nis_step": {"unit": COUNT, "note": "filter step of each fused "
+                                  "measurement"},
+        "measurements/nis": {"unit": DIMENSIONLESS, "columns": list(result.nis_names),
+                             "note": "normalised innovation squared of each fused "
+                                     "measurement, per sensor and for all rows (expected: "
+                                     "their number)"},
+    }
+    if exp.reference is not None:
+        ref_names = list(exp.reference.problem.model.state_names)
+        attrs["reference/x"] = states(ref_names, note="the reference orbit at the samples")
+        attrs["reference/tip_m"] = xyz("the reference orbit's tip")
+        attrs["reference/midpoint_m"] = xyz("the reference orbit's midpoint")
+    return attrs
 
 
 def save_run(result: RunResult, path: str | Path) -> Path:
@@ -120,15 +173,15 @@ def save_run(result: RunResult, path: str | Path) -> Path:
         f.attrs["filter_enabled"] = bool(sc.filter.enabled)
         f.attrs["step_s"] = sc.filter.step_s
         f.attrs["measurement_interval_s"] = sc.filter.measurement_interval_s
+        mark_frame(f)
+        attrs = run_attrs(result)
         for name, data in run_arrays(result).items():
             # Sample series stay plain (they are short); state arrays are compressed.
             ds = f.create_dataset(name, data=data, **(_GZIP if data.ndim > 1 else {}))
-            ds.attrs.update(_DATASET_ATTRS.get(name, {}))
+            label(ds, **attrs[name])
         f["truth"].attrs["state_names"] = list(exp.truth_model.state_names)
-        f["control/u"].attrs["unit"] = f["control/u_ref"].attrs["unit"] = unit
         if sc.filter.enabled:
             f["estimate"].attrs["state_names"] = list(exp.filter_model.state_names)
-            f["measurements/nis"].attrs["columns"] = list(result.nis_names)
         if exp.reference is not None:
             f["reference"].attrs["problem_name"] = exp.reference.problem.name
         g = f.create_group("metrics")

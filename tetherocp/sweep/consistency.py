@@ -321,6 +321,7 @@ def save_consistency(run: ConsistencyRun, path: str | Path) -> Path:
     -------
     pathlib.Path
     """
+    from tetherocp.h5attrs import DIMENSIONLESS, TEXT, label, mark_frame
     from tetherocp.io import atomic_h5
 
     c = run.stats
@@ -336,30 +337,35 @@ def save_consistency(run: ConsistencyRun, path: str | Path) -> Path:
         a["within_99"], a["state_dim"] = c.within_99, c.state_dim
         a["position_error_m"] = run.position_error_m
         a["seconds"] = run.seconds
+        mark_frame(f)
         g = f.create_group("nees")
-        g.create_dataset("time_s", data=c.time).attrs["unit"] = "s"
+        label(g.create_dataset("time_s", data=c.time), "s")
         ds = g.create_dataset("anees", data=c.anees_t)
         ds.attrs.update({"unit": "1", "lower": c.nees_band.lower, "upper": c.nees_band.upper,
                          "note": f"mean NEES over the runs; 95 % band of chi2({c.runs} x "
                                  f"{c.state_dim}) / {c.runs}"})
         g = f.create_group("states")
-        g.create_dataset("names", data=np.array(run.state_names, dtype="S"))
+        label(g.create_dataset("names", data=np.array(run.state_names, dtype="S")), TEXT,
+              note="the filter's states, in the order of normalised_rms")
         ds = g.create_dataset("normalised_rms", data=c.normalised_rms)
         ds.attrs.update({"unit": "1", "lower": math.sqrt(c.normalised_band.lower),
                          "upper": math.sqrt(c.normalised_band.upper),
+                         "columns": list(run.state_names),
                          "note": "rms over runs and samples of error / sigma, per state"})
         for name, d in c.nis.items():
             g = f.create_group(f"nis/{name}")
-            g.create_dataset("time_s", data=d["time"]).attrs["unit"] = "s"
+            label(g.create_dataset("time_s", data=d["time"]), "s")
             ds = g.create_dataset("anis", data=d["anis_t"])
             ds.attrs.update({"unit": "1", "dof": d["dof"], "lower": d["band"].lower,
                              "upper": d["band"].upper, "anis": d["anis"],
                              "inside": d["inside"]})
         g = f.create_group("runs")
-        g.create_dataset("seed", data=run.run_seeds)
-        g.create_dataset("status", data=run.run_status.astype("S"))
-        g.create_dataset("position_error_m", data=run.run_position_error_m).attrs["unit"] = "m"
-        g.create_dataset("anees", data=run.run_anees).attrs["unit"] = "nx"
+        label(g.create_dataset("seed", data=run.run_seeds), DIMENSIONLESS, note="run.seed")
+        label(g.create_dataset("status", data=run.run_status.astype("S")), TEXT)
+        label(g.create_dataset("position_error_m", data=run.run_position_error_m), "m",
+              note="mean of the tip's and the midpoint's mean estimation errors")
+        label(g.create_dataset("anees", data=run.run_anees), "1 (in units of nx)",
+              note="the run's time-averaged NEES over nx")
     return Path(path)
 
 

@@ -2,7 +2,7 @@
 
 Layout (schema ``tetherocp.sweep/1``)::
 
-    /                   attrs: schema, tetherocp/casadi/numpy versions, created, problem
+    /                   attrs: schema, tetherocp/casadi/numpy versions, created, frame, problem
                         (base problem TOML), scenario (base scenario TOML, runs only),
                         sweep (the sweep file's TOML), sweep_name, sweep_source, kind,
                         combine, axis_keys, shape, n_total, definition (JSON, checked by
@@ -17,7 +17,8 @@ Layout (schema ``tetherocp.sweep/1``)::
     /table/stable       1.0 stable, 0.0 not, NaN unknown (see the package notes)
     /table/values/<key> the run's value of each axis
     /table/metrics/<m>  float64 per metric (NaN where a run has none: failed, or a metric
-                        its scenario does not produce); attr unit where known
+                        its scenario does not produce); attr unit (tip_*_error_std are
+                        nondimensional: by the tether length)
     /traces/<index>/…   with traces = true: the run-file arrays (time/nu, truth/x, …) or,
                         for a chart, the orbit (nu, tau, x, current, multipliers)
     /grid/<m>           stability charts: metric m on the (rows, columns) grid, NaN where a
@@ -38,8 +39,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from tetherocp.h5attrs import COUNT, DIMENSIONLESS, TEXT, label, mark_frame, unit_of_name
 from tetherocp.io import FileFormatError, atomic_h5, check_h5, open_h5
 from tetherocp.problem import ProblemError
+from tetherocp.simulation.metrics import metric_unit
 from tetherocp.sweep.spec import Sweep
 
 SWEEP_SCHEMA = "tetherocp.sweep/1"
@@ -52,13 +55,15 @@ _KIND_DTYPE = {"int": np.int64, "float": np.float64, "bool": np.bool_, "str": _S
 #: unit circle), so "stable" means |μ| = 1 to the monodromy's accuracy.
 CHART_STABLE_TOL = 1e-6
 
-_UNITS = {
-    "tip_error_mean_m": "m", "midpoint_error_mean_m": "m", "tip_error_max_m": "m",
-    "tip_deviation_final_m": "m", "midpoint_deviation_final_m": "m",
-    "theta_error_mean_deg": "deg", "phi_error_mean_deg": "deg",
-    "wall_seconds": "s", "solve_seconds": "s", "in_plane_deg": "deg",
-    "out_of_plane_deg": "deg", "current_convergence_orbits": "orbits", "orbits": "orbits",
-    "within_99_bounds": "1 (fraction)", "max_multiplier": "1",
+#: Units and notes of the table's own columns.
+_TABLE_COLUMNS = {
+    "index": (COUNT, "run index (rows are in completion order: sort by it)"),
+    "status": (TEXT, "ok, diverged or failed"),
+    "error": (TEXT, "the divergence, or the failure's type and message"),
+    "seed": (DIMENSIONLESS, "the run's run.seed (-1 for chart points)"),
+    "wall_seconds": ("s", "task wall time (build and run)"),
+    "worker": (TEXT, "host:pid of the worker"),
+    "stable": (DIMENSIONLESS, "1 stable, 0 not, NaN unknown"),
 }
 
 
@@ -112,22 +117,25 @@ class SweepStore:
             f.attrs["stable_threshold_m"] = sweep.stable_threshold_m
             f.attrs["overrides"] = json.dumps([[k, v] for k, v in sweep.overrides])
             f.attrs["complete"] = False
+            mark_frame(f)
             g = f.create_group("axes")
             for a in sweep.axes:
                 ds = g.create_dataset(a.key, data=np.asarray(a.values, dtype=_KIND_DTYPE[a.kind])
                                       if a.kind != "str" else list(a.values), dtype=_KIND_DTYPE[a.kind])
                 ds.attrs["target"] = a.target
+                label(ds, TEXT if a.kind == "str" else unit_of_name(a.key))
             t = f.create_group("table")
-            _column(t, "index", np.int64)
-            _column(t, "status", _STR)
-            _column(t, "error", _STR)
-            _column(t, "seed", np.int64, -1)
-            _column(t, "wall_seconds", np.float64, np.nan)
-            _column(t, "worker", _STR)
-            _column(t, "stable", np.float64, np.nan)
+            for name, dtype, fill in (("index", np.int64, None), ("status", _STR, None),
+                                      ("error", _STR, None), ("seed", np.int64, -1),
+                                      ("wall_seconds", np.float64, np.nan),
+                                      ("worker", _STR, None), ("stable", np.float64, np.nan)):
+                unit, note = _TABLE_COLUMNS[name]
+                label(_column(t, name, dtype, fill), unit, note=note)
             v = t.create_group("values")
             for a in sweep.axes:
-                _column(v, a.key, _KIND_DTYPE[a.kind])
+                label(_column(v, a.key, _KIND_DTYPE[a.kind]),
+                      TEXT if a.kind == "str" else unit_of_name(a.key),
+                      note="the run's value of this axis")
             t.create_group("metrics")
             if sweep.kind == "stability":
                 g = f.create_group("grid")
@@ -136,10 +144,13 @@ class SweepStore:
                 shape = sweep.shape if len(sweep.shape) == 2 else (1, sweep.shape[0])
                 from tetherocp.sweep.tasks import CHART_METRICS
 
+                rows = [f"{sweep.axes[0].key}={v}" for v in sweep.axes[0].values] \
+                    if len(sweep.axes) > 1 else ["all"]
+                cols = [f"{sweep.axes[-1].key}={v}" for v in sweep.axes[-1].values]
                 for name in (*CHART_METRICS, "stable"):
                     ds = g.create_dataset(name, shape=shape, dtype=np.float64, fillvalue=np.nan)
-                    if name in _UNITS:
-                        ds.attrs["unit"] = _UNITS[name]
+                    label(ds, DIMENSIONLESS if name == "stable" else metric_unit(name), cols,
+                          rows=rows)
         return cls(path, h5py.File(path, "r+"), sweep)
 
     @classmethod
@@ -210,17 +221,19 @@ class SweepStore:
             if name not in metrics:
                 ds = _column(metrics, name, np.float64, np.nan)
                 ds.resize((n0,))  # earlier rows stay NaN (fill value): they had no such metric
-                if name in _UNITS:
-                    ds.attrs["unit"] = _UNITS[name]
+                label(ds, metric_unit(name))
             ds = metrics[name]
             ds.resize((n1,))
             ds[n0:n1] = [float(r["metrics"].get(name, np.nan)) for r in records]
         for r in records:
             if r.get("traces"):
                 g = self.f.require_group("traces").create_group(str(int(r["index"])))
+                attrs = r.get("trace_attrs") or {}
                 for name, arr in r["traces"].items():
                     arr = np.asarray(arr)
-                    g.create_dataset(name, data=arr, **(_GZIP if arr.size > 64 else {}))
+                    ds = g.create_dataset(name, data=arr, **(_GZIP if arr.size > 64 else {}))
+                    if name in attrs:
+                        label(ds, **attrs[name])
         if "grid" in self.f:
             self._grid(records)
         self.f.flush()

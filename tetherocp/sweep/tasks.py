@@ -150,6 +150,17 @@ def trace_arrays(result) -> dict[str, np.ndarray]:
     return run_arrays(result)
 
 
+def _orbit_trace_attrs(problem) -> dict[str, dict]:
+    """Units and columns of a chart point's orbit trace (as in an orbit file)."""
+    from tetherocp.h5attrs import DIMENSIONLESS, state_unit, state_units
+
+    names = list(problem.model.state_names)
+    return {"nu": {"unit": "rad"}, "tau": {"unit": DIMENSIONLESS},
+            "x": {"unit": state_unit(), "columns": names, "column_units": state_units(names)},
+            "current": {"unit": "1 (eps)" if problem.kind == "dumbbell" else "A"},
+            "multipliers": {"unit": DIMENSIONLESS, "note": "Floquet multipliers (complex)"}}
+
+
 def _error_text(exc: BaseException) -> str:
     text = f"{type(exc).__name__}: {exc}"
     return text if len(text) <= 2000 else text[:1997] + "..."
@@ -197,7 +208,10 @@ def run_one(spec: dict) -> dict:
             out["status"] = result.status
             out["error"] = f"{d['stage']} at step {d['step']}: {d['reason']}"
         if spec.get("traces"):
+            from tetherocp.simulation.runfile import run_attrs
+
             out["traces"] = trace_arrays(result)
+            out["trace_attrs"] = run_attrs(result)
     except Exception as exc:  # noqa: BLE001 - any failure of one run is recorded, not fatal
         out["status"] = "failed"
         out["error"] = _error_text(exc)
@@ -259,6 +273,7 @@ def solve_row(spec: dict) -> list[dict]:
                 rec["traces"] = {"nu": orbit.nu, "tau": orbit.tau, "x": orbit.x,
                                  "current": orbit.current,
                                  "multipliers": np.asarray(orbit.multipliers, dtype=complex)}
+                rec["trace_attrs"] = _orbit_trace_attrs(p)
             previous = orbit
         except Exception as exc:  # noqa: BLE001 - a failed point is recorded as NaN
             rec["status"] = "failed"

@@ -1,0 +1,113 @@
+"""Every file the package writes explains itself: units, column names, the frame.
+
+One small file of each kind is written through the command line (orbit, optimum, branch,
+runs with and without a filter, sweeps of runs and a stability chart with traces, a
+consistency check), and every dataset in it is walked.
+"""
+
+from __future__ import annotations
+
+import h5py
+import pytest
+
+from tests.conftest import PROBLEMS
+from tetherocp.cli import main
+from tetherocp.h5attrs import FRAME
+
+RUNS_SWEEP = f"""
+name = "described"
+scenario = "{PROBLEMS / 'estimate_dumbbell_fig6.toml'}"
+backend = "vm"
+traces = true
+[overrides]
+"run.orbits" = 0.01
+[axes]
+"sensors.tension_std_N" = [1.0, 2.0]
+"""
+
+CHART = f"""
+name = "described_chart"
+kind = "stability"
+problem = "{PROBLEMS / 'dumbbell_i45_eps1.5.toml'}"
+nodes = 20
+traces = true
+[axes]
+"orbit.inclination_deg" = [10.0, 20.0]
+"current.mean_eps" = [0.0, 0.5]
+"""
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("described")
+    (d / "runs.toml").write_text(RUNS_SWEEP)
+    (d / "chart.toml").write_text(CHART)
+    commands = {
+        "orbit": ["periodic", "dumbbell_i45_eps1.5", "--nodes", "40"],
+        "optimum": ["optimize", "optimize_dumbbell_drag", "--nodes", "40", "--no-integration"],
+        "branch": ["continue", "dumbbell_i45_eps1.5", "--param", "current.mean_eps", "--to",
+                   "1.4", "--steps", "1", "--nodes", "40"],
+        "run": ["estimate", "estimate_case1", "--set", "run.orbits=0.002", "--backend", "vm",
+                "--set", "truth.segments=2", "--set", "filter.segments=2"],
+        "run without a filter": ["simulate", "simulate_dumbbell_fig8", "--backend", "vm",
+                                 "--set", "run.orbits=0.01", "--set", "control.mode=exact",
+                                 "--set", "filter.enabled=false"],
+        "sweep": ["sweep", str(d / "runs.toml"), "--workers", "0"],
+        "chart": ["sweep", str(d / "chart.toml"), "--workers", "0"],
+        "consistency": ["consistency", "estimate_dumbbell_fig6", "-M", "2", "--set",
+                        "run.orbits=0.01", "--workers", "0", "--backend", "vm"],
+    }
+    out = {}
+    for kind, argv in commands.items():
+        path = d / f"{kind.replace(' ', '_')}.h5"
+        assert main([*argv, "-o", str(path), "-q"]) == 0, kind
+        out[kind] = path
+    return out
+
+
+KINDS = ["orbit", "optimum", "branch", "run", "run without a filter", "sweep", "chart",
+         "consistency"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_every_dataset_has_a_unit_and_every_matrix_its_columns(files, kind):
+    missing = []
+    with h5py.File(files[kind], "r") as f:
+        assert f.attrs["frame"] == FRAME
+
+        def visit(name, obj):
+            if not isinstance(obj, h5py.Dataset):
+                return
+            if "unit" not in obj.attrs:
+                missing.append(f"{name}: no unit")
+            if obj.ndim >= 2:
+                columns = obj.attrs.get("columns")
+                if columns is None or len(columns) != obj.shape[-1]:
+                    missing.append(f"{name}: {obj.shape} without {obj.shape[-1]} columns")
+
+        f.visititems(visit)
+    assert not missing, missing
+
+
+def test_the_columns_name_what_they_hold(files):
+    with h5py.File(files["run"], "r") as f:
+        assert list(f["measurements/y"].attrs["columns"]) == [
+            "tension_x_N", "tension_y_N", "tension_z_N", "gps_x_m", "gps_y_m", "gps_z_m"]
+        assert list(f["measurements/y"].attrs["column_units"]) == ["N"] * 3 + ["m"] * 3
+        x = f["truth/x"].attrs
+        assert x["columns"][0] == "theta_1" and x["columns"][-1] == "phi_2_rate"
+        assert x["column_units"][0] == "rad" and x["column_units"][-1] == \
+            "rad per unit true anomaly"
+        assert list(f["estimate/tip_m"].attrs["columns"]) == ["x_m", "y_m", "z_m"]
+        assert f["estimate/p_diag"].attrs["column_units"][0] == "rad^2"
+    with h5py.File(files["sweep"], "r") as f:
+        metrics = f["table/metrics"]
+        assert metrics["tip_error_mean_m"].attrs["unit"] == "m"
+        assert "nondimensional" in metrics["tip_y_error_std"].attrs["unit"]
+        assert f["table/values/sensors.tension_std_N"].attrs["unit"] == "N"
+        assert f["traces/0/measurements/y"].attrs["columns"][0] == "tension_x_N"
+    with h5py.File(files["chart"], "r") as f:
+        assert list(f["grid/max_multiplier"].attrs["columns"]) == [
+            "current.mean_eps=0.0", "current.mean_eps=0.5"]
+    with h5py.File(files["optimum"], "r") as f:
+        assert list(f["optimum/force_N"].attrs["columns"]) == ["F_x_N", "F_y_N", "F_z_N"]
