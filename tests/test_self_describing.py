@@ -111,3 +111,115 @@ def test_the_columns_name_what_they_hold(files):
             "current.mean_eps=0.0", "current.mean_eps=0.5"]
     with h5py.File(files["optimum"], "r") as f:
         assert list(f["optimum/force_N"].attrs["columns"]) == ["F_x_N", "F_y_N", "F_z_N"]
+
+
+# -- figures -----------------------------------------------------------------------------------
+SEEDS_SWEEP = f"""
+name = "described_seeds"
+scenario = "{PROBLEMS / 'estimate_dumbbell_fig6.toml'}"
+backend = "vm"
+[overrides]
+"run.orbits" = 0.01
+[axes]
+"run.seed" = {{range = [0, 3]}}
+"""
+
+
+@pytest.fixture
+def figures(monkeypatch):
+    """The figures the plot functions draw, kept open (they are saved and closed)."""
+    import tetherocp.plots as plots
+
+    drawn = []
+    save = plots.save
+
+    def keep(fig, path):
+        fig.canvas.draw()  # the layout (legends outside the axes) is made at drawing
+        drawn.append((fig, fig.canvas.get_renderer()))
+        return save(fig, path)
+
+    monkeypatch.setattr(plots, "save", keep)
+    return drawn
+
+
+def _draw(kind, files, tmp_path):
+    from tetherocp.periodic.continuation import load_branch
+    from tetherocp.periodic.optimal import load_optimum
+    from tetherocp.periodic.orbit import load
+    from tetherocp.plots import plot_branch, plot_optimum, plot_orbit, plot_run
+    from tetherocp.simulation.runfile import load_run
+    from tetherocp.sweep import plot_sweep
+    from tetherocp.sweep.consistency import plot_consistency
+
+    png = tmp_path / f"{kind.replace(' ', '_')}.png"
+    if kind == "orbit":
+        plot_orbit(load(files["orbit"]), png)
+    elif kind == "optimum":
+        plot_optimum(load_optimum(files["optimum"]), png)
+    elif kind == "branch":
+        plot_branch(load_branch(files["branch"]), png)
+    elif kind.startswith("run"):
+        plot_run(load_run(files[kind]), png)
+    elif kind == "consistency":
+        plot_consistency(files[kind], png)
+    elif kind == "seeds":
+        (tmp_path / "seeds.toml").write_text(SEEDS_SWEEP)
+        out = tmp_path / "seeds.h5"
+        assert main(["sweep", str(tmp_path / "seeds.toml"), "-o", str(out), "--workers", "0",
+                     "-q"]) == 0
+        plot_sweep(out, png)
+    else:
+        plot_sweep(files[kind], png)
+    assert png.stat().st_size > 10_000
+    return png
+
+
+def _overlap(a, b) -> float:
+    """Area of the intersection of two display boxes, as a fraction of ``b``'s."""
+    w = min(a.x1, b.x1) - max(a.x0, b.x0)
+    h = min(a.y1, b.y1) - max(a.y0, b.y0)
+    return max(w, 0.0) * max(h, 0.0) / max(b.width * b.height, 1e-9)
+
+
+# A unit in a label: ", unit", "(…)" or "[…]" (a word such as "dimensionless" or "count"
+# counts when written so).
+_UNIT = __import__("re").compile(r"(, ?\S+|\(.+\)|\[.+\])\s*$")
+
+
+@pytest.mark.parametrize("kind", ["orbit", "optimum", "branch", "run", "run without a filter",
+                                  "sweep", "chart", "seeds", "consistency"])
+def test_every_figure_has_units_and_legends_outside_the_data(files, figures, tmp_path, kind):
+    _draw(kind, files, tmp_path)
+    ((fig, renderer),) = figures
+    axes = [ax for ax in fig.axes if ax.get_visible() and ax.get_label() != "<colorbar>"]
+    assert axes
+    for ax in axes:
+        if not ax.lines and not ax.collections and not ax.patches and not ax.images:
+            pytest.fail(f"{kind}: an empty panel")
+        ylabel = ax.get_ylabel()
+        xlabel = ax.get_xlabel() or next((a.get_xlabel() for a in axes if a.get_xlabel() and
+                                          a.get_shared_x_axes().joined(a, ax)), "")
+        for what, text in (("x", xlabel), ("y", ylabel)):
+            if what == "x" and ax.get_xticklabels() and all(
+                    not t.get_text() for t in ax.get_xticklabels()) and ax.get_xticks().size:
+                # bar charts of named states label their ticks instead
+                pass
+            assert text, f"{kind}: a panel without an {what} label"
+            if not (what == "x" and kind == "consistency" and text == "state"):
+                assert _UNIT.search(text), f"{kind}: {what} label {text!r} has no unit"
+        legend = ax.get_legend()
+        if legend is not None:
+            assert _overlap(ax.get_window_extent(renderer),
+                            legend.get_window_extent(renderer)) < 0.05, \
+                f"{kind}: the legend covers the data"
+
+
+def test_truth_and_estimate_share_a_colour_and_differ_in_style(files, figures, tmp_path):
+    _draw("run", files, tmp_path)
+    ((fig, _),) = figures
+    lines = {line.get_label(): line for ax in fig.axes for line in ax.lines}
+    for component in ("y", "z"):
+        truth, est = lines[f"{component} truth"], lines[f"{component} estimate"]
+        assert truth.get_color() == est.get_color()
+        assert truth.get_linestyle() == "-" and est.get_linestyle() == "--"
+    assert lines["y truth"].get_color() != lines["z truth"].get_color()
