@@ -145,3 +145,24 @@ def test_show_of_a_sweep_to_a_reader_that_went_away_exits_141_quietly(tmp_path, 
     monkeypatch.setattr("os.dup2", lambda *a: None)  # the handler points fd 1 at /dev/null
     assert main(["show", str(out)]) == 141
     assert capsys.readouterr().err == ""
+
+
+def test_top_level_help_lists_every_exit_status(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["--help"])
+    assert info.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    for status in ("0 success", "1 failure", "2 bad input", "130 interrupted", "141 when"):
+        assert status in text
+
+
+def test_a_run_result_saves_itself(tmp_path):
+    from tetherocp.simulation.runfile import load_run
+
+    result = tetherocp.run_scenario("estimate_dumbbell_fig6", overrides={"run.orbits": 0.01},
+                                    backend="vm")
+    path = result.save(tmp_path / "r.h5")
+    run = load_run(path)
+    assert run.attrs["scenario_name"] == "estimate_dumbbell_fig6"
+    assert run["truth/x"].shape == result.x_true.shape
+    assert run.metrics["updates"] == result.metrics["updates"]

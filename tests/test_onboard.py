@@ -99,11 +99,25 @@ def test_stdin_mode_equals_python_loop(program):
 def test_builtin_closed_loop_runs(program):
     proc = subprocess.run([str(program), "200"], capture_output=True, text=True, timeout=60,
                           check=True)
-    rows = np.array([[float(v) for v in line.split()] for line in proc.stdout.splitlines()])
+    header, *lines = proc.stdout.splitlines()
+    # the columns are named, with their units, on a comment line loadtxt skips
+    assert header == "# step nu_rad u_eps theta_truth_rad theta_estimate_rad"
+    rows = np.array([[float(v) for v in line.split()] for line in lines])
     assert rows.shape == (21, 5)  # a line per measurement, steps 0, 10, ... 200
     assert np.all(np.isfinite(rows))
     # the estimate of theta converges towards the truth from its N(0, 0.1) initial error
     assert abs(rows[-1, 3] - rows[-1, 4]) < abs(rows[0, 3] - rows[0, 4]) + 0.05
+
+
+@needs_cc
+def test_help_helps_and_bad_arguments_are_refused(program):
+    proc = subprocess.run([str(program), "--help"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stdout.startswith("usage: onboard")
+    assert "--stdin" in proc.stdout and "theta_estimate_rad" in proc.stdout
+    assert "exit status" in proc.stdout and proc.stderr == ""
+    for bad in (["--stepz"], ["ten"], ["10", "-3"], ["1", "2", "3"]):
+        proc = subprocess.run([str(program), *bad], capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and proc.stdout == "" and "usage" in proc.stderr, bad
 
 
 @needs_cc

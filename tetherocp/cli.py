@@ -500,8 +500,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="tetherocp",
         description="Periodic orbits, estimation and control of electrodynamic tethers.",
-        epilog="Exit status: 0 success, 1 failure (solver, divergence), 2 bad input, "
-        "141 when the reader of the output went away (e.g. `| head`).",
+        epilog="Exit status: 0 success, 1 failure (solver, divergence, compiler), 2 bad input "
+        "(a missing, unknown or out-of-range key, an unreadable file, an unusable output), "
+        "130 interrupted (Ctrl-C; a sweep keeps its finished runs), 141 when the reader of "
+        "the output went away (e.g. `| head`). Progress goes to stderr (-q: none). Shipped "
+        "files go by name: `tetherocp problems` lists them (--copy NAME copies one to "
+        "edit, --keys lists every setting).",
     )
     parser.add_argument("--version", action="version", version=f"tetherocp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -28,6 +28,7 @@ import functools
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy.linalg import get_lapack_funcs
@@ -175,6 +176,25 @@ class RunResult:
     def t_s(self) -> np.ndarray:
         """Time since the start, s."""
         return self.nu / self.experiment.scenario.problem.params.omega_rad_s
+
+    def save(self, path) -> Path:
+        """Write the run as a run file (schema ``tetherocp.run/1``), atomically: what
+        ``tetherocp estimate``/``simulate -o`` write, read back by
+        :func:`tetherocp.simulation.runfile.load_run`, ``tetherocp show`` and ``plot``.
+
+        Parameters
+        ----------
+        path : str or pathlib.Path
+            The HDF5 file.
+
+        Returns
+        -------
+        pathlib.Path
+            ``path``.
+        """
+        from tetherocp.simulation.runfile import save_run
+
+        return save_run(self, path)
 
     @functools.cached_property
     def x_true_at_filter(self) -> np.ndarray:
