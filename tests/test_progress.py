@@ -120,3 +120,20 @@ def test_ipopt_iterations_and_objective_are_reported():
     count = int(done[-1].split("iteration ")[1].split(",")[0])
     assert abs(count - opt.optimum.iterations) <= 1  # the callback also sees iteration 0
     assert " N, constraint violation " in done[-1] and "drag " in done[-1]
+
+
+def test_a_stand_in_gives_way_to_the_first_step_and_leaves_no_line():
+    stream = _Terminal()
+    progress.enable(stream)
+    with progress.task("cmd: loading", transient=True, delay=0.0):
+        time.sleep(0.3)
+        with progress.task("solving", delay=0.0):
+            time.sleep(0.3)
+    text = stream.getvalue()
+    assert "cmd: loading" in text and "solving: done" in text
+    assert "cmd: loading: solving" not in text and "loading: done" not in text
+    log = io.StringIO()  # not a terminal: no stand-in at all
+    progress.enable(log)
+    with progress.task("cmd: loading", transient=True, delay=0.0):
+        time.sleep(0.3)
+    assert log.getvalue() == ""

@@ -297,7 +297,7 @@ def _cmd_plot(args) -> int:
     schema = file_schema(args.file)
     out = args.output or str(Path(args.file).with_suffix(".png"))
     check_output(out, [("input file", args.file)])
-    with _Reading(args.file):
+    with _Reading(args.file), progress.task(f"drawing {out}"):
         if schema.startswith("tetherocp.orbit"):
             from tetherocp.periodic.orbit import load
             from tetherocp.plots import plot_optimum, plot_orbit
@@ -655,7 +655,8 @@ def main(argv: list[str] | None = None) -> int:
         warnings.showwarning = _one_line_warning({})
         try:
             _resolve_shipped(args)
-            return _run(args)
+            with _loading(args):
+                return _run(args)
         except BrokenPipeError:
             # The reader of stdout went away (`| head`): nothing more to say to anyone. Point
             # stdout at /dev/null so the interpreter's final flush cannot raise again.
@@ -663,6 +664,20 @@ def main(argv: list[str] | None = None) -> int:
                 devnull = os.open(os.devnull, os.O_WRONLY)
                 os.dup2(devnull, sys.stdout.fileno())
             return EXIT_BROKEN_PIPE
+
+
+#: Commands whose first step is a progress task: until it starts (imports, reading the
+#: files), a "loading" line stands in. The others print their results, or draw a bar of
+#: their own, with no task before them that would end the stand-in.
+_LOADING_COMMANDS = ("periodic", "optimize", "continue", "estimate", "simulate", "demo", "plot")
+
+
+def _loading(args):
+    import contextlib
+
+    if args.command not in _LOADING_COMMANDS:
+        return contextlib.nullcontext()
+    return progress.task(f"tetherocp {args.command}: loading", transient=True)
 
 
 def _run(args) -> int:

@@ -74,13 +74,15 @@ class Task:
         A short status after the count ("objective -1.23").
     """
 
-    def __init__(self, text: str, total: int | None, unit: str, delay: float) -> None:
+    def __init__(self, text: str, total: int | None, unit: str, delay: float,
+                 transient: bool = False) -> None:
         self.text = text
         self.total = total
         self.unit = unit
         self.count = 0
         self.note = ""
         self.delay = delay
+        self.transient = transient
         self.start = time.monotonic()
         self.shown = False
 
@@ -193,7 +195,7 @@ def silenced() -> Iterator[None]:
 
 @contextlib.contextmanager
 def task(text: str, total: int | None = None, unit: str = "",
-         delay: float = 0.5) -> Iterator[Task]:
+         delay: float = 0.5, transient: bool = False) -> Iterator[Task]:
     """A long step, shown while it runs when progress is on.
 
     Parameters
@@ -206,17 +208,22 @@ def task(text: str, total: int | None = None, unit: str = "",
         Name of a unit of work.
     delay : float
         Seconds the task runs before it is shown (0: at once).
+    transient : bool
+        A stand-in until the first real step ("loading"), shown on a terminal only: it
+        ends, without a word, as soon as another task starts, and leaves no line.
 
     Yields
     ------
     Task
         Call :meth:`Task.update` as work is done.
     """
-    t = Task(text, total, unit, delay)
+    t = Task(text, total, unit, delay, transient)
     if not is_enabled():
         yield t
         return
     with _lock:
+        for stand_in in [s for s in _stack if s.transient]:
+            _stack.remove(stand_in)
         outermost = not _stack
         _stack.append(t)
         _start_ticker()
@@ -231,10 +238,11 @@ def task(text: str, total: int | None = None, unit: str = "",
         with _lock:
             if t in _stack:
                 _stack.remove(t)
-            if failed:
-                # The error message comes next, on a line of its own: no "done", and no
-                # half-drawn line for it to be appended to.
-                _clear_tty()
+            if failed or t.transient:
+                # The error message (or the command's output) comes next, on a line of its
+                # own: no "done", and no half-drawn line for it to be appended to.
+                if t.shown or failed:
+                    _clear_tty()
             elif t.shown and (outermost or t.elapsed() >= INNER_DONE_S):
                 # Inner steps that were quick vanish into their outer task's line; the long
                 # ones (a compiler run) leave a line saying how long they took.
@@ -321,7 +329,10 @@ def _tick() -> None:
     if not _stack or _stream is None:
         return
     now = time.monotonic()
-    visible = [t for t in _stack if now - t.start >= t.delay]
+    tty = _is_tty()
+    # A stand-in is for a person watching: a log gets no "loading" line (nor a line before
+    # the one line of an error that comes early).
+    visible = [t for t in _stack if now - t.start >= t.delay and (tty or not t.transient)]
     if not visible:
         return
     inner = visible[-1]
@@ -329,7 +340,7 @@ def _tick() -> None:
     for t in visible:
         t.shown = True
     line = f"{_chain(inner)}: {inner.status()}"
-    if _is_tty():
+    if tty:
         _draw_tty(line)
     elif fresh or now - _last_line_at >= HEARTBEAT_S:
         _write(line + "\n")
