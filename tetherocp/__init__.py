@@ -9,7 +9,9 @@ The short API::
     result = tetherocp.run_scenario("simulate_case4_filtered", overrides={"run.orbits": 1.0})
 
 ``tetherocp.periodic`` and :func:`run_scenario` import their layers on first use, so
-``import tetherocp`` stays quick.
+``import tetherocp`` stays quick. Long steps (building and compiling kernels, solving,
+running) say nothing unless asked: ``progress=True`` for one call, or
+``tetherocp.progress.enable()`` for every call after it (messages on stderr).
 """
 
 from tetherocp.problem import CurrentLaw, Problem, ProblemError, load_problem, parse_problem
@@ -17,7 +19,7 @@ from tetherocp.provenance import __version__
 from tetherocp.scenario import Scenario, load_scenario
 
 __all__ = ["CurrentLaw", "Problem", "ProblemError", "Scenario", "__version__", "load_problem",
-           "load_scenario", "parse_problem", "periodic", "run_scenario"]
+           "load_scenario", "parse_problem", "periodic", "progress", "run_scenario"]
 
 
 def run_scenario(scenario, progress: bool = False, reference=None, backend: str = "auto", *,
@@ -30,7 +32,8 @@ def run_scenario(scenario, progress: bool = False, reference=None, backend: str 
         A loaded scenario, a scenario TOML file, or the name of a shipped scenario
         (``"simulate_case4_filtered"``; see ``tetherocp problems``).
     progress : bool
-        Show a progress bar.
+        Show on stderr what is being built and compiled (the first run of a model builds
+        its kernels: tens of seconds for an n = 8 filter) and a bar of the run's steps.
     reference : tetherocp.periodic.PeriodicOrbit, optional
         The reference orbit; default: the one the scenario names.
     backend : {"auto", "vm", "c"}
@@ -62,12 +65,12 @@ def run_scenario(scenario, progress: bool = False, reference=None, backend: str 
 def __getattr__(name: str):
     # Subpackages load on first attribute access (``tetherocp.periodic.solve`` after a bare
     # ``import tetherocp``); the periodic layers take half a second to import.
-    if name == "periodic":
+    if name in ("periodic", "progress"):
         import importlib
 
-        return importlib.import_module("tetherocp.periodic")
+        return importlib.import_module(f"tetherocp.{name}")
     raise AttributeError(f"module 'tetherocp' has no attribute {name!r}")
 
 
 def __dir__():
-    return sorted(set(globals()) | {"periodic"})
+    return sorted(set(globals()) | {"periodic", "progress"})

@@ -162,8 +162,10 @@ def continue_orbit(problem: Problem, key: str, to: float, steps: int = 20, nodes
     to : float
         Target value, in the key's unit.
     steps : int
-        Number of steps (natural), or the number of arclength steps whose length is
-        chosen so that ``steps`` equal steps would reach ``to`` on a straight branch.
+        Number of steps. Natural: equal steps to ``to``. Arclength: where the branch moves
+        in the parameter the points are the same round values start + k (to − start) /
+        steps (the corrector holds the parameter there); near a fold the steps follow the
+        arclength; a step that would pass ``to`` is shortened to end exactly there.
     nodes : int
         Polynomial degree N.
     method : str
