@@ -669,7 +669,8 @@ def main(argv: list[str] | None = None) -> int:
 #: Commands whose first step is a progress task: until it starts (imports, reading the
 #: files), a "loading" line stands in. The others print their results, or draw a bar of
 #: their own, with no task before them that would end the stand-in.
-_LOADING_COMMANDS = ("periodic", "optimize", "continue", "estimate", "simulate", "demo", "plot")
+_LOADING_COMMANDS = ("periodic", "optimize", "continue", "estimate", "simulate", "demo", "plot",
+                     "codegen")
 
 
 def _loading(args):

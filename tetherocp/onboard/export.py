@@ -48,6 +48,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from tetherocp import progress
 from tetherocp.codegen.compile import codegen_form
 from tetherocp.onboard.step import onboard_step_function
 from tetherocp.problem import Problem, ProblemError, load_problem
@@ -689,19 +690,22 @@ def export_onboard(scenario_or_problem, out_dir, truth_substeps: int = TRUTH_SUB
             # than export a law without its Fourier terms.
             raise ProblemError(f"{where}: current.law = 'fourier' cannot be exported onboard "
                                "(the C tables hold only the constant and harmonic laws)")
-        exp = build_experiment(scenario, reference)
+        with progress.task(f"{scenario.name}: building the filter, controller and models"):
+            exp = build_experiment(scenario, reference)
         if exp.mode == "exact":
             raise ProblemError(f"{where}: control.mode = 'exact' feeds back the truth; an "
                                "onboard export needs 'filtered' or 'open'")
         if not exp.scenario.filter.enabled:
             raise ProblemError(f"{where}: filter.enabled = false; the onboard export is the "
                                "filter and controller")
-        fns = _functions(exp, int(truth_substeps))
-        gen = ca.CodeGenerator(_KERNELS, {"with_header": True, "casadi_real": "double",
-                                          "with_mem": False, "main": False})
-        for f in fns:
-            gen.add(f)
-        gen.generate(str(tmp) + os.sep)
+        with progress.task(f"{scenario.name}: generating the onboard C (filter n = "
+                           f"{exp.filter_model.n}, controller, truth example)"):
+            fns = _functions(exp, int(truth_substeps))
+            gen = ca.CodeGenerator(_KERNELS, {"with_header": True, "casadi_real": "double",
+                                              "with_mem": False, "main": False})
+            for f in fns:
+                gen.add(f)
+            gen.generate(str(tmp) + os.sep)
         kernels_c = mark_unused_parameters((tmp / f"{_KERNELS}.c").read_text())
         kernels_h = (tmp / f"{_KERNELS}.h").read_text()
         if "#error" in kernels_c:
