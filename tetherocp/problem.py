@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import copy
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -56,6 +55,8 @@ from tetherocp.settings import (
     ProblemError,
     Table,
     parse_table,
+    parse_toml,
+    read_toml,
     setting,
     unknown_key,
 )
@@ -384,11 +385,8 @@ def load_problem(path: str | Path) -> Problem:
         what is allowed.
     """
     path = resolve(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ProblemError(f"{path}: cannot read problem file ({exc})") from None
-    problem = parse_problem(text, source=str(path))
+    text, data = read_toml(path, "problem file")
+    problem = _from_data(data, text, str(path))
     if not problem.name:
         problem = replace(problem, name=path.stem)
     return problem
@@ -396,11 +394,7 @@ def load_problem(path: str | Path) -> Problem:
 
 def parse_problem(text: str, source: str = "<string>") -> Problem:
     """Validate problem TOML ``text``; see :func:`load_problem`."""
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ProblemError(f"{source}: not valid TOML ({exc})") from None
-    return _from_data(data, text, source)
+    return _from_data(parse_toml(text, source), text, source)
 
 
 def _table(source: str, data: dict, name: str) -> dict:

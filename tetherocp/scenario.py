@@ -75,7 +75,17 @@ from pathlib import Path
 
 from tetherocp.data import resolve, resolve_reference, wrong_kind
 from tetherocp.problem import PROBLEM_TABLES, Problem, ProblemError, load_problem, to_toml
-from tetherocp.settings import Table, describe, parse_table, replace_value, setting, unknown_key
+from tetherocp.settings import (
+    Table,
+    check_nesting,
+    describe,
+    parse_table,
+    parse_toml,
+    read_toml,
+    replace_value,
+    setting,
+    unknown_key,
+)
 
 
 def _noise_model(value: str) -> str:
@@ -297,7 +307,7 @@ class Scenario:
             raise unknown_key(key, _settable_tables(), "scenario setting")
         changed = replace_value(getattr(self, table), name, value, self.source, table)
         value = getattr(changed, name)
-        data = tomllib.loads(self.text)
+        data = parse_toml(self.text, self.source)
         data.setdefault(table, {})[name] = value
         if table == "filter":
             changed = _fold_older_names(changed, self.source, both=False)
@@ -408,14 +418,7 @@ def load_scenario(path: str | Path) -> Scenario:
         out-of-range key (naming it), in the scenario or in the problem it names.
     """
     path = resolve(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ProblemError(f"{path}: cannot read scenario file ({exc})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ProblemError(f"{path}: not valid TOML ({exc})") from None
+    text, data = read_toml(path, "scenario file")
     wrong = wrong_kind(str(path), data, "scenario")
     if wrong:
         raise ProblemError(wrong)
@@ -446,10 +449,12 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 def settings_reference() -> str:
-    """Every key of problem and scenario files as markdown tables (the README's reference).
+    """Every key of problem and scenario files as markdown tables (the settings reference).
 
     Generated from the settings classes, which hold each key's one default and what it
-    allows; the README's copy is tested against it.
+    allows; the documentation's settings page is made from this text when the site is
+    built (docs/_ext/settings_reference.py), and a test checks that it is reproduced
+    exactly.
     """
     from tetherocp.problem import _ALL_TABLES
 
@@ -481,7 +486,7 @@ def parse_overrides(items) -> list[tuple[str, object]]:
     Raises
     ------
     ProblemError
-        For an item without ``=``.
+        For an item without ``=``, or a value nested deeper than a settings file may be.
     """
     out = []
     for item in items or ():
@@ -493,5 +498,9 @@ def parse_overrides(items) -> list[tuple[str, object]]:
             value = tomllib.loads(f"v = {text}")["v"]
         except tomllib.TOMLDecodeError:
             value = text
+        except RecursionError:
+            raise ProblemError(f"--set {key.strip()}: the value nests arrays or tables too "
+                               "deeply to parse") from None
+        check_nesting(value, f"--set {key.strip()}")
         out.append((key.strip(), value))
     return out

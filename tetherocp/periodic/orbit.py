@@ -4,7 +4,7 @@
 collocation (:mod:`tetherocp.collocation`), computes its monodromy matrix from the
 collocated variational equation and, independently, by integrating the variational
 equations along the orbit, and returns a :class:`PeriodicOrbit`. ``save``/``load`` keep it
-in a self-describing HDF5 file (README, "HDF5 format").
+in a self-describing HDF5 file (docs/formats.rst).
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ class Stability:
 
     @property
     def max_modulus(self) -> float:
-        """Largest |μ|: the orbit is unstable when it exceeds 1."""
+        """Largest ``|μ|``: the orbit is unstable when it exceeds 1."""
         return float(np.max(np.abs(self.multipliers)))
 
 
@@ -144,7 +144,7 @@ class PeriodicOrbit:
 
     @property
     def max_multiplier(self) -> float:
-        """Largest |μ| of the first stored method."""
+        """Largest ``|μ|`` of the first stored method."""
         return next(iter(self.stability.values())).max_modulus
 
     def interpolate(self, nu) -> np.ndarray:
@@ -178,7 +178,7 @@ class PeriodicOrbit:
         }
 
     def periodicity_error(self, rtol: float = 1e-12) -> float:
-        """Max |x(2π) − x(0)| after integrating one period from x(0) at ``rtol``."""
+        """Max ``|x(2π) − x(0)|`` after integrating one period from x(0) at ``rtol``."""
         from tetherocp.models import propagate
 
         model = self.problem.model
@@ -187,7 +187,7 @@ class PeriodicOrbit:
         return float(np.max(np.abs(xs[-1] - self.x[0])))
 
     def save(self, path: str | Path) -> Path:
-        """Write the orbit to ``path`` atomically (see the README's HDF5 format)."""
+        """Write the orbit to ``path`` atomically (the orbit format of docs/formats.rst)."""
         return save(self, path)
 
 

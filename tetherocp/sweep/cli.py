@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+from pathlib import Path
 
 from tetherocp.problem import ProblemError
 
 _DESCRIPTION = """\
 Run a Monte Carlo or parameter sweep of a scenario, or a stability chart of a problem,
-as described by SWEEP.toml (see the sweep file format in the README or `python -c "import
+as described by SWEEP.toml (see the sweep file format in docs/guide/sweeps.rst or `python -c "import
 tetherocp.sweep; help(tetherocp.sweep)"`), and store one row per run in RESULTS.h5.
 
 Runs are Dask tasks on an embedded LocalCluster of --workers single-threaded processes
@@ -30,8 +31,10 @@ external cluster (loopback example; the workers must see the same files):
       --scheduler tcp://127.0.0.1:8786
 
 exit status: 0 every run is in the file (some may have failed: see `tetherocp show`),
-1 tasks were lost (workers died repeatedly; --resume reruns them), 2 bad input,
-130 interrupted (finished runs are kept; --resume completes the file).
+1 tasks were lost (workers died repeatedly; --resume reruns them) or the results file
+could not be written (a full disk: the runs already in it are kept, and --resume
+completes it once there is space), 2 bad input, 130 interrupted (finished runs are kept;
+--resume completes the file).
 """
 
 
@@ -104,9 +107,13 @@ def cmd_sweep(args) -> int:
     ProblemError
         On a bad sweep file, an existing output (without --resume/--overwrite), a file that
         cannot be resumed, or option conflicts.
+    OutputWriteError
+        When the results file cannot be written (full disk, quota, I/O error); its message
+        says how many runs the file keeps and how to complete it.
     """
     from dataclasses import replace
 
+    from tetherocp.io import OutputWriteError
     from tetherocp.sweep.execute import run_sweep
     from tetherocp.sweep.spec import load_sweep
 
@@ -128,8 +135,6 @@ def cmd_sweep(args) -> int:
                             progress=not args.quiet)
     except KeyboardInterrupt:
         # Unlike the other commands, a sweep keeps what it finished: say so, and how to go on.
-        from pathlib import Path
-
         from tetherocp.sweep.store import load_results
 
         if not Path(args.output).exists():
@@ -145,6 +150,13 @@ def cmd_sweep(args) -> int:
               f"{args.output}; complete it with: tetherocp sweep {shlex.quote(str(args.sweep))} "
               f"-o {shlex.quote(str(args.output))}{again} --resume", file=sys.stderr)
         return 130
+    except OutputWriteError as exc:
+        if Path(exc.filename) != Path(args.output):
+            raise  # another output (the kernel cache): the results file is not concerned
+        # One line, raised on to the command line's error handling (exit status 1): what
+        # could not be written, what the file keeps, how to go on once there is space.
+        raise OutputWriteError(exc.filename, f"{exc.reason}; {_kept(args, sweep)}",
+                               exc.errno) from None
     where = "serially" if summary.workers == 0 else f"on {summary.workers} worker(s)"
     unit = "points" if sweep.kind == "stability" else "runs"
     print(f"{sweep.name}: {summary.executed} {unit} in {summary.seconds:.1f} s {where}"
@@ -158,6 +170,21 @@ def cmd_sweep(args) -> int:
         return 1
     print(f"wrote {args.output}")
     return 0
+
+
+def _kept(args, sweep) -> str:
+    """What a results file that could not take more runs keeps, and how to complete it."""
+    from tetherocp.sweep.store import load_results
+
+    if not Path(args.output).exists():
+        return "no run was kept"
+    try:
+        kept = load_results(args.output).n_done
+    except Exception:  # noqa: BLE001 - damaged by the failed write: say so, still one line
+        return f"{args.output} may be damaged; start again with --overwrite"
+    units = "points" if sweep.kind == "stability" else "runs"
+    return (f"{kept} of {sweep.size} {units} are kept; once there is space, complete them "
+            f"with: tetherocp sweep {args.sweep} -o {args.output} --resume")
 
 
 _CONSISTENCY_DESCRIPTION = """\
@@ -184,14 +211,23 @@ fewer than two finished, 2 bad input, 130 interrupted (with --runs-file, --resum
 """
 
 
-def _runs(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if n < 2:
-        raise argparse.ArgumentTypeError(f"M = {n}: a consistency check needs at least 2 runs")
-    return n
+def _integer(lo: int, hi: int, refusal: str):
+    """An argparse type: an integer from ``lo`` to ``hi``; ``refusal`` formats the error
+    of one outside (``{n}`` is the value)."""
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not lo <= n <= hi:
+            raise argparse.ArgumentTypeError(refusal.format(n=n))
+        return n
+    return parse
+
+
+_runs = _integer(2, 100_000, "M = {n}: a consistency check needs at least 2 runs (and at most "
+                             "100,000)")
+_budget = _integer(4, 1000, "{n} is not in [4, 1000]")
 
 
 def _fraction(text: str) -> float:
@@ -226,27 +262,32 @@ def add_consistency_parser(subparsers) -> argparse.ArgumentParser:
                    help="HDF5 file of the statistics (schema tetherocp.consistency/1)")
     p.add_argument("-M", "--runs", type=_runs, default=50, metavar="M",
                    help="Monte Carlo runs (default 50)")
-    p.add_argument("--set", action="append", metavar="TABLE.KEY=VALUE",
-                   help="override a scenario setting in every run, e.g. --set run.orbits=0.5")
+    _monte_carlo_options(p, "override a scenario setting in every run, e.g. --set "
+                            "run.orbits=0.5")
     p.add_argument("--plot", metavar="FIG.png", help="the figure (default: STATS with .png)")
-    p.add_argument("--seed", type=int, default=0, help="sweep seed the runs' seeds come from "
-                   "(default 0)")
     p.add_argument("--skip", type=_fraction, default=0.1, metavar="FRACTION",
                    help="fraction of the samples at the start left out (default 0.1)")
-    p.add_argument("--workers", metavar="N", type=_workers, default=None,
-                   help="Dask worker processes (default: one per core); 0 runs serially")
     p.add_argument("--runs-file", metavar="RUNS.h5",
                    help="keep the runs (a sweep results file with traces) here; default: a "
                    "temporary file")
     p.add_argument("--resume", action="store_true", help="complete an interrupted --runs-file")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --runs-file")
+    p.set_defaults(func=cmd_consistency)
+    return p
+
+
+def _monte_carlo_options(p: argparse.ArgumentParser, set_help: str) -> None:
+    """The options ``consistency`` and ``tune`` share: settings, seed, workers, back end."""
+    p.add_argument("--set", action="append", metavar="TABLE.KEY=VALUE", help=set_help)
+    p.add_argument("--seed", type=int, default=0, help="sweep seed the runs' seeds come from "
+                   "(default 0; the same seed: the same truths and noise)")
+    p.add_argument("--workers", metavar="N", type=_workers, default=None,
+                   help="Dask worker processes (default: one per core); 0 runs serially")
     p.add_argument("--backend", choices=("vm", "c", "auto"), default="auto",
                    help="per-step kernels in compiled C (auto: when a compiler is found) or "
                    "CasADi's VM")
     p.add_argument("-q", "--quiet", action="store_true", help="print no progress on stderr "
                    "(what is being built, compiled or run, and how far)")
-    p.set_defaults(func=cmd_consistency)
-    return p
 
 
 def cmd_consistency(args) -> int:
@@ -268,7 +309,12 @@ def cmd_consistency(args) -> int:
     from tetherocp.data import resolve
     from tetherocp.io import check_output
     from tetherocp.scenario import parse_overrides
-    from tetherocp.sweep.consistency import plot_consistency, run_consistency, save_consistency
+    from tetherocp.sweep.consistency import (
+        NotEnoughRuns,
+        plot_consistency,
+        run_consistency,
+        save_consistency,
+    )
 
     if args.resume and not args.runs_file:
         raise ProblemError("--resume completes a --runs-file; name it")
@@ -290,6 +336,9 @@ def cmd_consistency(args) -> int:
             if args.runs_file and Path(args.runs_file).exists() else ""
         print(f"tetherocp consistency: interrupted{kept}", file=sys.stderr)
         return 130
+    except NotEnoughRuns as exc:  # a result (the filter diverges), not bad input
+        print(f"tetherocp: failed: {exc}; nothing written", file=sys.stderr)
+        return 1
     save_consistency(result, args.output)
     plot_consistency(args.output, figure)
     print(result.summary())
@@ -315,16 +364,6 @@ example (about 25 minutes on two cores):
 exit status: 0 the tuned scenario was written, 2 bad input, 130 interrupted (nothing
 written).
 """
-
-
-def _budget(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 4 <= n <= 1000:
-        raise argparse.ArgumentTypeError(f"{n} is not in [4, 1000]")
-    return n
 
 
 def add_tune_parser(subparsers) -> argparse.ArgumentParser:
@@ -356,16 +395,8 @@ def add_tune_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("-M", "--runs", type=_runs, default=20, metavar="M",
                    help="Monte Carlo runs per candidate (default 20)")
     p.add_argument("--budget", type=_budget, default=30, help="most candidates (default 30)")
-    p.add_argument("--set", action="append", metavar="TABLE.KEY=VALUE",
-                   help="a setting for every run while tuning (e.g. --set run.orbits=0.5); "
-                   "not written into the tuned scenario")
-    p.add_argument("--seed", type=int, default=0, help="sweep seed of the common random numbers")
-    p.add_argument("--workers", metavar="N", type=_workers, default=None,
-                   help="Dask worker processes (default: one per core); 0 runs serially")
-    p.add_argument("--backend", choices=("vm", "c", "auto"), default="auto",
-                   help="per-step kernels in compiled C (auto) or CasADi's VM")
-    p.add_argument("-q", "--quiet", action="store_true", help="print no progress on stderr "
-                   "(what is being built, compiled or run, and how far)")
+    _monte_carlo_options(p, "a setting for every run while tuning (e.g. --set run.orbits=0.5); "
+                            "not written into the tuned scenario")
     p.set_defaults(func=cmd_tune)
     return p
 

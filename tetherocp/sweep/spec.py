@@ -6,7 +6,6 @@ import hashlib
 import itertools
 import json
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,7 +13,7 @@ import numpy as np
 
 from tetherocp.data import resolve, resolve_reference, wrong_kind
 from tetherocp.problem import PROBLEM_TABLES, Problem, ProblemError, load_problem
-from tetherocp.settings import Table, parse_table, setting
+from tetherocp.settings import Table, parse_table, parse_toml, read_toml, setting
 
 #: Tables of a scenario file.
 SCENARIO_TABLES = ("run", "truth", "sensors", "filter", "control")
@@ -434,26 +433,23 @@ def load_sweep(path: str | Path, overrides=()) -> Sweep:
         key; the message names the file (or the ``--set`` option) and the key.
     """
     path = resolve(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ProblemError(f"{path}: cannot read sweep file ({exc})") from None
-    return parse_sweep(text, path, overrides)
+    text, data = read_toml(path, "sweep file")
+    return _sweep_from_data(data, text, path, overrides)
 
 
 def parse_sweep(text: str, path: str | Path, overrides=()) -> Sweep:
     """Validate sweep TOML ``text`` as if read from ``path`` (relative paths and shipped
     names resolve as in a scenario file); see :func:`load_sweep`."""
+    return _sweep_from_data(parse_toml(text, str(path)), text, path, overrides)
+
+
+def _sweep_from_data(data: dict, text: str, path: str | Path, overrides=()) -> Sweep:
     from tetherocp.scenario import load_scenario
 
     extra = list(overrides)
 
     path = Path(path)
     src = str(path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ProblemError(f"{src}: not valid TOML ({exc})") from None
     wrong = wrong_kind(src, data, "sweep")
     if wrong:
         raise ProblemError(wrong)
