@@ -61,6 +61,29 @@ experiment tracks or repeats a periodic orbit, the stored reference orbit::
     saturate = false            # clip u to the tether's limits ([current] min/max)
     lateral_reference = "first_mass"   # ℰ of Eq. (15): "first_mass" or "tangent"
     lateral_sign = "auto"       # "auto", "printed" (+k2) or "flipped" (−k2)
+    law = "energy_rate"         # or "nmpc": model predictive control (tetherocp.nmpc);
+                                # the keys below are its settings
+    horizon_orbits = …          # horizon in orbits (default 0.1), or instead
+    horizon_steps = …           #   in control intervals
+    interval_steps = 10         # filter steps per control interval (u held over it)
+    rk4_steps = …               # RK4 steps per interval (default interval_steps: the
+                                #   filter's own step)
+    weight_angle = 1.0          # tracking weights: tip-line angles (per rad²),
+    weight_rate = 1.0           #   their rates (per (rad per unit ν)²),
+    weight_shape_angle = 1.0    #   each segment's angles and rates relative to the
+    weight_shape_rate = 1.0     #   tip line (flexible only),
+    weight_current = 0.1        #   and the current's deviation from the reference law
+                                #   (per (Δu / mean u_ref)², > 0)
+    theta_max_deg = …           # optional soft bounds on the tip line's |θ| and |φ|,
+    phi_max_deg = …             #   with an exact (L1) penalty of
+    bound_penalty = 1000.0      #   this much per rad of violation and interval
+    terminal = "riccati"        # terminal cost: the periodic LQR's cost-to-go, or "none"
+    solver = "rti"              # one SQP step per interval, or "ipopt" to convergence
+    qp_solver = "qrqp"          # the RTI's QP solver: "qrqp" (code-generated with the
+                                #   step) or "hpipm"
+
+The NMPC keeps the current within the problem's ``[current]`` limits (hard bounds; a
+reference law outside them is refused) and needs ``mode = "exact"`` or ``"filtered"``.
 
 Like problem files, every key is validated and an error names the key, value and what is
 allowed (:class:`~tetherocp.problem.ProblemError`).
@@ -68,10 +91,13 @@ allowed (:class:`~tetherocp.problem.ProblemError`).
 
 from __future__ import annotations
 
+import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
+
+import numpy as np
 
 from tetherocp.data import resolve, resolve_reference
 from tetherocp.problem import PROBLEM_TABLES, Problem, ProblemError, load_problem, to_toml
@@ -172,7 +198,8 @@ class FilterSettings(Table):
 
 @dataclass(frozen=True)
 class ControlSettings(Table):
-    """``[control]``: the feedback mode, gains and the readings of Eq. (15)."""
+    """``[control]``: the feedback mode, the law (energy-rate gains and the readings of
+    Eq. (15), or the NMPC's horizon, weights, bounds and solver)."""
 
     mode: str = setting("open", _words("open", "exact", "filtered"),
                         _one_of("open", "exact", "filtered"))
@@ -184,6 +211,27 @@ class ControlSettings(Table):
                                      _one_of("first_mass", "tangent"))
     lateral_sign: str = setting("auto", _words("auto", "printed", "flipped"),
                                 _one_of("auto", "printed", "flipped"))
+    law: str = setting("energy_rate", _words("energy_rate", "nmpc"),
+                       _one_of("energy_rate", "nmpc"))
+    horizon_orbits: float | None = setting(None, "a horizon in (0, 10] orbits",
+                                           lambda v: 0 < v <= 10)
+    horizon_steps: int | None = setting(None, "a number of control intervals from 1 to 10000",
+                                        lambda v: 1 <= v <= 10_000)
+    interval_steps: int = setting(10, "a number of filter steps from 1 to 100000",
+                                  lambda v: 1 <= v <= 100_000)
+    rk4_steps: int | None = setting(None, "a number of RK4 steps from 1 to 100000",
+                                    lambda v: 1 <= v <= 100_000)
+    weight_angle: float = setting(1.0, "a finite weight >= 0", lambda v: v >= 0)
+    weight_rate: float = setting(1.0, "a finite weight >= 0", lambda v: v >= 0)
+    weight_shape_angle: float = setting(1.0, "a finite weight >= 0", lambda v: v >= 0)
+    weight_shape_rate: float = setting(1.0, "a finite weight >= 0", lambda v: v >= 0)
+    weight_current: float = setting(0.1, "a finite weight > 0", lambda v: v > 0)
+    theta_max_deg: float | None = setting(None, "an angle in (0, 90] deg", lambda v: 0 < v <= 90)
+    phi_max_deg: float | None = setting(None, "an angle in (0, 90] deg", lambda v: 0 < v <= 90)
+    bound_penalty: float = setting(1000.0, "a finite penalty > 0", lambda v: v > 0)
+    terminal: str = setting("riccati", _words("riccati", "none"), _one_of("riccati", "none"))
+    solver: str = setting("rti", _words("rti", "ipopt"), _one_of("rti", "ipopt"))
+    qp_solver: str = setting("qrqp", _words("qrqp", "hpipm"), _one_of("qrqp", "hpipm"))
 
 
 #: The tables of a scenario file and their settings classes.
@@ -223,6 +271,36 @@ def _check_together(problem: Problem, tables: dict, reference, source: str) -> N
             f"truth.initial = {initial!r} / control.mode = {mode!r}"
         )
     _check_cost(problem, tables["run"], tables["filter"], source)
+    if tables["control"].law == "nmpc":
+        _check_nmpc(problem, tables, source)
+
+
+#: Samples of the reference law checked against the current limits (per orbit).
+_LAW_SAMPLES = 1024
+
+
+def _check_nmpc(problem: Problem, tables: dict, source: str) -> None:
+    """The NMPC's settings that involve other keys or the problem."""
+    ctrl, filt = tables["control"], tables["filter"]
+    if ctrl.horizon_orbits is not None and ctrl.horizon_steps is not None:
+        raise ProblemError(f"{source}: [control] gives both horizon_orbits and horizon_steps; "
+                           "keep one")
+    if ctrl.weight_angle == 0 and ctrl.weight_rate == 0 and (
+            problem.kind == "dumbbell" or ctrl.weight_shape_angle == ctrl.weight_shape_rate == 0):
+        raise ProblemError(f"{source}: [control] every state weight is 0 (weight_angle, "
+                           "weight_rate, ...): the NMPC would track nothing")
+    if tables["control"].mode == "filtered" and filt.startup != "none":
+        raise ProblemError(f"{source}: [control] law = 'nmpc' with filter.startup = "
+                           f"{filt.startup!r} is not supported; use startup = 'none'")
+    law = problem.current
+    lo, hi = law.limits
+    values = law.values(2 * math.pi * np.arange(_LAW_SAMPLES) / _LAW_SAMPLES)
+    if not (values.min() >= lo and values.max() <= hi):
+        raise ProblemError(
+            f"{source}: [control] law = 'nmpc': the reference current law ranges "
+            f"{values.min():.4g} ... {values.max():.4g} ({law.unit}), outside the [current] "
+            f"limits [{lo:g}, {hi:g}] (min_{law.unit} / max_{law.unit}): the reference orbit "
+            "cannot be tracked within them")
 
 
 def _fold_older_names(filt: FilterSettings, source: str, both: bool) -> FilterSettings:
