@@ -111,12 +111,17 @@ def filter_step_graph(experiment, name: str, form, law) -> ca.Function:
 
 def _loop_law(experiment, form):
     """The loop's control: the filtered feedback where ``use_law``, else ``u_given``."""
-    if experiment.mode != "filtered":
+    if experiment.mode != "filtered" or _nmpc(experiment):
+        # an NMPC's controls are decided between chunks and given
         return lambda x, nu, gains, u_given, use_law: u_given
     controller = form(experiment.controller.function)
     # if_else without short-circuit: c ? a : b as (c ? a : 0) + (c ? 0 : b), exact
     return lambda x, nu, gains, u_given, use_law: ca.if_else(
         use_law, controller(x, nu, gains), u_given)
+
+
+def _nmpc(experiment) -> bool:
+    return experiment.scenario.control.law == "nmpc"
 
 
 def _mapaccum(step: ca.Function, name: str, steps: int, n_acc: int, names_in, names_out,
@@ -212,7 +217,8 @@ def filter_steps_function(experiment, steps: int, name: str | None = None,
         :func:`filter_step_graph` side by side, column (or block) k being step k.
     """
     steps = int(steps)
-    name = name or f"{experiment.ukf.name}_{experiment.mode}_steps{steps}"
+    tag = "nmpc" if experiment.mode == "filtered" and _nmpc(experiment) else experiment.mode
+    name = name or f"{experiment.ukf.name}_{tag}_steps{steps}"
 
     def build(form):
         step = filter_step_graph(experiment, f"{name}_step", form, _loop_law(experiment, form))

@@ -73,8 +73,8 @@ class Experiment:
         Lower-triangular noise roots added per step / per measurement.
     x_true0, x_est0, s0 : numpy.ndarray
         Initial truth, initial estimate and the initial covariance factor.
-    controller : EnergyRateController or None
-        None in open loop.
+    controller : EnergyRateController, NmpcController or None
+        The feedback law (``control.law``); None in open loop.
     feedback_step : int
         First filter step at which the feedback acts (``control.start_s``); before it the
         reference control is applied while the filter settles.
@@ -177,6 +177,68 @@ def initial_error(model: TetherModel, std: float, kind: str,
     raise ValueError(f"unknown initial error {kind!r}; expected 'independent' or 'rigid'")
 
 
+def nmpc_horizon(scenario: Scenario, h: float) -> int:
+    """Control intervals N of the NMPC's horizon (``horizon_steps``, or ``horizon_orbits``
+    rounded to whole intervals, at least one; 0.1 orbit by default).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        With ``control.law = "nmpc"``.
+    h : float
+        The filter's step in true anomaly, rad.
+    """
+    ctrl = scenario.control
+    if ctrl.horizon_steps is not None:
+        return int(ctrl.horizon_steps)
+    orbits = DEFAULT_HORIZON_ORBITS if ctrl.horizon_orbits is None else ctrl.horizon_orbits
+    return max(1, int(round(orbits * 2 * math.pi / (h * ctrl.interval_steps))))
+
+
+#: The NMPC's horizon when the scenario gives none: with the periodic LQR's cost-to-go as
+#: terminal cost the horizon only has to cover the current limits' effect.
+DEFAULT_HORIZON_ORBITS = 0.1
+
+
+def build_nmpc(scenario: Scenario, reference, model: TetherModel, h: float):
+    """The NMPC of ``scenario`` (``control.law = "nmpc"``) on ``model``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The validated scenario.
+    reference : PeriodicOrbit
+        The orbit tracked; resampled to ``model``'s n when it has another.
+    model : TetherModel
+        The model the controller predicts with (the filter's, or the truth's for exact
+        feedback).
+    h : float
+        The filter's step in true anomaly, rad.
+
+    Returns
+    -------
+    tetherocp.nmpc.NmpcController
+    """
+    from tetherocp.nmpc import tether_nmpc
+
+    ctrl = scenario.control
+    uniform = 2 * np.pi * np.arange(REFERENCE_SAMPLES) / REFERENCE_SAMPLES
+    states = reference.interpolate(uniform)
+    ref_model = reference.problem.model
+    if ref_model.n != model.n:
+        states = np.array([resample_state(ref_model, x, model) for x in states])
+    weights = {"angle": ctrl.weight_angle, "rate": ctrl.weight_rate,
+               "shape_angle": ctrl.weight_shape_angle, "shape_rate": ctrl.weight_shape_rate,
+               "current": ctrl.weight_current}
+    bounds = [None if deg is None else math.radians(deg)
+              for deg in (ctrl.theta_max_deg, ctrl.phi_max_deg)]
+    return tether_nmpc(
+        model, scenario.problem.current, states, h, ctrl.interval_steps,
+        ctrl.rk4_steps or ctrl.interval_steps, nmpc_horizon(scenario, h), weights,
+        scenario.problem.current.limits, *bounds, ctrl.bound_penalty, ctrl.terminal,
+        ctrl.solver, ctrl.qp_solver)
+
+
 def build_experiment(scenario: Scenario, reference=None) -> Experiment:
     """Build the models, filter, controller and initial states of ``scenario``.
 
@@ -249,7 +311,10 @@ def build_experiment(scenario: Scenario, reference=None) -> Experiment:
     sqrt_q, sqrt_r = noise_roots(scenario, filter_model, h)
 
     controller = None
-    if ctrl.mode != "open":
+    if ctrl.mode != "open" and ctrl.law == "nmpc":
+        controller = build_nmpc(scenario, reference, filter_model if ctrl.mode == "filtered"
+                                else truth_model, h)
+    elif ctrl.mode != "open":
         uniform = 2 * np.pi * np.arange(REFERENCE_SAMPLES) / REFERENCE_SAMPLES
         ref_energy = ReferenceEnergy.from_states(reference.problem.model,
                                                  reference.interpolate(uniform),

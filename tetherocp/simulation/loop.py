@@ -345,7 +345,18 @@ class _Loop:
         scheduled = self.filtering and exp.scenario.filter.noise_schedule != "constant"
         self.chunk = me if exp.mode == "filtered" or scheduled else \
             me * max(1, round(CHUNK_STEPS / me))
-        self.n_meas = self.chunk // me
+        # An NMPC decides at the start of every control interval from the state there (the
+        # shift carries its warm start from one call to the next in Python): a chunk is
+        # one interval, or the steps between a decision and a measurement.
+        self.nmpc = exp.controller if exp.mode != "open" and \
+            exp.scenario.control.law == "nmpc" else None
+        if self.nmpc is not None:
+            interval = self.nmpc.interval_steps
+            self.chunk = math.gcd(interval, me) if exp.mode == "filtered" or scheduled \
+                else interval
+            self.nmpc.reset()
+            self.nmpc_u = None
+        self.n_meas = -(-self.chunk // me)  # most measurements a chunk can hold
         ny, nx_f = exp.ukf.ny, exp.filter_model.nx
         # Every Function the run calls, compiled (for C) into one library: the chunk
         # Functions call the same filter and truth steps, whose code is then built once.
@@ -353,14 +364,19 @@ class _Loop:
         functions = {"measure": exp.truth_model.measure.map(
             f"{exp.truth_model.measure.name()}_x{self.n_meas}", "serial", self.n_meas, [], [])}
         if exp.truth is not None and exp.truth.method == "dop853":
-            ctrl = exp.controller.function if self.feedback_on_truth else None
+            ctrl = exp.controller.function if self.feedback_on_truth and self.nmpc is None \
+                else None
             functions["truth"] = truth_steps_function(exp.truth, self.chunk, ctrl,
                                                      forms=forms)
-        if self.feedback_on_truth:
+        if self.feedback_on_truth and self.nmpc is None:
             functions["controller"] = exp.controller.function
         if self.filtering:
             functions["filter"] = filter_steps_function(exp, self.chunk, forms=forms)
-        if exp.mode == "filtered" and "truth" in functions:
+        if self.nmpc is not None:
+            functions.update({f"nmpc_{k}": f for k, f in self.nmpc.functions().items()})
+            if exp.mode == "filtered":
+                functions["update"] = exp.ukf.update
+        if exp.mode == "filtered" and "truth" in functions and self.nmpc is None:
             self.closed_steps = me * max(1, round(CLOSED_CHUNK_STEPS / nx_f / me))
             functions["closed"] = closed_steps_function(exp, self.closed_steps,
                                                         forms=forms)
@@ -369,8 +385,12 @@ class _Loop:
             e = self.ensemble
             functions.update(ens_predict=e.predict, ens_update=e.update, ens_moments=e.moments)
         last = list(functions.values())[-1]  # the most specific: names the library
-        kernels = {label: Kernel(f) for label, f in
-                   select(functions, backend, name=f"{last.name()}_run").items()}
+        selected = select(functions, backend, name=f"{last.name()}_run")
+        if self.nmpc is not None:
+            self.nmpc.bind({k[5:]: f for k, f in selected.items() if k.startswith("nmpc_")})
+        kernels = {label: Kernel(f) for label, f in selected.items()
+                   if not label.startswith("nmpc_")}
+        self.update = kernels.get("update")
         self.measure = kernels["measure"]
         self.truth_chunk = kernels.get("truth")
         self.controller = kernels.get("controller")
@@ -541,6 +561,46 @@ class _Loop:
             X[j + 1], U_used[j] = x_new, u
             j += 1
         return X, U_used, None
+
+    def _nmpc_plan(self, k0: int, m: int, x) -> np.ndarray:
+        """The controls of the steps k0 ... k0 + m - 1 under the NMPC: a decision from
+        ``x`` (the state at k0) when k0 starts a control interval at or after the
+        feedback step, held until the next; the reference law before the first."""
+        exp = self.exp
+        kk = np.arange(k0, k0 + m).clip(max=exp.steps)
+        if self.use_law[kk[0]] and k0 % self.nmpc.interval_steps == 0:
+            self.nmpc_u = self.nmpc(x, self.nus[kk[0]]) if np.all(np.isfinite(x)) \
+                else math.nan
+        if self.nmpc_u is None:
+            return self.u_ref[kk].copy()
+        return np.where(self.use_law[kk] > 0, self.nmpc_u, self.u_ref[kk])
+
+    def _run_filter_nmpc(self, k0: int, m: int, ks, Y):
+        """The filtered NMPC over the steps k0 ... k0+m-1 (one measurement at most, at
+        k0): the update, the NMPC's decision from the updated estimate, then the filter's
+        predictions under the held control, as :meth:`_run_filter` returns them."""
+        exp = self.exp
+        x, S = self.x_est, self.S
+        upd = None
+        if ks.size:
+            nu = self.nus[k0]
+            upd = self.update(x, S, Y[0], [nu, self.u_prev], exp.sqrt_r)
+            x, S = np.ravel(upd[0]), np.tril(upd[1])
+        ok = np.all(np.isfinite(x)) and np.all(np.isfinite(S))
+        U = self._nmpc_plan(k0, m, x if ok else np.full_like(x, np.nan))
+        x_prev, S_prev = self.x_est, self.S
+        self.x_est, self.S = x, S  # the chunk predicts from the updated estimate
+        try:
+            f, _ = self._run_filter(k0, m, np.zeros(0, dtype=int), None, U)
+        finally:
+            self.x_est, self.S = x_prev, S_prev
+        if upd is not None:
+            f["x_upd"][0], f["S_upd"][0] = x, S
+            f["ok_u"][0] = float(np.ravel(upd[2])[0])
+            f["innov"][0], f["Sy"][0] = np.ravel(upd[3]), np.tril(upd[4])
+            f["has"][0] = True
+        use = self.use_law[np.arange(k0, k0 + m).clip(max=exp.steps)]
+        return f, self._first_filter_failure(k0, m, f, use)
 
     def _feedback(self, k: int, x) -> float:
         """The control at step k: the truth feedback from the feedback step on."""
@@ -773,6 +833,8 @@ class _Loop:
                     NonFiniteFilterError(k0, "update", f"measurement y = {Y[0]} is not "
                                          "finite"))})
                 f = None
+            elif self.nmpc is not None:
+                f, first_f = self._run_filter_nmpc(k0, m, ks, Y)
             else:
                 f, first_f = self._filter_path(k0)(k0, m, ks, Y, None)
             # the truth runs through the last step whose control is sound
@@ -783,9 +845,17 @@ class _Loop:
         else:
             # the truth first (its controls are known, or fed back from it), then the
             # measurements it gives, then the filter following the same controls
-            X, U, first_t = self._advance_truth(k0, n_adv, None if self.feedback_on_truth
+            plan = None
+            if self.nmpc is not None:  # the interval's control from the truth at k0
+                plan = self._nmpc_plan(k0, m, self.x_true)
+            X, U, first_t = self._advance_truth(k0, n_adv, plan if plan is not None else
+                                                None if self.feedback_on_truth
                                                 else self.u_ref[k0:k0 + n_adv])
-            if k1 == exp.steps + 1 and first_t is None:
+            if plan is not None and k1 == exp.steps + 1 and first_t is None:
+                U = np.append(U, plan[m - 1])
+                if not math.isfinite(U[-1]):
+                    first_t = (exp.steps, _CONTROL, self._control_failure(exp.steps, U[-1]))
+            elif k1 == exp.steps + 1 and first_t is None:
                 U = np.append(U, self._feedback(exp.steps, X[-1]) if self.feedback_on_truth
                               else self.u_ref[exp.steps])
                 if self.feedback_on_truth and self.use_law[exp.steps] and \
