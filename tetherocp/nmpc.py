@@ -209,7 +209,7 @@ class PeriodicRiccati:
 #: Relative change of P over one period at which the backward iteration stops, and the
 #: most periods it runs (a mode that the current barely reaches converges slowly; the
 #: cost-to-go of that many periods is still a valid terminal cost).
-RICCATI_TOL = 1e-9
+RICCATI_TOL = 1e-11
 RICCATI_PERIODS = 400
 #: Harmonics of the terminal cost's factor L(ν) (P = L Lᵀ) below this fraction of each
 #: entry's largest are dropped: the terminal cost needs no more than a few digits, and
