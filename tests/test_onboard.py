@@ -141,3 +141,59 @@ def test_mark_unused_parameters():
     assert "  (void)iw; (void)w; (void)mem;\n  res[0][0]" in out
     assert "void g(int mem) {\n  (void)mem;\n}" in out
     assert "double h(double x) { return x*x;}" in out  # one-line definitions untouched
+
+
+def test_mark_unused_parameters_reads_continued_headers_and_conditionals():
+    src = ("void two(int a,\n    int b) {\n  *(&a) = 0;\n}\n"
+           "int printing(int d, int n) {\n#ifdef CASADI_SNPRINTF\n  return d + n;\n#else\n"
+           "  return n;\n#endif\n}\n"
+           "double both(double x) {\n#if __STDC_VERSION__ < 199901L\n  return x;\n#else\n"
+           "  return -x;\n#endif\n}\n")
+    out = mark_unused_parameters(src)
+    assert "void two(int a,\n    int b) {\n  (void)b;\n" in out
+    assert "int printing(int d, int n) {\n  (void)d;\n#ifdef" in out  # unused without it
+    assert "double both(double x) {\n#if" in out  # used in every branch
+
+
+#: A dumbbell NMPC loop whose current sits on its upper limit for a while.
+NMPC = {"control.law": "nmpc", "control.interval_steps": 30, "control.rk4_steps": 3,
+        "control.horizon_steps": 8, "current.max_eps": 1.85, "run.orbits": 0.05}
+
+
+@pytest.fixture(scope="module")
+def nmpc_program(tmp_path_factory):
+    """The NMPC closed-loop export (real-time iteration with qrqp in C), compiled."""
+    if CC is None:
+        pytest.skip("no C compiler on this machine")
+    out = tmp_path_factory.mktemp("onboard_nmpc")
+    result = export_onboard(load_scenario(SCENARIO).with_values(NMPC), out)
+    assert "onboard_nmpc_rti" in result.work
+    sources = ["main.c", "onboard.c", "onboard_data.c", "onboard_kernels.c"]
+    proc = subprocess.run([CC, *CFLAGS, "-o", "onboard", *sources, "-lm"], cwd=out,
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stderr == ""
+    kernels = (out / "onboard_kernels.c").read_text()
+    assert "malloc" not in kernels and "calloc" not in kernels
+    return out / "onboard"
+
+
+@needs_cc
+@pytest.mark.parametrize("backend", ["vm", "c"])
+def test_nmpc_export_equals_the_loop(nmpc_program, backend):
+    exp = build_experiment(load_scenario(SCENARIO).with_values(NMPC))
+    result = run(exp, backend=backend)
+    ys = {int(s): result.y[i] for i, s in enumerate(result.step)
+          if np.all(np.isfinite(result.y[i]))}
+    lines = []
+    for k in range(exp.steps + 1):
+        values = [k * exp.h, *ys.get(k, np.zeros(exp.ukf.ny)), 1.0 if k in ys else 0.0]
+        lines.append(" ".join(repr(float(v)) for v in values))
+    proc = subprocess.run([str(nmpc_program), "--stdin"], input="\n".join(lines) + "\n",
+                          capture_output=True, text=True, timeout=60, check=True)
+    u = np.array([float(v) for v in proc.stdout.split()])
+    assert u.size == exp.steps + 1
+    assert_run_close({"step": result.step, "nu": result.nu, "u": u[result.step]}, result,
+                     "onboard NMPC --stdin", **run_contract(exp))
+    lo, hi = exp.scenario.problem.current.limits
+    assert np.all((u >= lo) & (u <= hi)) and np.sum(u == hi) > 10  # on its limit

@@ -30,6 +30,17 @@ Generated Functions (all with CasADi's calling convention ``f(arg, res, iw, w, m
 ``onboard_truth_step``, ``onboard_truth_measure``
     The example's truth: RK4 over one filter step (``substeps`` stages) and its sensors.
 
+With ``control.law = "nmpc"`` the control is the real-time iteration of
+:mod:`tetherocp.nmpc`, beside the filter: ``onboard_step`` takes the control as an input
+(:func:`tetherocp.onboard.step.onboard_nmpc_step_function`), there is no
+``onboard_control``, and onboard.c decides it as the loop does: the update
+(``onboard_update``), at the start of every control interval one SQP step from the shifted
+previous solution (``onboard_nmpc_shift``, ``onboard_nmpc_rti``; a cold start from
+``onboard_nmpc_guess`` iterates), the current held over the interval, then the prediction.
+The QP solver in C is qrqp (CasADi generates it; HPIPM's interface is not generated),
+whatever ``control.qp_solver`` the scenario's loop uses. The decision variables live in
+the filter struct: still no allocation.
+
 CasADi's generated functions take ``iw``, ``w`` and ``mem`` whether they use them or
 not; to compile warning-free under ``-Wall -Wextra`` the export marks each unused
 parameter with ``(void)name;`` (the only change made to CasADi's output).
@@ -49,7 +60,7 @@ import casadi as ca
 import numpy as np
 
 from tetherocp.codegen.compile import codegen_form
-from tetherocp.onboard.step import onboard_step_function
+from tetherocp.onboard.step import onboard_nmpc_step_function, onboard_step_function
 from tetherocp.problem import Problem, ProblemError, load_problem
 from tetherocp.scenario import Scenario, load_scenario
 
@@ -137,17 +148,32 @@ def _renamed(f: ca.Function, name: str) -> ca.Function:
     return ca.Function(name, args, g.call(args), g.name_in(), g.name_out())
 
 
+def _is_nmpc(exp) -> bool:
+    return exp.mode == "filtered" and exp.scenario.control.law == "nmpc"
+
+
 def _functions(exp, truth_substeps: int) -> list[ca.Function]:
     from tetherocp.models import rk4_step
 
-    step = codegen_form(onboard_step_function(exp, name="onboard_step"))
     fm, tm = exp.filter_model, exp.truth_model
-    if exp.controller is not None:
-        control = _renamed(exp.controller.function, "onboard_control")
+    nmpc = []
+    if _is_nmpc(exp):
+        step = codegen_form(onboard_nmpc_step_function(exp, name="onboard_step"))
+        core = exp.controller.core
+        # the real-time iteration with qrqp, whose C CasADi generates (whatever QP solver
+        # the scenario's loop uses)
+        nmpc = [_renamed(core.shift, "onboard_nmpc_shift"),
+                _renamed(core.guess, "onboard_nmpc_guess"),
+                _renamed(core.rti_function(), "onboard_nmpc_rti")]
+        control = None  # the NMPC's decision is the three Functions above, in onboard.c
     else:
-        x, nu, g = ca.SX.sym("x", fm.nx), ca.SX.sym("nu"), ca.SX.sym("gains", 2)
-        control = ca.Function("onboard_control", [x, nu, g], [exp.reference_law(nu)],
-                              ["x", "nu", "gains"], ["u"])
+        step = codegen_form(onboard_step_function(exp, name="onboard_step"))
+        if exp.controller is not None:
+            control = _renamed(exp.controller.function, "onboard_control")
+        else:
+            x, nu, g = ca.SX.sym("x", fm.nx), ca.SX.sym("nu"), ca.SX.sym("gains", 2)
+            control = ca.Function("onboard_control", [x, nu, g], [exp.reference_law(nu)],
+                                  ["x", "nu", "gains"], ["u"])
     # one RK4 stage as an SX kernel, chained in MX: the C has one copy of the stage (an
     # inlined chain of 20 stages of the n = 8 model would be ~90,000 statements)
     stage = rk4_step(tm.rhs, substeps=1, name="onboard_truth_rk4")
@@ -157,7 +183,7 @@ def _functions(exp, truth_substeps: int) -> list[ca.Function]:
     for j in range(truth_substeps):
         xk = stage(xk, nu + j * dt, u, dt)
     truth = ca.Function("onboard_truth_step", [x, nu, u], [xk], ["x", "nu", "u"], ["x_next"])
-    return [
+    return [f for f in (
         step,
         control,
         _renamed(exp.ukf.predict, "onboard_predict"),
@@ -166,7 +192,8 @@ def _functions(exp, truth_substeps: int) -> list[ca.Function]:
         _renamed(fm.measure, "onboard_measure"),
         truth,
         _renamed(tm.measure, "onboard_truth_measure"),
-    ]
+        *nmpc,
+    ) if f is not None]
 
 
 # ---------------------------------------------------------------- source fix-ups
@@ -175,11 +202,43 @@ _DEF = re.compile(r"^(?:CASADI_SYMBOL_EXPORT\s+)?(?:static\s+)?[A-Za-z_][\w\s\*]
                   r"\(([^()]*)\)\s*\{\s*$")
 
 
+def _used(name: str, body: list[str]) -> bool:
+    """Whether ``name`` is used in a function body whatever the preprocessor keeps: outside
+    every ``#if`` … ``#endif`` block, or in every branch of one (a block without ``#else``
+    has an empty one). CasADi's qrqp uses some parameters only under ``#ifdef
+    CASADI_SNPRINTF``, its ``fabs`` in both branches of a C99 test."""
+    pattern = re.compile(rf"\b{re.escape(name)}\b")
+    plain, depth, branches, has_else = [], 0, [], False
+    for line in body:
+        word = line.strip()
+        if word.startswith("#if"):
+            depth += 1
+            if depth == 1:
+                branches, has_else = [[]], False
+            continue
+        if depth == 1 and word.startswith(("#elif", "#else")):
+            branches.append([])
+            has_else = has_else or word.startswith("#else")
+            continue
+        if word.startswith("#endif"):
+            depth -= 1
+            if depth == 0 and has_else and all(
+                    any(pattern.search(b) for b in branch) for branch in branches):
+                return True
+            continue
+        if depth == 0:
+            plain.append(line)
+        else:
+            branches[-1].append(line)
+    return any(pattern.search(line) for line in plain)
+
+
 def mark_unused_parameters(source: str) -> str:
     """Insert ``(void)p;`` for each parameter a function body of ``source`` never uses.
 
     Applies to multi-line function definitions whose header is one line ending in ``{``
-    and whose body ends with ``}`` in column 0 (how CasADi writes them).
+    and whose body ends with ``}`` in column 0 (how CasADi writes them). A parameter used
+    only inside preprocessor conditionals counts as unused.
 
     Parameters
     ----------
@@ -195,22 +254,27 @@ def mark_unused_parameters(source: str) -> str:
     out = []
     i = 0
     while i < len(lines):
-        line = lines[i]
-        m = _DEF.match(line)
+        # a header on one line, or continued on the next (CasADi's QP helpers)
+        head = 1
+        m = _DEF.match(lines[i])
+        if m is None and i + 1 < len(lines) and not lines[i].rstrip().endswith(";"):
+            m = _DEF.match(lines[i].rstrip() + " " + lines[i + 1].strip())
+            head = 2
         if not m or m.group(2).strip() in ("", "void"):
-            out.append(line)
+            out.append(lines[i])
             i += 1
             continue
-        end = i + 1
+        start = i + head
+        end = start
         while end < len(lines) and lines[end] != "}":
             end += 1
-        body = "\n".join(lines[i + 1:end])
+        body = lines[start:end]
         names = [re.findall(r"\w+", p)[-1] for p in m.group(2).split(",") if p.strip()]
-        unused = [n for n in names if not re.search(rf"\b{re.escape(n)}\b", body)]
-        out.append(line)
+        unused = [n for n in names if not _used(n, body)]
+        out.extend(lines[i:start])
         if unused:
             out.append("  " + " ".join(f"(void){n};" for n in unused))
-        out.extend(lines[i + 1:end + 1])
+        out.extend(lines[start:end + 1])
         i = end + 1
     return "\n".join(out)
 
@@ -223,6 +287,55 @@ def _c_array(name: str, values, ctype: str = "casadi_real", per_line: int = 4) -
     items = [repr(float(v)) if np.isfinite(v) else "0.0" for v in vals]
     rows = [", ".join(items[k:k + per_line]) for k in range(0, len(items), per_line)]
     return f"const {ctype} {name}[{vals.size}] = {{\n  " + ",\n  ".join(rows) + "\n};\n"
+
+
+def _nmpc_macros(exp) -> str:
+    """The NMPC's constants in onboard.h (nothing without one)."""
+    if not _is_nmpc(exp):
+        return ""
+    from tetherocp.nmpc import COLD_ITERATIONS, COLD_TOLERANCE
+
+    core, ctrl = exp.controller.core, exp.controller
+    lo, hi = core.limits
+    c_bound = (lambda v: repr(float(v)) if np.isfinite(v) else  # noqa: E731
+               ("HUGE_VAL" if v > 0 else "(-HUGE_VAL)"))
+    return f"""
+/* Model predictive control of the current (real-time iteration, qrqp): the decision
+ * variables w = [x_0, v_0, ..., x_N] of ONBOARD_NMPC_NW values carried between intervals. */
+#define ONBOARD_NMPC 1
+#define ONBOARD_NMPC_NX {core.nx}        /* the NMPC model's state dimension */
+#define ONBOARD_NMPC_NW {core.nw}        /* decision variables */
+#define ONBOARD_NMPC_INTERVAL {ctrl.interval_steps}  /* filter steps per control interval */
+#define ONBOARD_NMPC_DNU {core.dnu!r}  /* control interval in true anomaly, rad */
+#define ONBOARD_NMPC_COLD_ITERATIONS {COLD_ITERATIONS}  /* SQP steps of a cold start at most */
+#define ONBOARD_NMPC_COLD_TOLERANCE {COLD_TOLERANCE!r}   /* ... stopping below this step */
+#define ONBOARD_FEEDBACK_STEP {exp.feedback_step}  /* first step of the feedback */
+#define ONBOARD_U_MIN {c_bound(lo)}      /* the tether's current limits */
+#define ONBOARD_U_MAX {c_bound(hi)}
+"""
+
+
+def _nmpc_fields(exp) -> str:
+    if not _is_nmpc(exp):
+        return ""
+    return """  casadi_real innovation[ONBOARD_NY];
+  casadi_real Sy[ONBOARD_NY * ONBOARD_NY];
+  casadi_real mpc_w[ONBOARD_NMPC_NW];      /* the NMPC's last solution */
+  casadi_real mpc_try[ONBOARD_NMPC_NW];
+  casadi_real mpc_next[ONBOARD_NMPC_NW];
+  casadi_real mpc_nu;                      /* true anomaly of its first interval */
+  casadi_real u_hold;                      /* its current, held over the interval */
+  int has_w, has_u;
+  long k;                                  /* steps advanced */
+"""
+
+
+def _nmpc_advance_note(exp) -> str:
+    if not _is_nmpc(exp):
+        return ""
+    return ("\n * The control: the reference law before ONBOARD_FEEDBACK_STEP, then the NMPC's "
+            "decision\n * at every ONBOARD_NMPC_INTERVAL-th step (from the updated estimate), "
+            "held in between.")
 
 
 def _header(exp, fns) -> str:
@@ -250,7 +363,7 @@ def _header(exp, fns) -> str:
 #define ONBOARD_STEP_NU {exp.h!r}  /* filter step in true anomaly, rad */
 #define ONBOARD_MEASURE_EVERY {exp.measure_every}  /* filter steps between measurements */
 #define ONBOARD_STEPS {exp.steps}  /* steps of the scenario's run */
-
+{_nmpc_macros(exp)}
 /* Work-space sizes of the generated functions (CasADi's SZ_* macros); no function
  * allocates: all memory is in the onboard_filter struct, owned by the caller. */
 #define ONBOARD_MAX(a, b) ((a) > (b) ? (a) : (b))
@@ -268,7 +381,7 @@ typedef struct {{
   casadi_real S_next[ONBOARD_NX * ONBOARD_NX];
   casadi_real S_upd[ONBOARD_NX * ONBOARD_NX];
   casadi_real y[ONBOARD_NY];
-  const casadi_real* arg[ONBOARD_SZ_ARG];
+{_nmpc_fields(exp)}  const casadi_real* arg[ONBOARD_SZ_ARG];
   casadi_real* res[ONBOARD_SZ_RES];
   casadi_int iw[ONBOARD_SZ_IW];
   casadi_real w[ONBOARD_SZ_W];
@@ -279,7 +392,7 @@ void onboard_init(onboard_filter* f);
 
 /* One filter step at true anomaly nu (rad): fuse y (ONBOARD_NY values) if has_y, compute
  * the control *u, predict to nu + ONBOARD_STEP_NU with it. Returns 0, or 1 when the
- * generated function reports an error. */
+ * generated function reports an error.{_nmpc_advance_note(exp)} */
 int onboard_advance(onboard_filter* f, casadi_real nu, const casadi_real* y, int has_y,
                     casadi_real* u);
 
@@ -290,28 +403,113 @@ int onboard_check_work(void);
 """
 
 
-def _api_source(fns) -> str:
-    checks = "\n".join(
-        f"  if ({f.name()}_work(&a, &r, &i, &w)) return 1;\n"
-        f"  if (a > ONBOARD_SZ_ARG || r > ONBOARD_SZ_RES || i > ONBOARD_SZ_IW || "
-        f"w > ONBOARD_SZ_W) return 1;" for f in fns)
-    return f"""/* Onboard API: see onboard.h. Generated by tetherocp. */
-#include <string.h>
-
-#include "onboard.h"
-#include "onboard_data.h"
-
-void onboard_init(onboard_filter* f) {{
-  memcpy(f->x, onboard_x0, sizeof f->x);
-  memcpy(f->S, onboard_S0, sizeof f->S);
-  memcpy(f->x_upd, onboard_x0, sizeof f->x_upd);
-  memcpy(f->gains, onboard_gains, sizeof f->gains);
-  f->u_prev = onboard_u_ref(0.0);
-  f->ok_update = f->ok_predict = 1;
-}}
+_NMPC_ADVANCE = """
+/* The NMPC's decision from the updated estimate at nu: the previous solution shifted one
+ * interval (or, without one that ends here, the prediction under the reference law and
+ * up to ONBOARD_NMPC_COLD_ITERATIONS steps), then one SQP step; the current is w's u_0. */
+static int nmpc_decide(onboard_filter* f, casadi_real nu) {
+  casadi_real u0 = 0.0, ok = 0.0, change, e;
+  casadi_real scale = fabs(nu) > 1.0 ? fabs(nu) : 1.0;
+  int i, j, iterations = 1;
+  if (f->has_w && fabs(nu - f->mpc_nu - ONBOARD_NMPC_DNU) <= 1e-9 * scale) {
+    f->arg[0] = f->mpc_w;
+    f->arg[1] = &nu;
+    f->res[0] = f->mpc_try;
+    if (onboard_nmpc_shift(f->arg, f->res, f->iw, f->w, 0)) return 1;
+  } else {
+    f->arg[0] = f->x_upd;
+    f->arg[1] = &nu;
+    f->res[0] = f->mpc_try;
+    if (onboard_nmpc_guess(f->arg, f->res, f->iw, f->w, 0)) return 1;
+    iterations = ONBOARD_NMPC_COLD_ITERATIONS;
+  }
+  for (i = 0; i < iterations; ++i) {
+    f->arg[0] = f->mpc_try;
+    f->arg[1] = f->x_upd;
+    f->arg[2] = &nu;
+    f->res[0] = f->mpc_next;
+    f->res[1] = &u0;
+    f->res[2] = &ok;
+    if (onboard_nmpc_rti(f->arg, f->res, f->iw, f->w, 0)) return 1;
+    change = 0.0;
+    for (j = 0; j < ONBOARD_NMPC_NW; ++j) {
+      e = fabs(f->mpc_next[j] - f->mpc_try[j]);
+      if (!(e <= change)) change = e; /* a NaN step never counts as converged */
+    }
+    memcpy(f->mpc_try, f->mpc_next, sizeof f->mpc_try);
+    if (change <= ONBOARD_NMPC_COLD_TOLERANCE) break;
+  }
+  memcpy(f->mpc_w, f->mpc_try, sizeof f->mpc_w);
+  f->mpc_nu = nu;
+  f->has_w = 1;
+  u0 = f->mpc_w[ONBOARD_NMPC_NX];
+  /* the QP's round-off may leave u_0 a few ulps outside the limits */
+  f->u_hold = u0 < ONBOARD_U_MIN ? ONBOARD_U_MIN : (u0 > ONBOARD_U_MAX ? ONBOARD_U_MAX : u0);
+  f->has_u = 1;
+  return 0;
+}
 
 int onboard_advance(onboard_filter* f, casadi_real nu, const casadi_real* y, int has_y,
-                    casadi_real* u) {{
+                    casadi_real* u) {
+  casadi_real none = 0.0, ok_u = 1.0, ok_p = 1.0, ok_none = 1.0, u_new, u_out = 0.0, p[2];
+  int i, j;
+  for (i = 0; i < ONBOARD_NY; ++i) f->y[i] = (has_y && y) ? y[i] : 0.0;
+  /* 1. the measurement update */
+  if (has_y) {
+    p[0] = nu;
+    p[1] = f->u_prev;
+    f->arg[0] = f->x;
+    f->arg[1] = f->S;
+    f->arg[2] = f->y;
+    f->arg[3] = p;
+    f->arg[4] = onboard_sqrt_r;
+    f->res[0] = f->x_upd;
+    f->res[1] = f->S_upd;
+    f->res[2] = &ok_u;
+    f->res[3] = f->innovation;
+    f->res[4] = f->Sy;
+    if (onboard_update(f->arg, f->res, f->iw, f->w, 0)) return 1;
+    for (j = 0; j < ONBOARD_NX; ++j) /* the factor is lower-triangular */
+      for (i = 0; i < j; ++i) f->S_upd[i + j * ONBOARD_NX] = 0.0;
+  } else {
+    memcpy(f->x_upd, f->x, sizeof f->x_upd);
+    memcpy(f->S_upd, f->S, sizeof f->S_upd);
+  }
+  /* 2. the control */
+  if (f->k >= ONBOARD_FEEDBACK_STEP && f->k % ONBOARD_NMPC_INTERVAL == 0) {
+    if (nmpc_decide(f, nu)) return 1;
+  }
+  u_new = (f->k >= ONBOARD_FEEDBACK_STEP && f->has_u) ? f->u_hold : onboard_u_ref(nu);
+  /* 3. the prediction with it (the filter step, its update already done) */
+  f->arg[0] = f->x_upd;
+  f->arg[1] = f->S_upd;
+  f->arg[2] = f->y;
+  f->arg[3] = &none;
+  f->arg[4] = &nu;
+  f->arg[5] = &f->u_prev;
+  f->arg[6] = &u_new;
+  f->res[0] = f->x_next;
+  f->res[1] = f->S_next;
+  f->res[2] = &u_out;
+  f->res[3] = 0;
+  f->res[4] = 0;
+  f->res[5] = &ok_none;
+  f->res[6] = &ok_p;
+  if (onboard_step(f->arg, f->res, f->iw, f->w, 0)) return 1;
+  memcpy(f->x, f->x_next, sizeof f->x);
+  memcpy(f->S, f->S_next, sizeof f->S);
+  f->u_prev = u_new;
+  f->ok_update = ok_u != 0.0;
+  f->ok_predict = ok_p != 0.0;
+  f->k += 1;
+  if (u) *u = u_new;
+  return 0;
+}
+"""
+
+_ADVANCE = """
+int onboard_advance(onboard_filter* f, casadi_real nu, const casadi_real* y, int has_y,
+                    casadi_real* u) {
   casadi_real flag = has_y ? 1.0 : 0.0, ok_u = 1.0, ok_p = 1.0, u_new = 0.0;
   int k;
   for (k = 0; k < ONBOARD_NY; ++k) f->y[k] = (has_y && y) ? y[k] : 0.0;
@@ -337,8 +535,33 @@ int onboard_advance(onboard_filter* f, casadi_real nu, const casadi_real* y, int
   f->ok_predict = ok_p != 0.0;
   if (u) *u = u_new;
   return 0;
-}}
+}
+"""
 
+
+def _api_source(fns, nmpc: bool = False) -> str:
+    checks = "\n".join(
+        f"  if ({f.name()}_work(&a, &r, &i, &w)) return 1;\n"
+        f"  if (a > ONBOARD_SZ_ARG || r > ONBOARD_SZ_RES || i > ONBOARD_SZ_IW || "
+        f"w > ONBOARD_SZ_W) return 1;" for f in fns)
+    init_nmpc = "  f->has_w = f->has_u = 0;\n  f->k = 0;\n  f->mpc_nu = f->u_hold = 0.0;\n" \
+        if nmpc else ""
+    includes = "#include <math.h>\n#include <string.h>\n" if nmpc else "#include <string.h>\n"
+    advance = _NMPC_ADVANCE if nmpc else _ADVANCE
+    return f"""/* Onboard API: see onboard.h. Generated by tetherocp. */
+{includes}
+#include "onboard.h"
+#include "onboard_data.h"
+
+void onboard_init(onboard_filter* f) {{
+  memcpy(f->x, onboard_x0, sizeof f->x);
+  memcpy(f->S, onboard_S0, sizeof f->S);
+  memcpy(f->x_upd, onboard_x0, sizeof f->x_upd);
+  memcpy(f->gains, onboard_gains, sizeof f->gains);
+  f->u_prev = onboard_u_ref(0.0);
+  f->ok_update = f->ok_predict = 1;
+{init_nmpc}}}
+{advance}
 int onboard_check_work(void) {{
   casadi_int a, r, i, w;
 {checks}
@@ -379,7 +602,11 @@ def _data(exp) -> tuple[str, str]:
         "extern const casadi_real onboard_u_ref_mean, onboard_u_ref_amplitude;",
         "extern const int onboard_u_ref_harmonic;",
     ]
-    if ctrl is not None:
+    if _is_nmpc(exp):
+        parts += ["/* measurement-noise root the update is given (column-major) */",
+                  _c_array("onboard_sqrt_r", exp.sqrt_r)]
+        header += [f"extern const casadi_real onboard_sqrt_r[{exp.sqrt_r.size}];"]
+    elif ctrl is not None:
         e, t = ctrl.reference.libration, ctrl.reference.tangent
         parts += [
             "/* controller reference terms: Fourier series a_0 + sum_k a_k cos k nu + b_k sin k nu\n"
@@ -640,7 +867,7 @@ def export_onboard(scenario_or_problem, out_dir, truth_substeps: int = TRUTH_SUB
     _write(out / f"{_KERNELS}.h", "#ifndef TETHEROCP_ONBOARD_KERNELS_H\n"
            "#define TETHEROCP_ONBOARD_KERNELS_H\n" + kernels_h + "#endif\n", files)
     _write(out / "onboard.h", _header(exp, fns), files)
-    _write(out / "onboard.c", _api_source(fns), files)
+    _write(out / "onboard.c", _api_source(fns, _is_nmpc(exp)), files)
     _write(out / "onboard_data.h", data_h, files)
     _write(out / "onboard_data.c", data_c, files)
     _write(out / "main.c", _MAIN, files)

@@ -16,6 +16,14 @@ Function, as an onboard computer runs it::
 
 This is the filter and controller path of the loop, so both agree to rounding (the
 controller here merges common subexpressions, which computes the same values).
+
+With ``control.law = "nmpc"`` the control is not a function of the step's inputs (the
+controller carries its warm start from one interval to the next), so the step takes it
+as an input, decided between the update and the prediction as the loop does
+(:func:`onboard_nmpc_step_function`)::
+
+    onboard_step(x_hat, S, y, has_y, nu, u_prev, u_given)
+        -> (x_next, S_next, u, x_upd, S_upd, ok_update, ok_predict)
 The noise roots ``sqrtQ`` and ``sqrtR``, the step h, the models and the
 controller's reference series are those of the experiment, fixed in the Function.
 """
@@ -27,7 +35,7 @@ import casadi as ca
 from tetherocp.codegen.compile import StructuredFunction, codegen_form, expand_exactly
 from tetherocp.simulation.chunks import filter_step_graph
 
-__all__ = ["onboard_step_function", "onboard_steps_function"]
+__all__ = ["onboard_nmpc_step_function", "onboard_step_function", "onboard_steps_function"]
 
 _NAMES_IN = ["x_hat", "S", "y", "has_y", "nu", "u_prev", "gains"]
 _NAMES_OUT = ["x_next", "S_next", "u", "x_upd", "S_upd", "ok_update", "ok_predict"]
@@ -95,6 +103,45 @@ def onboard_step_function(experiment, name: str | None = None) -> ca.Function:
     name = name or f"{experiment.ukf.name}_onboard_step"
     vm = _build(experiment, name, lambda f: f)
     return StructuredFunction(vm, _build(experiment, name, codegen_form))
+
+
+def onboard_nmpc_step_function(experiment, name: str | None = None) -> ca.Function:
+    """The onboard filter step of an NMPC experiment, the control given.
+
+    Parameters
+    ----------
+    experiment : tetherocp.simulation.Experiment
+        With ``control.law = "nmpc"`` in ``filtered`` mode.
+    name : str, optional
+        Function name; default ``"<filter name>_onboard_nmpc_step"``.
+
+    Returns
+    -------
+    casadi.Function
+        ``(x_hat[nx], S[nx,nx], y[ny], has_y, nu, u_prev, u_given) -> (x_next[nx],
+        S_next[nx,nx], u, x_upd[nx], S_upd[nx,nx], ok_update, ok_predict)``: the loop's
+        filter step with the control ``u = u_given`` held over it (the NMPC's decision, from the
+        estimate updated by the filter's update Function when a measurement arrived; the
+        loop then calls this step with ``has_y = 0`` on the updated estimate).
+    """
+    if experiment.mode != "filtered" or experiment.scenario.control.law != "nmpc":
+        raise ValueError("onboard_nmpc_step_function: needs control.law = 'nmpc' in "
+                         "'filtered' mode")
+    name = name or f"{experiment.ukf.name}_onboard_nmpc_step"
+
+    def build(form):
+        core = filter_step_graph(experiment, f"{name}_core", form,
+                                 lambda x, nu, gains, u_given, use_law: u_given)
+        nx, ny = experiment.ukf.nx, experiment.ukf.ny
+        x, S = ca.MX.sym("x_hat", nx), ca.MX.sym("S", nx, nx)
+        y, has_y = ca.MX.sym("y", ny), ca.MX.sym("has_y")
+        nu, u_prev, u = ca.MX.sym("nu"), ca.MX.sym("u_prev"), ca.MX.sym("u")
+        outs = core(x, S, u_prev, y, has_y, nu, u, 0.0, ca.DM.zeros(2),
+                    ca.DM(experiment.sqrt_q), ca.DM(experiment.sqrt_r))
+        return ca.Function(name, [x, S, y, has_y, nu, u_prev, u], outs[:7],
+                           [*_NAMES_IN[:6], "u_given"], _NAMES_OUT)
+
+    return StructuredFunction(build(lambda f: f), build(codegen_form))
 
 
 def onboard_steps_function(experiment, steps: int, name: str | None = None) -> ca.Function:
