@@ -158,8 +158,8 @@ def test_iterated_rti_converges_to_the_ipopt_solution(dumbbell_nmpc):
     w_ipopt, stats = core.solve_ipopt(x0, 0.0, core.guess(x0, 0.0))
     assert stats["success"]
     _, U = core.split(w_ipopt)
-    lo, hi = core.limits
-    assert np.any(U > hi - 1e-6) or np.any(U < lo + 1e-6)  # a limit is active
+    lb, ub = (b[core.u_index] for b in core.bounds(x0, 0.0))
+    assert np.any(U > ub - 1e-6) or np.any(U < lb + 1e-6)  # a limit is active
     assert np.max(w_ipopt[core.u_index + 1][1:]) > 1e-3  # the soft bound is crossed
     w = np.asarray(core.guess(x0, 0.0)).ravel()
     steps = []
@@ -177,7 +177,8 @@ def test_the_penalty_is_exact_when_it_exceeds_the_bounds_multiplier(dumbbell_nmp
     loose, _ = core.solve_ipopt(x0, 0.0, core.guess(x0, 0.0))
     strict = ShootingNmpc(core.step, core.h, core.rk4_steps, core.N, core.stage_residual,
                           core.terminal, core.limits, core.guess_law,
-                          SoftBounds(core.soft.function, core.soft.bound, 1e4))
+                          SoftBounds(core.soft.function, core.soft.bound, 1e4),
+                          bounds=core.control_bounds)
     w, stats = strict.solve_ipopt(x0, 0.0, loose)
     assert stats["success"]
     X, _ = strict.split(w)
@@ -208,10 +209,14 @@ def test_dumbbell_nmpc_closed_loop_keeps_the_current_within_its_limits(mode):
     assert result.status == "ok"
     lo, hi = exp.scenario.problem.current.limits
     assert np.all(result.u >= lo) and np.all(result.u <= hi)
-    assert np.any(result.u == hi) or np.any(result.u == lo)  # the limit was needed
-    # the control is held over each interval: it changes only at interval starts
-    steps = result.step[1:][np.diff(result.u) != 0]
-    assert np.all(steps % exp.controller.interval_steps == 0)
+    assert np.any(result.u >= hi - 1e-9) or np.any(result.u <= lo + 1e-9)  # needed
+    # the offset from the law is held over each interval (where no limit clips it)
+    inside = (result.u > lo + 1e-9) & (result.u < hi - 1e-9)
+    offset = (result.u - result.u_ref)[inside]
+    interval = result.step[inside] // exp.controller.interval_steps
+    for k in np.unique(interval):
+        assert np.ptp(offset[interval == k]) < 1e-12
+    assert np.ptp(offset) > 1e-3  # ... and it is feedback
     assert exp.controller.calls == math.ceil((exp.steps + 1) / 30)
 
 
@@ -225,7 +230,7 @@ def test_flexible_nmpc_closed_loop_keeps_the_current_within_its_limits():
     assert result.status == "ok" and exp.controller.core.nx == 8
     lo, hi = exp.scenario.problem.current.limits
     assert np.all(result.u >= lo) and np.all(result.u <= hi)
-    assert np.any(result.u == hi) or np.any(result.u == lo)
+    assert np.any(result.u >= hi - 1e-9) or np.any(result.u <= lo + 1e-9)
 
 
 def test_an_nmpc_run_repeats_bit_for_bit():

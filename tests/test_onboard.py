@@ -196,4 +196,4 @@ def test_nmpc_export_equals_the_loop(nmpc_program, backend):
     assert_run_close({"step": result.step, "nu": result.nu, "u": u[result.step]}, result,
                      "onboard NMPC --stdin", **run_contract(exp))
     lo, hi = exp.scenario.problem.current.limits
-    assert np.all((u >= lo) & (u <= hi)) and np.sum(u == hi) > 10  # on its limit
+    assert np.all((u >= lo) & (u <= hi)) and np.sum(u >= hi - 1e-9) >= 3  # on its limit

@@ -9,17 +9,27 @@ the limits as hard bounds.
 Problem (one control interval Δν = ``rk4_steps`` · h of true anomaly, N intervals)::
 
     min   Σ_{k<N} ½‖r(x_k, ν_k, u_k)‖² + ρ Σ_k (s_k + ½ s_k²) + ½ (x_N − x_ref)ᵀ P(ν_N) (x_N − x_ref)
-    s.t.  x_0 = x̂,  x_{k+1} = F(x_k, ν_k, u_k),  u_min ≤ u_k ≤ u_max,
+    s.t.  x_0 = x̂,  x_{k+1} = F(x_k, ν_k, u_k),  lb(ν_k) ≤ u_k ≤ ub(ν_k),
           |c_j(x_k)| ≤ b_j + s_k,  s_k ≥ 0          (soft bounds, optional)
 
 * Transcription: multiple shooting. F is ``rk4_steps`` calls of the RK4 step Function the
-  filter predicts with (:func:`tetherocp.models.rk4_step`, h an input), the control held
-  over the interval (zero-order hold, as the loop applies it).
+  filter predicts with (:func:`tetherocp.models.rk4_step`, h an input).
+* The decision u_k of a tether's NMPC (:func:`tether_nmpc`) is the current's offset from
+  the reference law, held over the interval: the current applied at filter step j is
+  u_ref(ν_j) + u_k. A current held as a whole over a 60 s interval could not follow the
+  law's variation within it (a forced ripple of 15 m at the dumbbell's tip); the offset
+  is zero on the reference orbit. With the filter's own step (``rk4_steps`` =
+  ``interval_steps``) the model holds the law over each step as the loop does; longer
+  steps see u_ref at their stages' ν (the law inside the right-hand side), which follows
+  the held law to first order in the filter's step. Figs. 7-8 disturbance, exact
+  feedback, 60 s intervals: the tip settles to within 0.26 m of the reference with 1 s
+  steps, 1.1 m with 10 s steps, against 9 m when each 10 s step held the law. The hard limits
+  then bound u_k on each interval by u_min − min_j u_ref(ν_j) and u_max − max_j u_ref(ν_j)
+  over its filter steps, so the current is within them at every step.
 * Tracking residual r: weighted deviations from the reference orbit of the libration
   state (the tip line's angles and rates) and, for the flexible tether, of the shape (each
-  segment's angles and rates relative to the tip line), and of the current from the
-  reference law, scaled by the law's mean. Weights are per group
-  (:func:`tether_nmpc`).
+  segment's angles and rates relative to the tip line), and the offset scaled by the
+  law's mean. Weights are per group.
 * Soft bounds: |θ_tip| ≤ θ_max, |φ_tip| ≤ φ_max with one slack per interval and an exact
   (L1) penalty ρ s: the solution satisfies the bounds whenever it can and ρ exceeds the
   bound's multiplier, and the problem stays feasible when it cannot. The ½ρ s² term
@@ -339,22 +349,31 @@ class ShootingNmpc:
     limits : tuple of float
         (u_min, u_max), either may be infinite.
     guess_law : casadi.Function
-        ``(nu) -> u``: the control a cold start predicts with and a shift appends.
+        ``(nu) -> u``: the control a cold start predicts with.
     soft : SoftBounds, optional
         Soft state bounds.
     name : str
         Prefix of the Functions' names (a C identifier).
+    bounds : casadi.Function, optional
+        ``(nu) -> (lb, ub)``: the bounds on the control of the interval starting at ν,
+        when they vary (default: ``limits`` on every interval).
     """
 
     def __init__(self, step: ca.Function, h: float, rk4_steps: int, horizon: int,
                  stage_residual: ca.Function, terminal: ca.Function | None,
                  limits: tuple[float, float], guess_law: ca.Function,
-                 soft: SoftBounds | None = None, name: str = "nmpc") -> None:
+                 soft: SoftBounds | None = None, name: str = "nmpc",
+                 bounds: ca.Function | None = None) -> None:
         if horizon < 1 or rk4_steps < 1:
             raise ValueError(f"horizon and rk4_steps must be >= 1, got {horizon}, {rk4_steps}")
         lo, hi = float(limits[0]), float(limits[1])
         if not lo < hi:
             raise ValueError(f"current limits must satisfy min < max, got {limits}")
+        if bounds is None:
+            nu_b = ca.SX.sym("nu")
+            bounds = ca.Function(f"{name}_bounds", [nu_b], [ca.SX(lo), ca.SX(hi)],
+                                 ["nu"], ["lb", "ub"])
+        self.control_bounds = bounds
         self.name, self.N, self.h, self.rk4_steps = name, int(horizon), float(h), int(rk4_steps)
         self.dnu = self.h * self.rk4_steps
         self.nx = step.size1_in(0)
@@ -478,7 +497,7 @@ class ShootingNmpc:
                 lba.append(-np.inf * ca.DM.ones(ng))
                 uba.append(ca.DM(bound) - C[:, k])
         Acon = ca.vertcat(*rows)
-        lo, hi = self.limits
+        lo, hi = self.control_bounds.map(N)(nus)
         lbv = ca.vertcat(lo - V[0, :], *([-V[1, :]] if nv > 1 else []))
         ubv = ca.vertcat(hi - V[0, :], *([np.inf * ca.DM.ones(1, N)] if nv > 1 else []))
         inf_x = np.inf * ca.DM.ones(nx, N - 1)
@@ -508,7 +527,8 @@ class ShootingNmpc:
         xs, vs, xk = [x0], [], x0
         for k in range(N):
             nuk = nu0 + k * self.dnu
-            uk = ca.fmin(ca.fmax(self.guess_law(nuk), self.limits[0]), self.limits[1])
+            lb, ub = self.control_bounds(nuk)
+            uk = ca.fmin(ca.fmax(self.guess_law(nuk), lb), ub)
             vs.append(ca.vertcat(uk, ca.MX.zeros(self.ns, 1)))
             xk = self.interval(xk, nuk, uk)
             xs.append(xk)
@@ -541,17 +561,21 @@ class ShootingNmpc:
         self._lbg, self._ubg = lbg, ubg
         self._ipopt = None
 
-    def bounds(self, x0) -> tuple[np.ndarray, np.ndarray]:
-        """Bounds on w for the NLP: x_0 fixed at ``x0``, the current limits, s ≥ 0.
+    def bounds(self, x0, nu0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds on w for the NLP: x_0 fixed at ``x0``, the control bounds, s ≥ 0.
 
         Parameters
         ----------
         x0 : array_like
             The measured or estimated state.
+        nu0 : float
+            True anomaly of the first interval, rad.
         """
         lb, ub = np.full(self.nw, -np.inf), np.full(self.nw, np.inf)
         lb[:self.nx] = ub[:self.nx] = np.asarray(x0, dtype=float).ravel()
-        lb[self.u_index], ub[self.u_index] = self.limits
+        lo, hi = self.control_bounds.map(self.N)(nu0 + self.dnu * np.arange(self.N)[None, :])
+        lb[self.u_index] = np.asarray(lo).ravel()
+        ub[self.u_index] = np.asarray(hi).ravel()
         if self.ns:
             lb[self.u_index + 1] = 0.0
         return lb, ub
@@ -590,7 +614,8 @@ class ShootingNmpc:
             qp = self.qp_solver("qrqp")
             sol = qp(h=H, g=g, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
             w_next = w + sol["x"]
-            u0 = ca.fmin(ca.fmax(w_next[self.nx], self.limits[0]), self.limits[1])
+            lb, ub = self.control_bounds(nu0)
+            u0 = ca.fmin(ca.fmax(w_next[self.nx], lb), ub)
             ok = ca.MX(1.0)  # qrqp with error_on_fail off: the step is taken either way
             self._rti["qrqp"] = ca.Function(f"{self.name}_rti", [w, x0, nu0], [w_next, u0, ok],
                                             ["w", "x0", "nu0"], ["w_next", "u0", "qp_ok"])
@@ -622,7 +647,7 @@ class ShootingNmpc:
         stats : dict
             IPOPT's statistics (``return_status``, ``iter_count``, ``success``).
         """
-        lb, ub = self.bounds(x0)
+        lb, ub = self.bounds(x0, nu0)
         solver = self.ipopt()
         p = np.concatenate([np.asarray(x0, dtype=float).ravel(), [nu0]])
         sol = solver(x0=np.clip(np.asarray(w_guess, dtype=float).ravel(), lb, ub), p=p,
@@ -694,6 +719,9 @@ class NmpcController:
 
     interval_steps : int
         Filter steps per control interval (the loop decides every this many steps).
+    offset : bool
+        The decision variable is the current's offset from the reference law, held over
+        the interval while the law varies (see :func:`tether_nmpc`).
 
     Attributes
     ----------
@@ -708,6 +736,7 @@ class NmpcController:
     qp_solver: str = "qrqp"
     riccati: PeriodicRiccati | None = None
     interval_steps: int = 1
+    offset: bool = False
     cpu_seconds: list = field(default_factory=list)
     qp_failures: int = 0
 
@@ -825,7 +854,9 @@ class NmpcController:
         return w
 
     def __call__(self, x, nu: float) -> float:
-        """The current to apply over the interval starting at ``nu`` (within the limits).
+        """The decision for the interval starting at ``nu``: the control (within the
+        limits), or with ``offset`` the correction to the reference law
+        (:meth:`applied` gives the current).
 
         Parameters
         ----------
@@ -836,12 +867,32 @@ class NmpcController:
         """
         t0 = time.thread_time()
         w = self.solve(x, nu)
-        lo, hi = self.core.limits
-        # the QP's round-off may leave u_0 a few ulps outside the bounds
-        u = float(min(max(w[self.core.nx], lo), hi))
+        u = float(w[self.core.nx])
+        if not self.offset:
+            lo, hi = self.core.limits
+            # the QP's round-off may leave u_0 a few ulps outside the bounds
+            u = float(min(max(u, lo), hi))
         self.cpu_seconds.append(time.thread_time() - t0)
         self.calls += 1
         return u
+
+    def applied(self, u_ref, decision: float) -> np.ndarray:
+        """The current applied at steps whose reference law is ``u_ref``: the decision, or
+        with ``offset`` the reference plus the decision, within the limits (a QP's
+        round-off may leave it a few ulps outside).
+
+        Parameters
+        ----------
+        u_ref : array_like
+            The reference law at the steps.
+        decision : float
+            What :meth:`__call__` returned for their interval.
+        """
+        u_ref = np.asarray(u_ref, dtype=float)
+        if not self.offset:
+            return np.full(u_ref.shape, decision)
+        lo, hi = self.core.limits
+        return np.minimum(np.maximum(u_ref + decision, lo), hi)
 
 
 # ------------------------------------------------------------------- tether NMPC
@@ -915,8 +966,8 @@ def tether_nmpc(model, law, reference_states, h: float, interval_steps: int, rk4
     Returns
     -------
     NmpcController
-        Not yet bound to a back end (VM Functions); ``riccati`` is set with the terminal
-        cost.
+        Bound to the VM Functions (the loop binds compiled ones), its decision the offset
+        from the law (``offset``); ``riccati`` is set with the terminal cost.
     """
     from tetherocp.models import rk4_step
 
@@ -925,20 +976,38 @@ def tether_nmpc(model, law, reference_states, h: float, interval_steps: int, rk4
     M = samples.shape[0]
     ref = VectorSeries.fit(samples)
     nu_s, u_s, x_s = ca.SX.sym("nu"), ca.SX.sym("u"), ca.SX.sym("x", model.nx)
-    u_ref = law.expression(nu_s)
-    u_mean = abs(float(np.mean(np.asarray(law.function(2 * np.pi * np.arange(M) / M))))) or 1.0
+    u_mean = abs(float(np.mean(law.values(2 * np.pi * np.arange(M) / M)))) or 1.0
     coords = _tracking_coordinates(model)
     x_ref = ref.expression(nu_s)
     got, want = coords(x_s), coords(x_ref)
     groups = ("angle", "rate", "shape_angle", "shape_rate")
     parts = [math.sqrt(weights.get(g, 0.0)) * (a - b) for g, a, b in zip(groups, got, want,
                                                                         strict=True)]
-    parts.append(math.sqrt(weights.get("current", 0.0)) * (u_s - u_ref) / u_mean)
+    # the decision is the offset δu from the law: u = u_ref(ν) + δu
+    parts.append(math.sqrt(weights.get("current", 0.0)) * u_s / u_mean)
     residual = ca.Function(f"{name}_residual", [x_s, nu_s, u_s], [ca.vertcat(*parts)],
                            ["x", "nu", "u"], ["r"])
-    guess_law = ca.Function(f"{name}_u_ref", [nu_s], [u_ref])
-    step = rk4_step(model.rhs, substeps=1)
+    guess_law = ca.Function(f"{name}_no_offset", [nu_s], [ca.SX(0)])
+    if rk4_steps == interval_steps:
+        # the filter's step: the law held over it at its start, as the loop applies it
+        rk4, h_s = rk4_step(model.rhs, substeps=1), ca.SX.sym("h")
+        step = ca.Function("rk4_offset", [x_s, nu_s, u_s, h_s],
+                           [rk4(x_s, nu_s, law.expression(nu_s) + u_s, h_s)],
+                           ["x", "nu", "u", "h"], ["x_next"])
+    else:
+        # longer steps: RK4 on x' = f(x, ν, u_ref(ν) + δu), its stages seeing the law at
+        # their own ν, which follows the loop's law held step by step to first order in
+        # the filter's step
+        rhs = ca.Function("rhs_offset", [x_s, nu_s, u_s],
+                          [model.rhs(x_s, nu_s, law.expression(nu_s) + u_s)])
+        step = rk4_step(rhs, substeps=1, name="rk4_offset")
     h_rk4 = h * interval_steps / rk4_steps
+    # u_ref(ν_k) + δu within the limits at every filter step k of the interval
+    lo, hi = limits
+    steps_ref = [law.expression(nu_s + j * h) for j in range(int(interval_steps))]
+    control_bounds = ca.Function(f"{name}_bounds", [nu_s],
+                                 [lo - ca.mmin(ca.vertcat(*steps_ref)),
+                                  hi - ca.mmax(ca.vertcat(*steps_ref))], ["nu"], ["lb", "ub"])
     soft = None
     bounds = [(i, b) for i, b in enumerate((theta_max_rad, phi_max_rad)) if b is not None]
     if bounds:
@@ -964,8 +1033,8 @@ def tether_nmpc(model, law, reference_states, h: float, interval_steps: int, rk4
     elif terminal != "none":
         raise ValueError(f"unknown terminal cost {terminal!r}; expected 'riccati' or 'none'")
     core = ShootingNmpc(step, h_rk4, rk4_steps, horizon, residual, term, limits, guess_law,
-                        soft, name=name)
-    return NmpcController(core, solver, qp_solver, riccati, int(interval_steps))
+                        soft, name=name, bounds=control_bounds)
+    return NmpcController(core, solver, qp_solver, riccati, int(interval_steps), offset=True)
 
 
 def _riccati_of(interval_sens: ca.Function, residual: ca.Function, ref: VectorSeries,

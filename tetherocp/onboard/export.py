@@ -324,7 +324,7 @@ def _nmpc_fields(exp) -> str:
   casadi_real mpc_try[ONBOARD_NMPC_NW];
   casadi_real mpc_next[ONBOARD_NMPC_NW];
   casadi_real mpc_nu;                      /* true anomaly of its first interval */
-  casadi_real u_hold;                      /* its current, held over the interval */
+  casadi_real u_hold;                      /* its offset from the law, held */
   int has_w, has_u;
   long k;                                  /* steps advanced */
 """
@@ -406,7 +406,8 @@ int onboard_check_work(void);
 _NMPC_ADVANCE = """
 /* The NMPC's decision from the updated estimate at nu: the previous solution shifted one
  * interval (or, without one that ends here, the prediction under the reference law and
- * up to ONBOARD_NMPC_COLD_ITERATIONS steps), then one SQP step; the current is w's u_0. */
+ * up to ONBOARD_NMPC_COLD_ITERATIONS steps), then one SQP step; the decision is w's u_0,
+ * the current's offset from the reference law over the interval. */
 static int nmpc_decide(onboard_filter* f, casadi_real nu) {
   casadi_real u0 = 0.0, ok = 0.0, change, e;
   casadi_real scale = fabs(nu) > 1.0 ? fabs(nu) : 1.0;
@@ -442,9 +443,7 @@ static int nmpc_decide(onboard_filter* f, casadi_real nu) {
   memcpy(f->mpc_w, f->mpc_try, sizeof f->mpc_w);
   f->mpc_nu = nu;
   f->has_w = 1;
-  u0 = f->mpc_w[ONBOARD_NMPC_NX];
-  /* the QP's round-off may leave u_0 a few ulps outside the limits */
-  f->u_hold = u0 < ONBOARD_U_MIN ? ONBOARD_U_MIN : (u0 > ONBOARD_U_MAX ? ONBOARD_U_MAX : u0);
+  f->u_hold = f->mpc_w[ONBOARD_NMPC_NX]; /* the offset from the reference law */
   f->has_u = 1;
   return 0;
 }
@@ -479,7 +478,13 @@ int onboard_advance(onboard_filter* f, casadi_real nu, const casadi_real* y, int
   if (f->k >= ONBOARD_FEEDBACK_STEP && f->k % ONBOARD_NMPC_INTERVAL == 0) {
     if (nmpc_decide(f, nu)) return 1;
   }
-  u_new = (f->k >= ONBOARD_FEEDBACK_STEP && f->has_u) ? f->u_hold : onboard_u_ref(nu);
+  u_new = onboard_u_ref(nu);
+  if (f->k >= ONBOARD_FEEDBACK_STEP && f->has_u) {
+    /* the decision is the offset from the law, held; the QP's round-off may leave the
+     * sum a few ulps outside the limits */
+    u_new = u_new + f->u_hold;
+    u_new = u_new < ONBOARD_U_MIN ? ONBOARD_U_MIN : (u_new > ONBOARD_U_MAX ? ONBOARD_U_MAX : u_new);
+  }
   /* 3. the prediction with it (the filter step, its update already done) */
   f->arg[0] = f->x_upd;
   f->arg[1] = f->S_upd;

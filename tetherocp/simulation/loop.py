@@ -565,7 +565,9 @@ class _Loop:
     def _nmpc_plan(self, k0: int, m: int, x) -> np.ndarray:
         """The controls of the steps k0 ... k0 + m - 1 under the NMPC: a decision from
         ``x`` (the state at k0) when k0 starts a control interval at or after the
-        feedback step, held until the next; the reference law before the first."""
+        feedback step, held until the next (as an offset from the reference law,
+        :meth:`~tetherocp.nmpc.NmpcController.applied`); the reference law before the
+        first."""
         exp = self.exp
         kk = np.arange(k0, k0 + m).clip(max=exp.steps)
         if self.use_law[kk[0]] and k0 % self.nmpc.interval_steps == 0:
@@ -573,7 +575,8 @@ class _Loop:
                 else math.nan
         if self.nmpc_u is None:
             return self.u_ref[kk].copy()
-        return np.where(self.use_law[kk] > 0, self.nmpc_u, self.u_ref[kk])
+        return np.where(self.use_law[kk] > 0, self.nmpc.applied(self.u_ref[kk], self.nmpc_u),
+                        self.u_ref[kk])
 
     def _run_filter_nmpc(self, k0: int, m: int, ks, Y):
         """The filtered NMPC over the steps k0 ... k0+m-1 (one measurement at most, at

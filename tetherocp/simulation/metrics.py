@@ -19,6 +19,12 @@
   nearest the truth (e(θ + π, π − φ) = e(θ, φ)).
 * The current converges at the first time after which the one-orbit running mean of
   |u − u_ref| / |u_ref| stays below 5 %.
+* Comparing control laws (:func:`control_metrics`): the run settles within 5 % of the
+  reference at the first whole orbit from which, in every later orbit, the tip line's
+  in-plane and out-of-plane angles stay within 5 % of the reference orbit's amplitude of
+  each (its largest |θ| and |φ|) of the reference's; the deviations are the truth's tip
+  and midpoint distances from the reference's; the current's range and the fraction of
+  steps it sits on a limit of the tether (within 1e-9 of the limit's scale).
 """
 
 from __future__ import annotations
@@ -28,8 +34,8 @@ import numpy as np
 from tetherocp.simulation.angles import align_aliases, wrap
 from tetherocp.simulation.loop import RunResult
 
-__all__ = ["align_aliases", "compute_metrics", "current_convergence_orbits",
-           "deviation_per_orbit", "mapped", "positions", "wrap"]
+__all__ = ["align_aliases", "compute_metrics", "control_metrics", "current_convergence_orbits",
+           "deviation_per_orbit", "mapped", "positions", "settling_orbits", "wrap"]
 
 #: Threshold of the relative current deviation that counts as converged.
 CURRENT_TOLERANCE = 0.05
@@ -163,4 +169,92 @@ def deviation_per_orbit(result: RunResult) -> dict[str, np.ndarray]:
     return {
         "tip": np.array([dev_tip[orbit_index == k].max() for k in range(done)]),
         "midpoint": np.array([dev_mid[orbit_index == k].max() for k in range(done)]),
+    }
+
+
+#: Tolerance of :func:`settling_orbits`: a fraction of the reference's libration amplitude.
+SETTLE_TOLERANCE = 0.05
+
+
+def _orbit_index(nu: np.ndarray) -> np.ndarray:
+    return np.floor(nu / (2 * np.pi) + 1e-9).astype(int)
+
+
+def settling_orbits(result: RunResult, tolerance: float = SETTLE_TOLERANCE) -> float:
+    """Whole orbits after which the tip line stays within ``tolerance`` of the reference.
+
+    Per completed orbit, the largest of |θ − θ_ref| / max|θ_ref| and |φ − φ_ref| / max|φ_ref|
+    of the truth's tip line (angles wrapped); the result is the first orbit k such that
+    this stays below ``tolerance`` in orbits k, k + 1, … to the end, or NaN if the last
+    orbit is above it.
+
+    Parameters
+    ----------
+    result : RunResult
+        A run with a reference orbit.
+    tolerance : float
+        Fraction of the reference's amplitude.
+    """
+    exp = result.experiment
+    ref = exp.reference
+    if ref is None:
+        raise ValueError("the run has no reference orbit")
+    lib = mapped(exp.truth_model.libration, result.x_true)[:, :2]
+    ref_model = ref.problem.model
+    lib_ref = mapped(ref_model.libration, ref.interpolate(result.nu))[:, :2]
+    amplitude = np.abs(mapped(ref_model.libration, ref.x)[:, :2]).max(axis=0)
+    err = (np.abs(wrap(lib - lib_ref)) / np.maximum(amplitude, 1e-12)).max(axis=1)
+    index = _orbit_index(result.nu)
+    done = int(index[-1])
+    per_orbit = np.array([err[index == k].max() for k in range(done)])
+    if per_orbit.size == 0 or per_orbit[-1] >= tolerance:
+        return float("nan")
+    above = np.flatnonzero(per_orbit >= tolerance)
+    return float(above[-1] + 1) if above.size else 0.0
+
+
+def control_metrics(result: RunResult, last_orbits: float = 10.0) -> dict[str, float]:
+    """The figures that compare control laws on one run (see the module notes).
+
+    Parameters
+    ----------
+    result : RunResult
+        A closed-loop run with a reference orbit.
+    last_orbits : float
+        The window of the final deviations, orbits (the whole run when shorter).
+
+    Returns
+    -------
+    dict
+        ``settle_orbits``, ``tip_deviation_max_m`` and ``midpoint_deviation_max_m`` over the
+        last ``last_orbits``, ``tip_deviation_last_orbit_m``,
+        ``midpoint_deviation_last_orbit_m`` (the final orbit), ``current_min``,
+        ``current_max`` (in the control's unit), ``at_limit_fraction`` (of the steps
+        recorded), ``current_rms_deviation`` (RMS of u − u_ref over the last orbits) and
+        ``current_convergence_orbits``.
+    """
+    exp = result.experiment
+    ref = exp.reference
+    xr = ref.interpolate(result.nu)
+    pos = positions(result)
+    tip = np.linalg.norm(pos["tip_true"] - mapped(ref.problem.model.tip, xr), axis=1)
+    mid = np.linalg.norm(pos["mid_true"] - mapped(ref.problem.model.midpoint, xr), axis=1)
+    orbits = result.nu / (2 * np.pi)
+    window = orbits >= orbits[-1] - last_orbits - 1e-9
+    last = orbits >= orbits[-1] - 1.0 - 1e-9
+    lo, hi = exp.scenario.problem.current.limits
+    scale = 1e-9 * max(1.0, float(np.max(np.abs(result.u_ref))))
+    on_limit = (result.u <= lo + scale) | (result.u >= hi - scale)
+    return {
+        "settle_orbits": settling_orbits(result),
+        "tip_deviation_max_m": float(tip[window].max()),
+        "midpoint_deviation_max_m": float(mid[window].max()),
+        "tip_deviation_last_orbit_m": float(tip[last].max()),
+        "midpoint_deviation_last_orbit_m": float(mid[last].max()),
+        "current_min": float(result.u.min()),
+        "current_max": float(result.u.max()),
+        "at_limit_fraction": float(np.mean(on_limit)),
+        "current_rms_deviation": float(np.sqrt(np.mean((result.u - result.u_ref)[window] ** 2))),
+        "current_convergence_orbits": current_convergence_orbits(result.nu, result.u,
+                                                                 result.u_ref),
     }
