@@ -1005,9 +1005,11 @@ def tether_nmpc(model, law, reference_states, h: float, interval_steps: int, rk4
     # u_ref(ν_k) + δu within the limits at every filter step k of the interval
     lo, hi = limits
     steps_ref = [law.expression(nu_s + j * h) for j in range(int(interval_steps))]
-    control_bounds = ca.Function(f"{name}_bounds", [nu_s],
-                                 [lo - ca.mmin(ca.vertcat(*steps_ref)),
-                                  hi - ca.mmax(ca.vertcat(*steps_ref))], ["nu"], ["lb", "ub"])
+    lb = lo - ca.mmin(ca.vertcat(*steps_ref))
+    # (a law whose swing within one interval exceeded the limits' range would leave no
+    # offset: the loop's clip then keeps the current within them)
+    ub = ca.fmax(hi - ca.mmax(ca.vertcat(*steps_ref)), lb)
+    control_bounds = ca.Function(f"{name}_bounds", [nu_s], [lb, ub], ["nu"], ["lb", "ub"])
     soft = None
     bounds = [(i, b) for i, b in enumerate((theta_max_rad, phi_max_rad)) if b is not None]
     if bounds:

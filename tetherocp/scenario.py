@@ -83,7 +83,8 @@ experiment tracks or repeats a periodic orbit, the stored reference orbit::
                                 #   step) or "hpipm"
 
 The NMPC keeps the current within the problem's ``[current]`` limits (hard bounds; a
-reference law outside them is refused) and needs ``mode = "exact"`` or ``"filtered"``.
+reference law that crosses them by more than 1 % of its largest value is refused) and needs
+``mode = "exact"`` or ``"filtered"``.
 
 Like problem files, every key is validated and an error names the key, value and what is
 allowed (:class:`~tetherocp.problem.ProblemError`).
@@ -275,8 +276,10 @@ def _check_together(problem: Problem, tables: dict, reference, source: str) -> N
         _check_nmpc(problem, tables, source)
 
 
-#: Samples of the reference law checked against the current limits (per orbit).
+#: Samples of the reference law checked against the current limits (per orbit), and the
+#: fraction of its largest magnitude by which it may cross them.
 _LAW_SAMPLES = 1024
+_LAW_SLACK = 0.01
 
 
 def _check_nmpc(problem: Problem, tables: dict, source: str) -> None:
@@ -295,7 +298,11 @@ def _check_nmpc(problem: Problem, tables: dict, source: str) -> None:
     law = problem.current
     lo, hi = law.limits
     values = law.values(2 * math.pi * np.arange(_LAW_SAMPLES) / _LAW_SAMPLES)
-    if not (values.min() >= lo and values.max() <= hi):
+    # a law that touches a limit may cross it by its truncation between collocation nodes
+    # (the Figs. 7-8 optimum reaches -0.0063 on a 0 <= eps bound): tracked as closely as
+    # the limit allows
+    slack = _LAW_SLACK * float(np.max(np.abs(values)))
+    if not (values.min() >= lo - slack and values.max() <= hi + slack):
         raise ProblemError(
             f"{source}: [control] law = 'nmpc': the reference current law ranges "
             f"{values.min():.4g} ... {values.max():.4g} ({law.unit}), outside the [current] "
