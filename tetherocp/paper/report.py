@@ -22,6 +22,7 @@ from tetherocp.paper.consistency import (
     literal_section,
     remedies_section,
 )
+from tetherocp.paper.nmpc import section as nmpc_section
 from tetherocp.periodic.orbit import load as load_orbit
 from tetherocp.plots import plot_orbit, plot_run, plt, save
 from tetherocp.scenario import load_scenario
@@ -729,6 +730,7 @@ SECTIONS = {
     "consistency-diagnosis": diagnosis_section,
     "consistency-remedies": remedies_section,
     "literal-start": literal_section,
+    "nmpc": nmpc_section,
 }
 
 
