@@ -254,3 +254,16 @@ def test_bad_nmpc_settings_exit_2_with_one_line(setting, words, tmp_path, capsys
     err = capsys.readouterr().err
     assert code == 2 and words in err and not out.exists()
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_the_shipped_nmpc_scenario_runs_from_the_command_line(tmp_path, capsys):
+    from tetherocp.simulation.runfile import load_run
+
+    out = tmp_path / "fig8_nmpc.h5"
+    code = main(["simulate", "simulate_dumbbell_fig8_nmpc", "--set", "run.orbits=0.05",
+                 "--backend", "vm", "-q", "-o", str(out)])
+    assert code == 0, capsys.readouterr().err
+    run_file = load_run(out)
+    assert 'law = "nmpc"' in run_file.attrs["scenario"]
+    u, u_ref = run_file["control/u"], run_file["control/u_ref"]
+    assert np.all(u >= 0.0) and np.max(np.abs(u - u_ref)) > 1e-3

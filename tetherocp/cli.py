@@ -513,9 +513,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name, text in (("estimate", "run an open-loop estimation scenario"),
                        ("simulate", "run a closed-loop scenario (filter + controller + truth)")):
+        law = (" The controller is the scenario's [control] law: energy-rate feedback, or "
+               "model predictive control of the current within the tether's [current] "
+               "limits (law = \"nmpc\"; e.g. simulate_fig9_nmpc)." if name == "simulate" else "")
         p = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ", and "
                            "store truth, estimates, covariances, current, measurements and "
-                           "metrics as HDF5.")
+                           "metrics as HDF5." + law)
         p.add_argument("scenario", help="scenario TOML (see problems/)")
         p.add_argument("-o", "--output", required=True, help="output HDF5 run file")
         p.add_argument("--set", action="append", metavar="TABLE.KEY=VALUE",
