@@ -267,3 +267,19 @@ def test_the_shipped_nmpc_scenario_runs_from_the_command_line(tmp_path, capsys):
     assert 'law = "nmpc"' in run_file.attrs["scenario"]
     u, u_ref = run_file["control/u"], run_file["control/u_ref"]
     assert np.all(u >= 0.0) and np.max(np.abs(u - u_ref)) > 1e-3
+
+
+def test_rk4_sensitivity_is_the_jacobian_of_the_rk4_step():
+    from tetherocp.models import rk4_sensitivity, rk4_step
+    from tetherocp.problem import load_problem
+
+    model = load_problem("flexible_n8_fig9").with_value("tether.segments", 2).model
+    step, sens = rk4_step(model.rhs), rk4_sensitivity(model.rhs)
+    x, nu, u, h = ca.SX.sym("x", model.nx), ca.SX.sym("nu"), ca.SX.sym("u"), 0.01
+    xn = step(x, nu, u, h)
+    exact = ca.Function("j", [x, nu, u], [xn, ca.jacobian(xn, x), ca.jacobian(xn, u)])
+    x0 = np.random.default_rng(1).normal(0.0, 0.1, model.nx)
+    for got, want in zip(sens(x0, 0.3, 1.1, h), exact(x0, 0.3, 1.1), strict=True):
+        got, want = np.asarray(got), np.asarray(want)
+        # the same derivatives in another order of operations: round-off of the entries
+        assert np.max(np.abs(got - want)) < 1e-13 * max(1.0, np.max(np.abs(want)))

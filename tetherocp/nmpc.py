@@ -282,8 +282,8 @@ def periodic_riccati(A, B, Q, R, S=None, tol: float = RICCATI_TOL,
                            change=change, multipliers=mu)
 
 
-def interval_functions(step: ca.Function, h: float, steps: int,
-                       name: str = "nmpc") -> tuple[ca.Function, ca.Function]:
+def interval_functions(step: ca.Function, h: float, steps: int, name: str = "nmpc",
+                       step_sens: ca.Function | None = None) -> tuple[ca.Function, ca.Function]:
     """One control interval of ``steps`` calls of ``step``, and its sensitivities.
 
     Parameters
@@ -296,12 +296,15 @@ def interval_functions(step: ca.Function, h: float, steps: int,
         Steps per interval.
     name : str
         Name prefix.
+    step_sens : casadi.Function, optional
+        ``(x, nu, u, h) -> (x_next, A, B)``: the step with its Jacobians (e.g.
+        :func:`tetherocp.models.rk4_sensitivity`); default: the SX Jacobian of ``step``.
 
     Returns
     -------
     interval_sens : casadi.Function
         ``(x, nu, u) -> (x_next, A, B)``: the state after the interval and its Jacobians
-        with respect to x and u, chained step by step from one SX Function of a step's
+        with respect to x and u, chained step by step from one Function of a step's
         Jacobians (the C holds one copy of the step's derivative).
     interval : casadi.Function
         ``(x, nu, u) -> x_next``: the same steps without derivatives.
@@ -309,8 +312,12 @@ def interval_functions(step: ca.Function, h: float, steps: int,
     nx = step.size1_in(0)
     x, nu, u = ca.SX.sym("x", nx), ca.SX.sym("nu"), ca.SX.sym("u")
     xn = step(x, nu, u, h)
-    step_sens = ca.Function(f"{name}_step_sens", [x, nu, u],
-                            [xn, ca.jacobian(xn, x), ca.jacobian(xn, u)])
+    if step_sens is None:
+        step_sens = ca.Function(f"{name}_step_sens", [x, nu, u],
+                                [xn, ca.jacobian(xn, x), ca.jacobian(xn, u)])
+    else:
+        xm, num, um = ca.MX.sym("x", nx), ca.MX.sym("nu"), ca.MX.sym("u")
+        step_sens = ca.Function(f"{name}_step_sens", [xm, num, um], step_sens(xm, num, um, h))
     step_only = ca.Function(f"{name}_step", [x, nu, u], [xn])
     xm, num, um = ca.MX.sym("x", nx), ca.MX.sym("nu"), ca.MX.sym("u")
     xk, Phi, Gam, xf = xm, ca.MX.eye(nx), ca.MX.zeros(nx, 1), xm
@@ -357,13 +364,17 @@ class ShootingNmpc:
     bounds : casadi.Function, optional
         ``(nu) -> (lb, ub)``: the bounds on the control of the interval starting at ν,
         when they vary (default: ``limits`` on every interval).
+    step_sens : casadi.Function, optional
+        ``(x, nu, u, h) -> (x_next, A, B)``: ``step`` with its Jacobians
+        (:func:`interval_functions`).
     """
 
     def __init__(self, step: ca.Function, h: float, rk4_steps: int, horizon: int,
                  stage_residual: ca.Function, terminal: ca.Function | None,
                  limits: tuple[float, float], guess_law: ca.Function,
                  soft: SoftBounds | None = None, name: str = "nmpc",
-                 bounds: ca.Function | None = None) -> None:
+                 bounds: ca.Function | None = None,
+                 step_sens: ca.Function | None = None) -> None:
         if horizon < 1 or rk4_steps < 1:
             raise ValueError(f"horizon and rk4_steps must be >= 1, got {horizon}, {rk4_steps}")
         lo, hi = float(limits[0]), float(limits[1])
@@ -374,6 +385,7 @@ class ShootingNmpc:
             bounds = ca.Function(f"{name}_bounds", [nu_b], [ca.SX(lo), ca.SX(hi)],
                                  ["nu"], ["lb", "ub"])
         self.control_bounds = bounds
+        self.step_sens = step_sens
         self.name, self.N, self.h, self.rk4_steps = name, int(horizon), float(h), int(rk4_steps)
         self.dnu = self.h * self.rk4_steps
         self.nx = step.size1_in(0)
@@ -416,7 +428,8 @@ class ShootingNmpc:
         nx, name = self.nx, self.name
         nu = ca.SX.sym("nu")
         self.interval_sens, self.interval = interval_functions(self.step, self.h,
-                                                               self.rk4_steps, name)
+                                                               self.rk4_steps, name,
+                                                               self.step_sens)
 
         # stage QP blocks (SX): Gauss-Newton Hessian and gradient of one interval's cost
         z = ca.SX.sym("z", self.nz)
@@ -969,7 +982,7 @@ def tether_nmpc(model, law, reference_states, h: float, interval_steps: int, rk4
         Bound to the VM Functions (the loop binds compiled ones), its decision the offset
         from the law (``offset``); ``riccati`` is set with the terminal cost.
     """
-    from tetherocp.models import rk4_step
+    from tetherocp.models import rk4_sensitivity, rk4_step
 
     name = name or f"nmpc_{model.kind}{model.n}"
     samples = np.asarray(reference_states, dtype=float)
@@ -988,12 +1001,17 @@ def tether_nmpc(model, law, reference_states, h: float, interval_steps: int, rk4
     residual = ca.Function(f"{name}_residual", [x_s, nu_s, u_s], [ca.vertcat(*parts)],
                            ["x", "nu", "u"], ["r"])
     guess_law = ca.Function(f"{name}_no_offset", [nu_s], [ca.SX(0)])
+    h_s = ca.SX.sym("h")
     if rk4_steps == interval_steps:
         # the filter's step: the law held over it at its start, as the loop applies it
-        rk4, h_s = rk4_step(model.rhs, substeps=1), ca.SX.sym("h")
+        rk4, sens = rk4_step(model.rhs, substeps=1), rk4_sensitivity(model.rhs)
         step = ca.Function("rk4_offset", [x_s, nu_s, u_s, h_s],
                            [rk4(x_s, nu_s, law.expression(nu_s) + u_s, h_s)],
                            ["x", "nu", "u", "h"], ["x_next"])
+        xm, num, um, hm = ca.MX.sym("x", model.nx), ca.MX.sym("nu"), ca.MX.sym("u"), \
+            ca.MX.sym("h")
+        step_sens = ca.Function("rk4_offset_sens", [xm, num, um, hm],
+                                sens(xm, num, law.expression(num) + um, hm))
     else:
         # longer steps: RK4 on x' = f(x, ν, u_ref(ν) + δu), its stages seeing the law at
         # their own ν, which follows the loop's law held step by step to first order in
@@ -1001,6 +1019,7 @@ def tether_nmpc(model, law, reference_states, h: float, interval_steps: int, rk4
         rhs = ca.Function("rhs_offset", [x_s, nu_s, u_s],
                           [model.rhs(x_s, nu_s, law.expression(nu_s) + u_s)])
         step = rk4_step(rhs, substeps=1, name="rk4_offset")
+        step_sens = rk4_sensitivity(rhs, name="rk4_offset_sens")
     h_rk4 = h * interval_steps / rk4_steps
     # u_ref(ν_k) + δu within the limits at every filter step k of the interval
     lo, hi = limits
@@ -1019,7 +1038,7 @@ def tether_nmpc(model, law, reference_states, h: float, interval_steps: int, rk4
                           np.array([b for _, b in bounds]), float(bound_penalty))
     riccati, term = None, None
     if terminal == "riccati":
-        sens, _ = interval_functions(step, h_rk4, rk4_steps, f"{name}_lin")
+        sens, _ = interval_functions(step, h_rk4, rk4_steps, f"{name}_lin", step_sens)
         riccati = _riccati_of(sens, residual, ref, guess_law, h_rk4 * rk4_steps)
         # a shift of 1e-12 of P's scale keeps the factor defined where a weight of 0 leaves
         # P semidefinite
@@ -1035,7 +1054,7 @@ def tether_nmpc(model, law, reference_states, h: float, interval_steps: int, rk4
     elif terminal != "none":
         raise ValueError(f"unknown terminal cost {terminal!r}; expected 'riccati' or 'none'")
     core = ShootingNmpc(step, h_rk4, rk4_steps, horizon, residual, term, limits, guess_law,
-                        soft, name=name, bounds=control_bounds)
+                        soft, name=name, bounds=control_bounds, step_sens=step_sens)
     return NmpcController(core, solver, qp_solver, riccati, int(interval_steps), offset=True)
 
 

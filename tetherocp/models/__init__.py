@@ -8,7 +8,7 @@ from tetherocp.models.base import TetherModel, line_angles, state_names
 from tetherocp.models.dumbbell import build_dumbbell, dumbbell_expressions
 from tetherocp.models.flexible import build_flexible, flexible_expressions, lumped_masses
 from tetherocp.models.parameters import TetherParameters
-from tetherocp.models.propagation import propagate, rk4_step
+from tetherocp.models.propagation import propagate, rk4_sensitivity, rk4_step
 
 __all__ = [
     "TetherModel",
@@ -22,6 +22,7 @@ __all__ = [
     "lumped_masses",
     "propagate",
     "rhs_expression",
+    "rk4_sensitivity",
     "rk4_step",
     "state_names",
 ]

@@ -45,6 +45,52 @@ def rk4_step(rhs: ca.Function, substeps: int = 1, name: str = "rk4") -> ca.Funct
     return ca.Function(name, [x, nu, u, h], [xk], ["x", "nu", "u", "h"], ["x_next"])
 
 
+def rk4_sensitivity(rhs: ca.Function, name: str = "rk4_sens") -> ca.Function:
+    """One step of :func:`rk4_step` with its Jacobians, by the chain rule through the stages.
+
+    With k_i = f(x_i) and K_i = ∂k_i/∂x (x_1 = x, x_2 = x + h/2 k_1, …):
+    K_1 = F_1, K_2 = F_2 (I + h/2 K_1), K_3 = F_3 (I + h/2 K_2), K_4 = F_4 (I + h K_3), and
+    A = I + h/6 (K_1 + 2 K_2 + 2 K_3 + K_4), likewise B from ∂f/∂u, where F_i are the
+    right-hand side's Jacobians at the stages. The graph calls one Function of the
+    right-hand side and its Jacobians four times, so generated C holds it once (the
+    expanded Jacobian of a whole step of the n = 8 tether is 158,000 instructions in one C
+    function, which compilers take many minutes over; the right-hand side's is 12,600).
+
+    Parameters
+    ----------
+    rhs : casadi.Function
+        ``(x, nu, u) -> xdot``.
+    name : str
+        Name of the returned Function.
+
+    Returns
+    -------
+    casadi.Function
+        ``(x, nu, u, h) -> (x_next, A, B)``: the state at ν + h (the control held) and its
+        Jacobians with respect to x and u.
+    """
+    nx, nu_dim = rhs.size1_in(0), rhs.size1_in(2)
+    xs, ts, us = ca.SX.sym("x", nx), ca.SX.sym("nu"), ca.SX.sym("u", nu_dim)
+    f = rhs(xs, ts, us)
+    with_jac = ca.Function(f"{name}_rhs_jac", [xs, ts, us],
+                           [f, ca.jacobian(f, xs), ca.jacobian(f, us)])
+    x, t, u, h = ca.MX.sym("x", nx), ca.MX.sym("nu"), ca.MX.sym("u", nu_dim), ca.MX.sym("h")
+    eye = ca.MX.eye(nx)
+    k1, F1, G1 = with_jac(x, t, u)
+    K1, L1 = F1, G1
+    k2, F2, G2 = with_jac(x + 0.5 * h * k1, t + 0.5 * h, u)
+    K2, L2 = ca.mtimes(F2, eye + 0.5 * h * K1), G2 + 0.5 * h * ca.mtimes(F2, L1)
+    k3, F3, G3 = with_jac(x + 0.5 * h * k2, t + 0.5 * h, u)
+    K3, L3 = ca.mtimes(F3, eye + 0.5 * h * K2), G3 + 0.5 * h * ca.mtimes(F3, L2)
+    k4, F4, G4 = with_jac(x + h * k3, t + h, u)
+    K4, L4 = ca.mtimes(F4, eye + h * K3), G4 + h * ca.mtimes(F4, L3)
+    x_next = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    A = eye + h / 6 * (K1 + 2 * K2 + 2 * K3 + K4)
+    B = h / 6 * (L1 + 2 * L2 + 2 * L3 + L4)
+    return ca.Function(name, [x, t, u, h], [x_next, A, B], ["x", "nu", "u", "h"],
+                       ["x_next", "A", "B"])
+
+
 def _law_expression(control, nu):
     """Control as an expression of ν: a number, a casadi.Function of ν, or a callable."""
     if isinstance(control, ca.Function):
