@@ -13,7 +13,9 @@ to DIR (CasADi-generated kernels, a small API with static work buffers, the refe
 tables, an example main.c and a Makefile; `make -C DIR` builds ./onboard, which runs a
 built-in closed loop, or with --stdin reads lines "nu y_1 ... y_ny has_y" and prints the
 control u per line). FILE is a scenario, or a problem (then default filter settings,
-closed loop when its stored reference orbit exists).
+closed loop when its stored reference orbit exists). With [control] law = "nmpc" the
+controller is the NMPC's real-time iteration (qrqp, generated), its warm start kept in
+the filter struct.
 
 Without --onboard: compile the scenario's per-step kernels (filter predict and update,
 sensors, controller, truth step) into the kernel cache, so later runs with
@@ -87,8 +89,10 @@ def _warm_cache(path) -> int:
     exp = build_experiment(scenario)
     kernels = {"filter predict": exp.ukf.predict, "filter update": exp.ukf.update,
                "sensors": exp.truth_model.measure}
-    if exp.controller is not None:
+    if exp.controller is not None and hasattr(exp.controller, "function"):
         kernels["controller"] = exp.controller.function
+    elif exp.controller is not None:  # the NMPC's per-step Functions
+        kernels.update({f"NMPC {k}": f for k, f in exp.controller.functions().items()})
     if exp.truth is not None and getattr(exp.truth, "method", "cvodes") != "cvodes":
         kernels["truth step"] = exp.truth.step_function()
     total = 0.0

@@ -140,6 +140,11 @@ def _fmt(value: float, digits: int = 0) -> str:
     return "never" if not np.isfinite(value) else f"{value:.{digits}f}"
 
 
+def _m(value: float) -> str:
+    """A distance in m: whole metres from 100 m, tenths below."""
+    return f"{value:.0f}" if abs(value) >= 100 else f"{value:.1f}"
+
+
 def table_rows(comparison: Comparison, rows: list[dict]) -> list[list]:
     """Markdown-table rows of :func:`compare`'s results.
 
@@ -156,9 +161,9 @@ def table_rows(comparison: Comparison, rows: list[dict]) -> list[list]:
         cpu_text = (f"{1e6 * cpu['median']:.0f} (max {1e6 * cpu['max']:.0f}) per decision"
                     if r["law"] == "NMPC" else f"{1e6 * cpu['median']:.2f} per step")
         out.append([comparison.label, r["law"], r["feedback"], _fmt(r["settle_orbits"]),
-                    f"{r['tip_deviation_max_m']:.0f} / {r['midpoint_deviation_max_m']:.0f}",
-                    f"{r['tip_deviation_last_orbit_m']:.1f} / "
-                    f"{r['midpoint_deviation_last_orbit_m']:.1f}",
+                    f"{_m(r['tip_deviation_max_m'])} / {_m(r['midpoint_deviation_max_m'])}",
+                    f"{_m(r['tip_deviation_last_orbit_m'])} / "
+                    f"{_m(r['midpoint_deviation_last_orbit_m'])}",
                     f"{r['current_min']:.3g} … {r['current_max']:.3g}",
                     f"{100 * r['at_limit_fraction']:.2f}", f"{r['current_rms_deviation']:.3g}",
                     cpu_text])
