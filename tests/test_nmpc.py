@@ -283,3 +283,14 @@ def test_rk4_sensitivity_is_the_jacobian_of_the_rk4_step():
         got, want = np.asarray(got), np.asarray(want)
         # the same derivatives in another order of operations: round-off of the entries
         assert np.max(np.abs(got - want)) < 1e-13 * max(1.0, np.max(np.abs(want)))
+
+
+def test_the_rti_loop_tracks_the_ipopt_loop():
+    # one SQP step per interval from the shifted solution against IPOPT to convergence at
+    # every interval: the currents of the two loops differ by 1.8e-4 (0.05 % of their
+    # range) on this disturbance; 1e-3 leaves room for another libm
+    sets = _DUMBBELL | {"control.mode": "exact", "filter.enabled": False}
+    _, rti = _short_run("simulate_dumbbell_fig8", sets)
+    exp, ipopt = _short_run("simulate_dumbbell_fig8", sets | {"control.solver": "ipopt"})
+    assert exp.controller.qp_failures == 0 and exp.controller.calls > 20
+    assert np.max(np.abs(rti.u - ipopt.u)) < 1e-3 < np.ptp(rti.u)
