@@ -13,7 +13,9 @@ to DIR (CasADi-generated kernels, a small API with static work buffers, the refe
 tables, an example main.c and a Makefile; `make -C DIR` builds ./onboard, which runs a
 built-in closed loop, or with --stdin reads lines "nu y_1 ... y_ny has_y" and prints the
 control u per line). FILE is a scenario, or a problem (then default filter settings,
-closed loop when its stored reference orbit exists).
+closed loop when its stored reference orbit exists). With [control] law = "nmpc" the
+controller is the NMPC's real-time iteration (qrqp, generated), its warm start kept in
+the filter struct.
 
 Without --onboard: compile the kernels a run of the scenario calls (filter predict and update,
 sensors, controller, truth step) into the kernel cache, so later runs with
