@@ -149,26 +149,52 @@ def diagnosis_section(rep) -> None:
 #: The literal start's scenarios (independent N(0, 0.1) on every state, P0 = 100 Q).
 LITERAL = ("estimate_case1_literal", "simulate_case4_filtered_literal")
 
-#: What is tried on the literal start, over 100 seeds of 0.1 orbit (570 s) each.
+#: What is tried on the literal start, over 100 seeds of 0.1 orbit (570 s) each: the paper's
+#: filter; the ensemble start-up (its members drawn from P0 = 100 Q); the same with P0 that
+#: also holds the start's own error covariance (0.1² on every state), the start the filter
+#: is actually given.
 LITERAL_REMEDIES = (
     ("the paper's filter", ()),
     ("ensemble start-up, 300 s", (("filter.startup", "ensemble"),)),
+    ("ensemble start-up, P0 = 100 Q + the start's covariance",
+     (("filter.startup", "ensemble"), ("filter.initial_covariance", "with_error"))),
 )
+
+#: The literal start as settings over a shipped (rigid-start) scenario of cases 1-4.
+LITERAL_START = (("filter.initial_error", "independent"),
+                 ("filter.initial_covariance", "as_given"))
+
+#: The paper's case 1-4 errors (subsatellite, midpoint: mean absolute position error over
+#: the final four orbits, m) and the scenarios that run them.
+CASES = (("case 1", "estimate_case1", 1.34, 5.00), ("case 2", "estimate_case2", 2.66, 34.54),
+         ("case 3", "estimate_case3", 1.50, 8.53),
+         ("case 4", "simulate_case4_filtered", 1.32, 6.53))
+
+
+def _divergences(rep, variant: str, settings, runs: int) -> tuple[int, int]:
+    from dataclasses import replace
+
+    from tetherocp.sweep import load_results, run_sweep
+    from tetherocp.sweep.consistency import consistency_sweep
+
+    sweep = consistency_sweep(problems_dir() / f"{variant}.toml", runs,
+                              [("run.orbits", 0.1), *settings], seed=100)
+    out = rep.runs / f"literal_{variant}_{len(settings)}.h5"
+    run_sweep(replace(sweep, traces=False, backend=rep.backend), out, overwrite=True,
+              progress=False)
+    status = np.asarray(load_results(out).table["status"]).astype(str)
+    return int(np.sum(status == "diverged")), int(status.size)
 
 
 def literal_section(rep) -> None:
-    """Divergences of the paper's literal start over 100 seeds, with the remedies.
+    """Divergences of the paper's literal start over 100 seeds, with the remedies, and the
+    case 1-4 errors under the literal start beside the paper's and the rigid start's.
 
     Parameters
     ----------
     rep : tetherocp.paper.report.Report
         The report being written (its run folder, back end and ``quick`` flag).
     """
-    from dataclasses import replace
-
-    from tetherocp.sweep import load_results, run_sweep
-    from tetherocp.sweep.consistency import consistency_sweep
-
     print("literal start (100 seeds)", flush=True)
     runs = 10 if rep.quick else 100
     rows = []
@@ -177,14 +203,39 @@ def literal_section(rep) -> None:
             if not (problems_dir() / f"{variant}.toml").is_file():
                 continue
             for label, settings in LITERAL_REMEDIES:
-                sweep = consistency_sweep(problems_dir() / f"{variant}.toml", runs,
-                                          [("run.orbits", 0.1), *settings], seed=100)
-                out = rep.runs / f"literal_{variant}_{len(settings)}.h5"
-                run_sweep(replace(sweep, traces=False, backend=rep.backend), out,
-                          overwrite=True, progress=False)
-                status = np.asarray(load_results(out).table["status"]).astype(str)
-                rows.append([f"`{variant}`", label, f"{int(np.sum(status == 'diverged'))} / "
-                             f"{status.size}"])
+                diverged, total = _divergences(rep, variant, settings, runs)
+                rows.append([f"`{variant}`", label, f"{diverged} / {total}"])
                 print(f"  {variant} / {label}: {rows[-1][-1]} diverged", flush=True)
     rep.table("The paper's literal start: runs that leave their bounds (0.1 orbit each)",
               ["scenario", "filter", "diverged"], rows)
+
+    print("cases 1-4 under the literal start", flush=True)
+    starts = (("rigid start (shipped)", ()), ("literal start, the paper's filter", LITERAL_START),
+              ("literal start, ensemble start-up",
+               (*LITERAL_START, ("filter.startup", "ensemble"))))
+    rows = []
+    for case, name, tip_paper, mid_paper in CASES:
+        for label, settings in starts:
+            tag = f"literal_cases_{name}_{len(settings)}"
+            result, path = rep.run(name, tag=tag, **{k.replace(".", "__"): v
+                                                     for k, v in settings})
+            m = result.metrics
+            status = _status(path)
+            tip, mid = m.get("tip_error_abs_mean_m", np.nan), m.get("midpoint_error_abs_mean_m",
+                                                                     np.nan)
+            rows.append([case, label, f"{tip_paper:g} / {mid_paper:g}",
+                         f"{tip:.3g} ({tip / tip_paper:.2f}×) / {mid:.3g} "
+                         f"({mid / mid_paper:.2f}×)" + ("" if status == "ok" else
+                                                        f" {status}")])
+            print(f"  {case} / {label}: {rows[-1][-1]}", flush=True)
+    rep.table("Cases 1-4 under the paper's literal start (seed 1, the scenarios' full length): "
+              "mean absolute position error over the final four orbits",
+              ["case", "start", "paper: subsatellite / midpoint, m",
+               "ours: subsatellite / midpoint, m"], rows)
+
+
+def _status(path) -> str:
+    """A run file's status attribute (``"ok"``, ``"diverged"``)."""
+    from tetherocp.simulation.runfile import load_run
+
+    return str(load_run(path).attrs.get("status", "ok"))
