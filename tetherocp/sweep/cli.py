@@ -349,8 +349,8 @@ more on its shape).
 """
 
 _TUNE_EPILOG = """\
-example (about 25 minutes on two cores):
-  tetherocp tune estimate_case1 --set run.orbits=0.5 -M 20 --budget 30 -o case1_tuned.toml
+example (20 candidates of 20 half-orbit runs, about 28 minutes on two cores):
+  tetherocp tune estimate_case1 --set run.orbits=0.5 -M 20 --budget 20 -o case1_tuned.toml
 
 exit status: 0 the tuned scenario was written, 2 bad input, 130 interrupted (nothing
 written).
