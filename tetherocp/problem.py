@@ -54,6 +54,7 @@ from tetherocp.settings import (
     REQUIRED,
     ProblemError,
     Table,
+    one_of,
     parse_table,
     parse_toml,
     read_toml,
@@ -70,10 +71,6 @@ def _within(lo, hi, lo_open=False):
     return lambda v: (lo < v if lo_open else lo <= v) and v <= hi
 
 
-def _one_of(*options):
-    return lambda v: v in options
-
-
 #: Most harmonics a ``fourier`` current law may have (far more than a periodic orbit at
 #: N = 150 nodes resolves).
 MAX_HARMONICS = 100
@@ -88,7 +85,7 @@ def _coefficients(v):
 class TetherSettings(Table):
     """``[tether]``: the model and the tether's physical parameters."""
 
-    model: str = setting(REQUIRED, "'dumbbell' or 'flexible'", _one_of("dumbbell", "flexible"))
+    model: str = setting(REQUIRED, "'dumbbell' or 'flexible'", one_of("dumbbell", "flexible"))
     segments: int | None = setting(None, "an integer from 1 to 200", _within(1, 200))
     # Physical bounds: space tethers are at most a few hundred km long (the models assume
     # L << R) and no end mass exceeds a space station's.
@@ -123,7 +120,7 @@ class CurrentSettings(Table):
     """``[current]``: the open-loop current law and the tether's current limits."""
 
     law: str = setting(REQUIRED, "'constant', 'harmonic' or 'fourier'",
-                       _one_of("constant", "harmonic", "fourier"))
+                       one_of("constant", "harmonic", "fourier"))
     mean_A: float | None = setting(None, "a finite current in A")
     amplitude_A: float | None = setting(None, "a finite current amplitude in A")
     mean_eps: float | None = setting(None, "a finite dimensionless current")
@@ -154,10 +151,10 @@ class OptimizeSettings(Table):
     # +y force; "libration": minimise the tip-line amplitude max(|θ|, |φ|) at the nodes
     # subject to a mean drag of at least min_drag_N.
     objective: str = setting(REQUIRED, "'drag', 'thrust' or 'libration'",
-                             _one_of("drag", "thrust", "libration"))
+                             one_of("drag", "thrust", "libration"))
     parametrization: str = setting("fourier", "'fourier' (coefficients of a Fourier series) "
                                    "or 'nodes' (free current at every node)",
-                                   _one_of("fourier", "nodes"))
+                                   one_of("fourier", "nodes"))
     harmonics: int = setting(4, "an integer from 0 to 50", _within(0, 50))
     nodes: int = setting(150, "an integer from 10 to 1000", _within(10, 1000))
     # K LGL segments of degree P = nodes/K each (tetherocp.collocation.segmented): the KKT

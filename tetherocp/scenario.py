@@ -106,6 +106,7 @@ from tetherocp.settings import (
     Table,
     check_nesting,
     describe,
+    one_of,
     parse_table,
     parse_toml,
     read_toml,
@@ -118,10 +119,6 @@ from tetherocp.settings import (
 def _noise_model(value: str) -> str:
     """The process-noise model named by either key (``per_unit_nu`` is ``density``)."""
     return "density" if value == "per_unit_nu" else value
-
-
-def _one_of(*options):
-    return lambda v: v in options
 
 
 def _words(*options) -> str:
@@ -148,7 +145,7 @@ class TruthSettings(Table):
 
     segments: int | None = setting(None, "an integer from 1 to 200", lambda v: 1 <= v <= 200)
     initial: str = setting("equilibrium", _words("equilibrium", "reference", "repeat_reference"),
-                           _one_of("equilibrium", "reference", "repeat_reference"))
+                           one_of("equilibrium", "reference", "repeat_reference"))
     perturbation_std_rad: float = setting(0.0, "a standard deviation >= 0", lambda v: v >= 0)
     in_plane_offset_deg: float = setting(0.0, "a finite angle in deg")
     out_of_plane_offset_deg: float = setting(0.0, "a finite angle in deg")
@@ -176,18 +173,18 @@ class FilterSettings(Table):
     process_noise_angle: float = setting(1e-5, "a variance >= 0 (rad^2)", lambda v: v >= 0)
     process_noise_rate: float = setting(1e-1, "a variance >= 0", lambda v: v >= 0)
     process_noise: str = setting("held", "one of " + ", ".join(map(repr, NOISE_MODELS)),
-                                 _one_of(*NOISE_MODELS))
+                                 one_of(*NOISE_MODELS))
     # Older name of the same choice ("per_unit_nu" is "density"), folded into
     # process_noise when a file is read.
     process_noise_units: str | None = setting(
-        None, "'per_unit_nu' (spectral density) or 'per_step'", _one_of("per_unit_nu", "per_step"))
+        None, "'per_unit_nu' (spectral density) or 'per_step'", one_of("per_unit_nu", "per_step"))
     initial_covariance_scale: float = setting(100.0, "a factor > 0", lambda v: v > 0)
     initial_std: float | None = setting(None, "a standard deviation > 0", lambda v: v > 0)
     initial_error_std: float = setting(0.1, "a standard deviation >= 0", lambda v: v >= 0)
     initial_error: str = setting("independent", _words("independent", "rigid"),
-                                 _one_of("independent", "rigid"))
+                                 one_of("independent", "rigid"))
     initial_covariance: str = setting("as_given", _words("as_given", "with_error"),
-                                      _one_of("as_given", "with_error"))
+                                      one_of("as_given", "with_error"))
     alpha: float = setting(0.5, "a number in (0, 1]", lambda v: 0 < v <= 1)
     beta: float = setting(2.0, "a number >= 0", lambda v: v >= 0)
     kappa: float | None = setting(None, "a finite number (default 3 - L)")
@@ -196,9 +193,9 @@ class FilterSettings(Table):
     process_noise_shape_angle: float | None = setting(None, "a variance >= 0 (rad^2)",
                                                       lambda v: v >= 0)
     process_noise_shape_rate: float | None = setting(None, "a variance >= 0", lambda v: v >= 0)
-    startup: str = setting("none", _words("none", "ensemble"), _one_of("none", "ensemble"))
+    startup: str = setting("none", _words("none", "ensemble"), one_of("none", "ensemble"))
     noise_schedule: str = setting("constant", _words("constant", "decaying", "adaptive"),
-                                  _one_of("constant", "decaying", "adaptive"))
+                                  one_of("constant", "decaying", "adaptive"))
     startup_noise_scale: float = setting(100.0, "a factor >= 1", lambda v: v >= 1)
     adaptive_window: int = setting(10, "a number of fusions from 1 to 10000",
                                    lambda v: 1 <= v <= 10_000)
@@ -213,17 +210,17 @@ class ControlSettings(Table):
     Eq. (15), or the NMPC's horizon, weights, bounds and solver)."""
 
     mode: str = setting("open", _words("open", "exact", "filtered"),
-                        _one_of("open", "exact", "filtered"))
+                        one_of("open", "exact", "filtered"))
     k1: float = setting(0.0, "a finite gain")
     k2: float = setting(0.0, "a finite gain")
     start_s: float = setting(0.0, "a time >= 0 s", lambda v: v >= 0)
     saturate: bool = setting(False, "true or false")
     lateral_reference: str = setting("first_mass", _words("first_mass", "tangent"),
-                                     _one_of("first_mass", "tangent"))
+                                     one_of("first_mass", "tangent"))
     lateral_sign: str = setting("auto", _words("auto", "printed", "flipped"),
-                                _one_of("auto", "printed", "flipped"))
+                                one_of("auto", "printed", "flipped"))
     law: str = setting("energy_rate", _words("energy_rate", "nmpc"),
-                       _one_of("energy_rate", "nmpc"))
+                       one_of("energy_rate", "nmpc"))
     horizon_orbits: float | None = setting(None, "a horizon in (0, 10] orbits",
                                            lambda v: 0 < v <= 10)
     horizon_steps: int | None = setting(None, "a number of control intervals from 1 to 10000",
@@ -240,9 +237,9 @@ class ControlSettings(Table):
     theta_max_deg: float | None = setting(None, "an angle in (0, 90] deg", lambda v: 0 < v <= 90)
     phi_max_deg: float | None = setting(None, "an angle in (0, 90] deg", lambda v: 0 < v <= 90)
     bound_penalty: float = setting(1000.0, "a finite penalty > 0", lambda v: v > 0)
-    terminal: str = setting("riccati", _words("riccati", "none"), _one_of("riccati", "none"))
-    solver: str = setting("rti", _words("rti", "ipopt"), _one_of("rti", "ipopt"))
-    qp_solver: str = setting("qrqp", _words("qrqp", "hpipm"), _one_of("qrqp", "hpipm"))
+    terminal: str = setting("riccati", _words("riccati", "none"), one_of("riccati", "none"))
+    solver: str = setting("rti", _words("rti", "ipopt"), one_of("rti", "ipopt"))
+    qp_solver: str = setting("qrqp", _words("qrqp", "hpipm"), one_of("qrqp", "hpipm"))
 
 
 #: The tables of a scenario file and their settings classes.

@@ -36,8 +36,8 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["KEYS_HELP", "MAX_TOML_BYTES", "MAX_TOML_DEPTH", "REQUIRED", "ProblemError",
-           "Table", "check_nesting", "describe", "finite_number", "parse_table", "parse_toml",
-           "read_toml", "replace_value", "setting", "unknown_key"]
+           "Table", "check_nesting", "describe", "finite_number", "one_of", "parse_table",
+           "parse_toml", "read_toml", "replace_value", "setting", "unknown_key"]
 
 #: Where every key of every table is listed, for messages about an unknown key.
 KEYS_HELP = "every key: tetherocp problems --keys"
@@ -185,6 +185,22 @@ def setting(default: Any, allowed: str, check: Callable[[Any], bool] | None = No
     """
     meta = {"allowed": allowed, "check": check, "required": default is REQUIRED}
     return dataclasses.field(default=None if default is REQUIRED else default, metadata=meta)
+
+
+def one_of(*options: Any) -> Callable[[Any], bool]:
+    """A key's check that its value is one of ``options``.
+
+    Parameters
+    ----------
+    *options : object
+        The values allowed.
+
+    Returns
+    -------
+    callable
+        ``check(value) -> bool``, for :func:`setting`.
+    """
+    return lambda v: v in options
 
 
 def finite_number(value: Any) -> bool:
