@@ -90,7 +90,7 @@ def test_with_value_revalidates_and_regenerates_text():
     assert parse_problem(q.text).current == q.current
     with pytest.raises(ProblemError, match="inclination_deg = 200.0"):
         p.with_value("orbit.inclination_deg", 200.0)
-    with pytest.raises(ProblemError, match="unknown parameter 'orbit.colour'"):
+    with pytest.raises(ProblemError, match="unknown problem parameter 'orbit.colour'"):
         p.with_value("orbit.colour", 1.0)
 
 
