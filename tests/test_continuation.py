@@ -9,6 +9,7 @@ import tetherocp
 from tests.conftest import PROBLEMS
 from tetherocp.cli import main
 from tetherocp.periodic.continuation import continue_orbit, load_branch
+from tetherocp.periodic.family import parameter_index
 from tetherocp.periodic.orbit import solve
 from tetherocp.problem import ProblemError
 
@@ -73,6 +74,20 @@ def test_bad_continuation_requests(dumbbell_problem):
     with pytest.raises(ProblemError, match="in amperes"):
         flex = tetherocp.load_problem(PROBLEMS / "flexible_n8_fig9.toml")
         continue_orbit(flex, "current.mean_eps", 1.0)
+
+
+def test_a_dumbbell_current_in_amperes_continues_from_zero():
+    # p holds ε̄: a key in amperes enters through the law's amperes per ε̄, which does not
+    # depend on the current (a mean of 0 A is a start like any other).
+    text = (PROBLEMS / "dumbbell_i45_eps1.5.toml").read_text(encoding="utf-8")
+    text = text.replace("mean_eps = 1.5", "mean_A = 0.0")
+    problem = tetherocp.parse_problem(text)
+    assert parameter_index(problem, "current.mean_A") == (
+        0, pytest.approx(1.0 / problem.current.amperes_per_unit, rel=1e-15))
+    assert problem.with_value("current.mean_A", 2.0).current.mean == pytest.approx(
+        2.0 * parameter_index(problem, "current.mean_A")[1], rel=1e-15)
+    with pytest.raises(ProblemError, match="gives its current in amperes"):
+        parameter_index(problem, "current.mean_eps")
 
 
 def test_cli_continue_show_plot(tmp_path, capsys):

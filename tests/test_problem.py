@@ -82,6 +82,26 @@ def test_dumbbell_current_in_amperes_is_converted():
     assert p.current.amplitude == pytest.approx(1.0 * scale, rel=1e-15)
 
 
+def test_the_law_knows_its_file_unit_and_amperes_per_unit():
+    # I = ε̄ μ (m_s + m_t/3) / (f_e μ_m): the inverse of the file's conversion, whichever
+    # unit the file uses; the flexible tether's law is in amperes.
+    dumbbell = _edit(GOOD, 'model = "flexible"\nsegments = 4', 'model = "dumbbell"')
+    amperes = 3.986004418e14 * (200.0 + 10.0 / 3) / (0.5 * 8.0e15)
+    in_amperes = parse_problem(dumbbell).current
+    assert (in_amperes.unit, in_amperes.file_unit) == ("eps", "A")
+    assert in_amperes.amperes_per_unit == pytest.approx(amperes, rel=1e-15)
+    assert in_amperes.file_units_per_unit == in_amperes.amperes_per_unit
+    assert in_amperes.mean * in_amperes.amperes_per_unit == pytest.approx(5.0, rel=1e-15)
+    in_eps = parse_problem(_edit(dumbbell, "mean_A = 5.0\namplitude_A = 1.0",
+                                 "mean_eps = 1.5\namplitude_eps = 0.5")).current
+    assert (in_eps.unit, in_eps.file_unit, in_eps.file_units_per_unit) == ("eps", "eps", 1.0)
+    assert in_eps.amperes_per_unit == in_amperes.amperes_per_unit
+    flexible = parse_problem(GOOD).current
+    assert (flexible.unit, flexible.file_unit, flexible.amperes_per_unit) == ("A", "A", 1.0)
+    # A law built by hand is in its own unit.
+    assert tetherocp.CurrentLaw(1.0, 0.0, 2, "eps").file_unit == "eps"
+
+
 def test_with_value_revalidates_and_regenerates_text():
     p = parse_problem(GOOD, source="x.toml")
     q = p.with_value("current.mean_A", 2.5)

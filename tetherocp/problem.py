@@ -215,6 +215,14 @@ class CurrentLaw:
         The ``fourier`` law's a_1 … a_K and b_1 … b_K (same length, in the law's unit), added
         to ``mean`` (a_0); empty for the constant and harmonic laws. A fourier law has
         ``amplitude`` 0.
+    file_unit : str
+        The unit the problem file's ``[current]`` table gives the current in: ``"A"`` or
+        ``"eps"``; by default ``unit``. A dumbbell law given in amperes has unit ``"eps"``
+        and file unit ``"A"``.
+    amperes_per_unit : float
+        I / u, A per unit of the law: 1 for a law in amperes, the dumbbell's
+        μ (m_s + m_t/3) / (f_e μ_m) for ε̄. Not part of the law's identity (it follows from
+        the problem's parameters).
     """
 
     mean: float
@@ -224,6 +232,24 @@ class CurrentLaw:
     limits: tuple[float, float] = field(default=(0.0, math.inf), compare=False)
     cos: tuple[float, ...] = ()
     sin: tuple[float, ...] = ()
+    file_unit: str = field(default="", compare=False)
+    amperes_per_unit: float = field(default=1.0, compare=False)
+
+    def __post_init__(self) -> None:
+        if not self.file_unit:
+            object.__setattr__(self, "file_unit", self.unit)
+
+    @property
+    def file_units_per_unit(self) -> float:
+        """The file unit's value of one unit of the law.
+
+        Returns
+        -------
+        float
+            ``amperes_per_unit`` (A per unit) when the file gives amperes, else 1: a
+            value in the law's unit times this is the value a ``[current]`` table writes.
+        """
+        return self.amperes_per_unit if self.file_unit == "A" else 1.0
 
     @property
     def is_fourier(self) -> bool:
@@ -441,8 +467,7 @@ def _from_data(data: dict, text: str, source: str) -> Problem:
     optimize = None
     if "optimize" in data:
         optimize = _table(source, data, "optimize")
-        _check_optimize(source, kind, optimize, law,
-                        "eps" if any(k.endswith("_eps") for k in current) else "A")
+        _check_optimize(source, kind, optimize, law)
     # Derived numbers must be finite too: each key can be in range while the dimensionless
     # current (a ratio of them) overflows.
     for what, v in (("the orbital rate", params.omega_rad_s), ("the mean current", law.mean),
@@ -516,6 +541,13 @@ def _current_law(source: str, kind: str, current: dict, params: TetherParameters
     if not limits[0] < limits[1]:
         raise ProblemError(f"{source}: [current] min_{unit} = {limits[0]!r} must be below "
                            f"max_{unit} = {limits[1]!r}")
+    amperes = 1.0
+    if kind == "dumbbell":
+        # I = ε̄ μ (m_s + m_t/3) / (f_e μ_m), the inverse of the conversion below. Each is
+        # evaluated in its own order, as they always were: the law and the amperes derived
+        # from it keep their last bits.
+        amperes = (params.mu_m3_s2 * (params.subsatellite_mass_kg + params.tether_mass_kg / 3)
+                   / (current["current_factor"] * params.dipole_T_m3))
     if kind == "dumbbell" and unit == "A":
         # ε̄ = f_e I μ_m / (μ (m_s + m_t/3)): the rod's inertia, not the tension mass.
         scale = (
@@ -525,16 +557,19 @@ def _current_law(source: str, kind: str, current: dict, params: TetherParameters
         )
         return CurrentLaw(mean * scale, amplitude * scale, current["harmonic"], "eps",
                           (limits[0] * scale, limits[1] * scale),
-                          tuple(c * scale for c in cos), tuple(c * scale for c in sin))
-    return CurrentLaw(mean, amplitude, current["harmonic"], unit, limits, tuple(cos), tuple(sin))
+                          tuple(c * scale for c in cos), tuple(c * scale for c in sin),
+                          file_unit="A", amperes_per_unit=amperes)
+    return CurrentLaw(mean, amplitude, current["harmonic"], unit, limits, tuple(cos), tuple(sin),
+                      file_unit=unit, amperes_per_unit=amperes)
 
 
-def _check_optimize(source: str, kind: str, opt: dict, law: CurrentLaw, file_unit: str) -> None:
+def _check_optimize(source: str, kind: str, opt: dict, law: CurrentLaw) -> None:
     """Cross-key checks of a validated ``[optimize]`` table.
 
-    ``file_unit`` is the unit the ``[current]`` table gave its current in (``"A"`` or
-    ``"eps"``); the mean-current budgets must use the same one.
+    The mean-current budgets must be in the unit the ``[current]`` table gave its current
+    in (the law's ``file_unit``).
     """
+    file_unit = law.file_unit
     other = "eps" if file_unit == "A" else "A"
     for key in opt:
         if key.endswith(f"_{other}"):

@@ -100,26 +100,33 @@ def parameter_index(problem: Problem, key: str) -> tuple[int, float]:
     key : str
         ``current.mean_A``, ``current.amplitude_A``, ``current.mean_eps``,
         ``current.amplitude_eps``, ``orbit.inclination_deg`` or ``orbit.perigee_deg``.
+
+    Returns
+    -------
+    index : int
+        The entry of p (:data:`PARAMETERS`).
+    factor : float
+        p's value per unit of the key: 1, or the dumbbell's ε̄ per ampere for a current in
+        amperes.
+
+    Raises
+    ------
+    ProblemError
+        For a key that is not a continuation parameter, or a current in the unit the
+        problem file does not use.
     """
     if key in ("orbit.inclination_deg", "orbit.perigee_deg"):
         return PARAMETERS.index(key.split(".")[1]), 1.0
     table, _, name = key.partition(".")
     if table == "current" and name in ("mean_A", "amplitude_A", "mean_eps", "amplitude_eps"):
         slot, unit = name.split("_")
+        law = problem.current
         if problem.kind == "flexible" and unit == "eps":
             raise ProblemError(f"{key}: the flexible model's current is in amperes (use _A)")
-        factor = 1.0
-        if problem.kind == "dumbbell" and unit == "A":
-            # Same conversion as the problem file's: ε̄ per ampere.
-            data = problem.data["current"]
-            if "mean_A" not in data:
-                raise ProblemError(f"{key}: this dumbbell problem gives its current as eps")
-            factor = problem.current.mean / data["mean_A"] if data["mean_A"] else None
-            if factor is None:
-                raise ProblemError(f"{key}: cannot infer the eps-per-ampere factor (mean_A = 0)")
-        if problem.kind == "dumbbell" and unit == "eps" and "mean_A" in problem.data["current"]:
-            raise ProblemError(f"{key}: this dumbbell problem gives its current in amperes")
-        return PARAMETERS.index(slot), factor
+        if unit != law.file_unit:
+            words = {"A": "in amperes", "eps": "as eps"}[law.file_unit]
+            raise ProblemError(f"{key}: this dumbbell problem gives its current {words}")
+        return PARAMETERS.index(slot), 1.0 / law.file_units_per_unit
     allowed = ("current.mean_A, current.amplitude_A, current.mean_eps, current.amplitude_eps, "
                "orbit.inclination_deg, orbit.perigee_deg")
     raise ProblemError(f"cannot continue in {key!r}; continuation parameters: {allowed}")

@@ -157,13 +157,9 @@ def amperes_per_unit(problem: Problem) -> float:
     Returns
     -------
     float
-        I / u, A.
+        I / u, A (:attr:`tetherocp.problem.CurrentLaw.amperes_per_unit`).
     """
-    if problem.kind == "flexible":
-        return 1.0
-    p = problem.params
-    f_e = problem.data["current"]["current_factor"]
-    return p.mu_m3_s2 * (p.subsatellite_mass_kg + p.tether_mass_kg / 3) / (f_e * p.dipole_T_m3)
+    return problem.current.amperes_per_unit
 
 
 def _force_expression(problem: Problem, x, nu, u):
@@ -332,16 +328,14 @@ def _settings(problem: Problem, nodes: int | None, terms=None, ipopt=None) -> _S
     if opt is None:
         raise ProblemError(f"{problem.source}: no [optimize] table; 'tetherocp optimize' needs "
                            "one (see problems/optimize_*.toml)")
-    # Budgets are given in the unit of [current]; the dumbbell's amperes become ε̄.
-    to_u = 1.0
-    if problem.kind == "dumbbell" and "mean_A" in problem.data["current"]:
-        to_u = 1.0 / amperes_per_unit(problem)
+    # Budgets are given in the unit of [current] (the problem refuses the other one); the
+    # dumbbell's amperes become ε̄.
+    law = problem.current
+    to_u = 1.0 / law.file_units_per_unit
 
     def budget(stem):
-        for unit, factor in (("A", to_u if problem.kind == "dumbbell" else 1.0), ("eps", 1.0)):
-            if f"{stem}_{unit}" in opt:
-                return opt[f"{stem}_{unit}"] * factor
-        return None
+        key = f"{stem}_{law.file_unit}"
+        return opt[key] * to_u if key in opt else None
 
     def angle(key):
         return math.radians(opt[key]) if key in opt else None
@@ -968,10 +962,7 @@ def _law_problem(problem: Problem, tr: _Transcription, c: np.ndarray, u_nodes: n
         k = series.harmonics
     data = copy.deepcopy(problem.data)
     current = data["current"]
-    unit = "eps" if any(key.endswith("_eps") for key in current) else "A"
-    factor = 1.0
-    if problem.kind == "dumbbell" and unit == "A":
-        factor = amperes_per_unit(problem)
+    unit, factor = problem.current.file_unit, problem.current.file_units_per_unit
     table = {"law": "fourier", f"mean_{unit}": float(a0 * factor),
              f"cos_{unit}": [float(v * factor) for v in a],
              f"sin_{unit}": [float(v * factor) for v in b]}
