@@ -114,6 +114,33 @@ def test_with_value_revalidates_and_regenerates_text():
         p.with_value("orbit.colour", 1.0)
 
 
+def test_problem_holds_its_validated_tables():
+    from tetherocp.problem import CurrentSettings, TetherSettings, to_toml
+
+    p = parse_problem(GOOD)
+    assert isinstance(p.settings.tether, TetherSettings) and p.settings.tether.segments == 4
+    assert isinstance(p.settings["current"], CurrentSettings)
+    assert p.settings.current.mean_A == 5.0 and p.value("current.mean_A") == 5.0
+    # defaults filled in, keys without a value absent
+    assert p.value("orbit.perigee_deg") == 0.0 and "mean_eps" not in p.settings.current
+    assert p.optimize is None and "optimize" not in p.settings.tables()
+    # the tables written out and read back are the same tables
+    again = parse_problem(to_toml(p.settings.to_data()))
+    assert again.settings == p.settings and again.current == p.current
+
+
+def test_with_values_validates_the_keys_together():
+    text = GOOD + "max_A = 8.0\n\n[optimize]\nobjective = 'drag'\n"
+    p = parse_problem(text)
+    # libration needs min_drag_N: one key at a time the first change is refused
+    with pytest.raises(ProblemError, match="min_drag_N is required"):
+        p.with_value("optimize.objective", "libration")
+    q = p.with_values({"optimize.objective": "libration", "optimize.min_drag_N": 0.01})
+    assert (q.optimize.objective, q.optimize.min_drag_N) == ("libration", 0.01)
+    assert q.text == p.with_values([("optimize.min_drag_N", 0.01),
+                                    ("optimize.objective", "libration")]).text
+
+
 BAD_CASES = [
     ("missing key", _edit(GOOD, "length_m = 10000.0\n", ""), r"missing key \[tether\] length_m"),
     ("missing table", _edit(GOOD, "[orbit]\nradius_m = 6870e3\ninclination_deg = 45.0\n", ""),

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -299,6 +300,66 @@ class CurrentLaw:
 
 
 @dataclass(frozen=True)
+class ProblemSettings:
+    """The validated tables of a problem file, every key with its value or its default.
+
+    Attributes
+    ----------
+    tether : TetherSettings
+        ``[tether]``.
+    orbit : OrbitSettings
+        ``[orbit]``.
+    current : CurrentSettings
+        ``[current]``; its ``harmonic`` is None for a ``fourier`` law, which has no such
+        key.
+    optimize : OptimizeSettings or None
+        ``[optimize]``, None for a problem without one.
+    top_level : tuple of (str, str)
+        The file's top-level keys (``name``, ``description``) with their values, in the
+        file's order.
+    """
+
+    tether: TetherSettings
+    orbit: OrbitSettings
+    current: CurrentSettings
+    optimize: OptimizeSettings | None = None
+    top_level: tuple[tuple[str, str], ...] = ()
+
+    def __getitem__(self, table: str) -> Table:
+        tables = self.tables()
+        if table not in tables:
+            raise KeyError(table)
+        return tables[table]
+
+    def tables(self) -> dict[str, Table]:
+        """The tables the problem has.
+
+        Returns
+        -------
+        dict of str to Table
+            ``tether``, ``orbit``, ``current`` and, if given, ``optimize``, in that order.
+        """
+        tables = {"tether": self.tether, "orbit": self.orbit, "current": self.current}
+        if self.optimize is not None:
+            tables["optimize"] = self.optimize
+        return tables
+
+    def to_data(self) -> dict:
+        """The problem as a TOML document of plain values (what :func:`to_toml` writes).
+
+        Returns
+        -------
+        dict
+            The top-level keys, then every table as a dict of the keys that have a value
+            (defaults included), in declaration order; a fresh copy the caller may change.
+        """
+        data: dict[str, Any] = dict(self.top_level)
+        for name, table in self.tables().items():
+            data[name] = copy.deepcopy(dict(table))
+        return data
+
+
+@dataclass(frozen=True)
 class Problem:
     """A validated, immutable problem.
 
@@ -315,8 +376,12 @@ class Problem:
     text : str
         The problem as TOML text (the file's text, or a regenerated one after
         :meth:`with_value`), stored with every result.
+    settings : ProblemSettings
+        The validated tables the problem was made from.
     source : str
         Where the problem came from (a path, or ``"<string>"``).
+    description : str
+        The file's description line.
     """
 
     name: str
@@ -324,14 +389,14 @@ class Problem:
     params: TetherParameters
     current: CurrentLaw
     text: str = field(repr=False)
+    settings: ProblemSettings = field(repr=False, compare=False)
     source: str = "<string>"
     description: str = ""
-    data: dict = field(repr=False, compare=False, default_factory=dict)
 
     @property
-    def optimize(self) -> dict | None:
+    def optimize(self) -> OptimizeSettings | None:
         """The validated ``[optimize]`` table (defaults filled in), or None without one."""
-        return self.data.get("optimize")
+        return self.settings.optimize
 
     @cached_property
     def model(self) -> TetherModel:
@@ -339,10 +404,26 @@ class Problem:
         return build_model(self.params, self.kind)
 
     def value(self, key: str) -> Any:
-        """A validated value by dotted key, e.g. ``"current.mean_A"``."""
+        """A validated value by dotted key.
+
+        Parameters
+        ----------
+        key : str
+            ``"table.key"``, e.g. ``"current.mean_A"``.
+
+        Returns
+        -------
+        object
+            The value (a default where the file gives none), in the key's unit.
+
+        Raises
+        ------
+        ProblemError
+            If the problem has no such key or the key has no value.
+        """
         table, _, name = key.partition(".")
         try:
-            return self.data[table][name]
+            return self.settings[table][name]
         except KeyError:
             raise ProblemError(f"{self.source}: no key {key!r} in this problem") from None
 
@@ -355,12 +436,45 @@ class Problem:
             ``"table.key"``, e.g. ``"current.mean_A"`` or ``"orbit.inclination_deg"``.
         value : Any
             The new value.
+
+        Returns
+        -------
+        Problem
+            Validated like a file, its :attr:`text` regenerated with the change.
+
+        Raises
+        ------
+        ProblemError
+            For an unknown key, or a value the problem does not allow.
         """
-        table, _, name = key.partition(".")
-        if table not in _ALL_TABLES or name not in _ALL_TABLES[table].keys_declared():
-            raise unknown_key(key, _ALL_TABLES, "problem parameter")
-        data = copy.deepcopy(self.data)
-        data.setdefault(table, {})[name] = value
+        return self.with_values({key: value})
+
+    def with_values(self, items) -> Problem:
+        """A copy of the problem with several dotted keys changed, validated once.
+
+        Parameters
+        ----------
+        items : mapping or iterable of (str, object)
+            ``{"optimize.theta_max_deg": 10.0, "optimize.phi_max_deg": 10.0}``; the keys
+            as for :meth:`with_value`. They are validated together, so keys that need each
+            other (``objective = "libration"`` and ``min_drag_N``) may change at once.
+
+        Returns
+        -------
+        Problem
+            Validated like a file, its :attr:`text` regenerated with the changes.
+
+        Raises
+        ------
+        ProblemError
+            For an unknown key, or values the problem does not allow.
+        """
+        data = self.settings.to_data()
+        for key, value in (items.items() if isinstance(items, Mapping) else items):
+            table, _, name = key.partition(".")
+            if table not in _ALL_TABLES or name not in _ALL_TABLES[table].keys_declared():
+                raise unknown_key(key, _ALL_TABLES, "problem parameter")
+            data.setdefault(table, {})[name] = value
         if self.name:
             data["name"] = self.name
         return _from_data(data, to_toml(data), self.source)
@@ -420,10 +534,10 @@ def parse_problem(text: str, source: str = "<string>") -> Problem:
     return _from_data(parse_toml(text, source), text, source)
 
 
-def _table(source: str, data: dict, name: str) -> dict:
-    """One validated table as a plain dict of the keys that have values."""
-    return dict(parse_table(_ALL_TABLES[name], data.get(name), source, name,
-                            missing_ok=name in _OPTIONAL_TABLES))
+def _table(source: str, data: dict, name: str) -> Table:
+    """One validated table (an optional one that the file leaves out: its defaults)."""
+    return parse_table(_ALL_TABLES[name], data.get(name), source, name,
+                       missing_ok=name in _OPTIONAL_TABLES)
 
 
 def _from_data(data: dict, text: str, source: str) -> Problem:
@@ -444,24 +558,24 @@ def _from_data(data: dict, text: str, source: str) -> Problem:
     orbit = _table(source, data, "orbit")
     current = _table(source, data, "current")
 
-    kind = tether["model"]
-    if kind == "flexible" and "segments" not in tether:
+    kind = tether.model
+    if kind == "flexible" and tether.segments is None:
         raise ProblemError(f"{source}: missing key [tether] segments (flexible model)")
-    if kind == "dumbbell" and tether.get("segments", 1) != 1:
+    if kind == "dumbbell" and tether.segments not in (None, 1):
         raise ProblemError(
-            f"{source}: [tether] segments = {tether['segments']!r} is not allowed for the "
+            f"{source}: [tether] segments = {tether.segments!r} is not allowed for the "
             "dumbbell; expected 1 or no key"
         )
     params = TetherParameters(
-        length_m=tether["length_m"],
-        subsatellite_mass_kg=tether["subsatellite_mass_kg"],
-        tether_mass_kg=tether["tether_mass_kg"],
-        radius_m=orbit["radius_m"],
-        inclination_deg=orbit["inclination_deg"],
-        perigee_deg=orbit["perigee_deg"],
-        segments=tether.get("segments", 1),
-        mu_m3_s2=orbit["mu_m3_s2"],
-        dipole_T_m3=orbit["dipole_T_m3"],
+        length_m=tether.length_m,
+        subsatellite_mass_kg=tether.subsatellite_mass_kg,
+        tether_mass_kg=tether.tether_mass_kg,
+        radius_m=orbit.radius_m,
+        inclination_deg=orbit.inclination_deg,
+        perigee_deg=orbit.perigee_deg,
+        segments=tether.segments or 1,
+        mu_m3_s2=orbit.mu_m3_s2,
+        dipole_T_m3=orbit.dipole_T_m3,
     )
     law = _current_law(source, kind, current, params, data["current"])
     optimize = None
@@ -475,25 +589,25 @@ def _from_data(data: dict, text: str, source: str) -> Problem:
         if not math.isfinite(v):
             raise ProblemError(f"{source}: {what} derived from these values is {v!r}; "
                                "expected a finite number (check [current] and [orbit])")
-    validated = {k: v for k, v in data.items() if k in _TOP}
-    if current["law"] == "fourier":
-        current = {k: v for k, v in current.items() if k != "harmonic"}  # not part of the law
-    validated.update(tether=tether, orbit=orbit, current=current)
-    if optimize is not None:
-        validated["optimize"] = optimize
+    if current.law == "fourier":
+        current = replace(current, harmonic=None)  # not part of the law
+    settings = ProblemSettings(
+        tether=tether, orbit=orbit, current=current, optimize=optimize,
+        top_level=tuple((k, v) for k, v in data.items() if k in _TOP),
+    )
     return Problem(
         name=data.get("name", ""),
         kind=kind,
         params=params,
         current=law,
         text=text,
+        settings=settings,
         source=source,
         description=data.get("description", ""),
-        data=validated,
     )
 
 
-def _current_law(source: str, kind: str, current: dict, params: TetherParameters,
+def _current_law(source: str, kind: str, current: CurrentSettings, params: TetherParameters,
                  raw: dict) -> CurrentLaw:
     amps = [k for k in ("mean_A", "amplitude_A", "cos_A", "sin_A") if k in current]
     epss = [k for k in ("mean_eps", "amplitude_eps", "cos_eps", "sin_eps") if k in current]
@@ -563,7 +677,7 @@ def _current_law(source: str, kind: str, current: dict, params: TetherParameters
                       file_unit=unit, amperes_per_unit=amperes)
 
 
-def _check_optimize(source: str, kind: str, opt: dict, law: CurrentLaw) -> None:
+def _check_optimize(source: str, kind: str, opt: OptimizeSettings, law: CurrentLaw) -> None:
     """Cross-key checks of a validated ``[optimize]`` table.
 
     The mean-current budgets must be in the unit the ``[current]`` table gave its current

@@ -95,7 +95,6 @@ of the whole NLP (tested), which cost about two thirds of the n = 8 optimum's ti
 
 from __future__ import annotations
 
-import copy
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -673,7 +672,7 @@ _CACHE_SIZE = 2
 
 def _transcription(problem: Problem, settings: _Settings) -> _Transcription:
     """The NLP for this problem's structure, built once; its bounds set from ``settings``."""
-    data = copy.deepcopy(problem.data)
+    data = problem.settings.to_data()
     opt = data.get("optimize", {})
     for key in _BOUND_KEYS:
         if key in opt:
@@ -960,7 +959,7 @@ def _law_problem(problem: Problem, tr: _Transcription, c: np.ndarray, u_nodes: n
         series = FourierSeries.fit(vals, harmonics=k, rtol=0.0)
         a0, a, b = series.a[0], series.a[1:], series.b[1:]
         k = series.harmonics
-    data = copy.deepcopy(problem.data)
+    data = problem.settings.to_data()
     current = data["current"]
     unit, factor = problem.current.file_unit, problem.current.file_units_per_unit
     table = {"law": "fourier", f"mean_{unit}": float(a0 * factor),
@@ -1151,7 +1150,7 @@ def with_bounds(problem: Problem, **keys) -> Problem:
     Problem
         Parsed again from its TOML text, so every value is checked like a file's.
     """
-    data = copy.deepcopy(problem.data)
+    data = problem.settings.to_data()
     data.setdefault("optimize", {}).update(keys)
     out = parse_problem(to_toml(data), source=problem.source)
     return replace(out, name=problem.name)
