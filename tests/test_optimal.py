@@ -337,6 +337,20 @@ def test_paper_family_optimum_matches_a_brute_force_grid_and_free_form_is_no_wor
     assert -mean_force(free) >= -mean_force(family) - 1e-9 * best
 
 
+def test_nlp_cache_key_is_the_structure_of_the_typed_settings():
+    # A bound's value enters only lbg/ubg; whether it is there, and every other key, is
+    # the NLP's structure.
+    import tetherocp.periodic.optimal as optimal
+
+    problem = tetherocp.parse_problem(_dumbbell('objective = "drag"\ntheta_max_deg = 25.0'))
+    key = optimal._structure(problem)
+    hash(key)
+    assert optimal._structure(optimal.with_bounds(problem, theta_max_deg=15.0)) == key
+    assert optimal._structure(optimal.with_bounds(problem, phi_max_deg=15.0)) != key
+    assert optimal._structure(optimal.with_bounds(problem, harmonics=2)) != key
+    assert optimal._structure(problem.with_value("orbit.inclination_deg", 30.0)) != key
+
+
 @pytest.mark.slow
 def test_nlp_reused_across_bounds_gives_what_a_fresh_build_gives():
     # Only lbg/ubg change with a bound's value: the cached NLP must solve the new bound,
@@ -395,7 +409,7 @@ def test_assembled_hessian_is_casadis_ad_hessian(table, current):
         problem = tetherocp.parse_problem(text + "[optimize]\n" + table + "\n")
     else:
         problem = tetherocp.parse_problem(_dumbbell(table))
-    tr = optimal._Transcription(problem, optimal._settings(problem, None))
+    tr = optimal._Transcription(problem, optimal._nodes(problem, None), None, ())
     reference = ca.nlpsol("ad", "ipopt", tr.nlp, {}).get_function("nlp_hess_l")
     assembled = tr.solver.get_function("nlp_hess_l")
     rng = np.random.default_rng(7)

@@ -237,6 +237,17 @@ class Table(Mapping):
         """Every key the table accepts, in declaration order."""
         return tuple(f.name for f in dataclasses.fields(cls))
 
+    def frozen_items(self) -> tuple[tuple[str, Any], ...]:
+        """Every declared key with its value, hashable: a cache key of the table.
+
+        Returns
+        -------
+        tuple of (str, object)
+            In declaration order; None for a key without a value, a list as a tuple.
+        """
+        return tuple((k, tuple(v) if isinstance(v, list) else v)
+                     for k, v in ((k, getattr(self, k)) for k in self.keys_declared()))
+
 
 def _kind(cls: type, name: str) -> type:
     """The value type of a field: ``float`` for ``float | None``, ``list`` for

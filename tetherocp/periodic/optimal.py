@@ -119,7 +119,7 @@ from tetherocp.periodic.orbit import (
     load,
     orbit_file,
 )
-from tetherocp.problem import Problem, ProblemError, parse_problem, to_toml
+from tetherocp.problem import OptimizeSettings, Problem, ProblemError, parse_problem, to_toml
 
 __all__ = ["OptimalOrbit", "OptimizeError", "Optimum", "along_track_force", "amperes_per_unit",
            "bound_continuation", "load_optimum", "mean_force", "optimize", "with_bounds"]
@@ -287,25 +287,23 @@ class OptimalOrbit(PeriodicOrbit):
 
 
 # --------------------------------------------------------------------------- settings
-@dataclass(frozen=True)
-class _Settings:
-    objective: str
-    parametrization: str
-    harmonics: int
-    nodes: int
-    segments: int
-    u_min: float
-    u_max: float
-    theta_max: float | None  # rad
-    phi_max: float | None
-    deflection_max_m: float | None
-    mean_max: float | None  # control unit
-    mean_eq: float | None
-    min_drag_N: float | None
-    tol: float
-    max_iter: int
-    terms: tuple[int, ...] | None = None  # columns of the full Fourier basis kept, 0 first
-    ipopt: tuple = ()  # (option, value) pairs over IPOPT_OPTIONS
+def _optimize_table(problem: Problem) -> OptimizeSettings:
+    """The problem's ``[optimize]`` table; a problem without one cannot be optimised."""
+    if problem.optimize is None:
+        raise ProblemError(f"{problem.source}: no [optimize] table; 'tetherocp optimize' needs "
+                           "one (see problems/optimize_*.toml)")
+    return problem.optimize
+
+
+def _nodes(problem: Problem, nodes: int | None) -> int:
+    """N: ``nodes``, else the table's; a multiple of its segments, at least 2 per segment."""
+    opt = _optimize_table(problem)
+    n, segments = int(nodes or opt.nodes), opt.segments
+    if n % segments or n // segments < 2:
+        raise ProblemError(f"{problem.source}: nodes = {n} is not allowed with [optimize] "
+                           f"segments = {segments}; expected a multiple of segments, at "
+                           "least 2 per segment")
+    return n
 
 
 def _terms(terms, harmonics: int) -> tuple[int, ...] | None:
@@ -322,65 +320,71 @@ def _terms(terms, harmonics: int) -> tuple[int, ...] | None:
     return tuple(sorted(set(cols)))
 
 
-def _settings(problem: Problem, nodes: int | None, terms=None, ipopt=None) -> _Settings:
-    opt = problem.optimize
-    if opt is None:
-        raise ProblemError(f"{problem.source}: no [optimize] table; 'tetherocp optimize' needs "
-                           "one (see problems/optimize_*.toml)")
-    # Budgets are given in the unit of [current] (the problem refuses the other one); the
-    # dumbbell's amperes become ε̄.
-    law = problem.current
-    to_u = 1.0 / law.file_units_per_unit
-
-    def budget(stem):
-        key = f"{stem}_{law.file_unit}"
-        return opt[key] * to_u if key in opt else None
-
-    def angle(key):
-        return math.radians(opt[key]) if key in opt else None
-
-    lo, hi = problem.current.limits
-    n, segments = int(nodes or opt["nodes"]), int(opt["segments"])
-    if n % segments or n // segments < 2:
-        raise ProblemError(f"{problem.source}: nodes = {n} is not allowed with [optimize] "
-                           f"segments = {segments}; expected a multiple of segments, at "
-                           "least 2 per segment")
-    return _Settings(
-        objective=opt["objective"], parametrization=opt["parametrization"],
-        harmonics=opt["harmonics"], nodes=n, segments=segments, u_min=lo, u_max=hi,
-        theta_max=angle("theta_max_deg"), phi_max=angle("phi_max_deg"),
-        deflection_max_m=opt.get("midpoint_deflection_max_m"),
-        mean_max=budget("mean_current_max"), mean_eq=budget("mean_current"),
-        min_drag_N=opt.get("min_drag_N"), tol=opt["tol"], max_iter=opt["max_iter"],
-        terms=_terms(terms, opt["harmonics"]) if opt["parametrization"] == "fourier"
-        else _no_terms(terms), ipopt=tuple(sorted((ipopt or {}).items())),
-    )
-
-
 def _no_terms(terms):
     if terms is not None:
         raise ValueError("terms restrict a Fourier law: they need parametrization = 'fourier'")
     return None
 
 
-def _check_consistent(problem: Problem, s: _Settings) -> None:
+def _budget(problem: Problem, stem: str) -> float | None:
+    """The ``[optimize]`` mean-current budget ``stem`` in the law's unit, or None.
+
+    The table gives it in the unit of ``[current]`` (the problem refuses the other one):
+    the dumbbell's amperes become ε̄.
+    """
+    law = problem.current
+    value = getattr(problem.optimize, f"{stem}_{law.file_unit}")
+    return None if value is None else value * (1.0 / law.file_units_per_unit)
+
+
+def _group_bounds(problem: Problem) -> dict[str, tuple[float, float]]:
+    """(lower, upper) of every constraint group the problem may have, in the group's unit.
+
+    Angles in rad, currents and budgets in the law's unit, the midpoint deflection squared
+    (m²), the drag in N; the amplitude groups hold the epigraph s of the libration
+    objective.
+    """
+    opt = problem.optimize
+    mean_eq = _budget(problem, "mean_current")
+    bounds = {
+        "dynamics": (0.0, 0.0),
+        "current_limits": problem.current.limits,
+        "mean_current_max": (-np.inf, _budget(problem, "mean_current_max")),
+        "mean_current": (mean_eq, mean_eq),
+        "min_drag": (opt.min_drag_N, np.inf),
+        "amplitude_theta_upper": (-np.inf, 0.0),
+        "amplitude_theta_lower": (0.0, np.inf),
+        "amplitude_phi_upper": (-np.inf, 0.0),
+        "amplitude_phi_lower": (0.0, np.inf),
+    }
+    for group, deg in (("theta_max", opt.theta_max_deg), ("phi_max", opt.phi_max_deg)):
+        if deg is not None:
+            bounds[group] = (-math.radians(deg), math.radians(deg))
+    if opt.midpoint_deflection_max_m is not None:
+        bounds["midpoint_deflection_max"] = (0.0, opt.midpoint_deflection_max_m ** 2)
+    return bounds
+
+
+def _check_consistent(problem: Problem) -> None:
     """Contradictions visible without solving: they exit 1 like an infeasible NLP."""
     unit = "A" if problem.kind == "flexible" else "eps"
-    for what, value in (("mean current", s.mean_eq), ("mean-current budget", s.mean_max)):
+    u_min, u_max = problem.current.limits
+    for what, value in (("mean current", _budget(problem, "mean_current")),
+                        ("mean-current budget", _budget(problem, "mean_current_max"))):
         if value is None:
             continue
-        if value > s.u_max * (1 + 1e-12) or (what == "mean current" and value < s.u_min):
+        if value > u_max * (1 + 1e-12) or (what == "mean current" and value < u_min):
             raise OptimizeError(
                 f"{problem.name}: infeasible: the {what} {value:.6g} {unit} is outside the "
-                f"current limits [{s.u_min:.6g}, {s.u_max:.6g}] {unit} (constraint "
+                f"current limits [{u_min:.6g}, {u_max:.6g}] {unit} (constraint "
                 f"'{'mean_current' if what == 'mean current' else 'mean_current_max'}' with "
                 "'current_limits')")
 
 
 # --------------------------------------------------------------------------- the NLP
-def _basis(settings: _Settings, nu: np.ndarray) -> np.ndarray:
+def _basis(harmonics: int, nu: np.ndarray) -> np.ndarray:
     """Values of the current's basis functions at ``nu``: shape (len(nu), n_c)."""
-    k = np.arange(1, settings.harmonics + 1)
+    k = np.arange(1, harmonics + 1)
     return np.hstack([np.ones((nu.size, 1)), np.cos(np.outer(nu, k)), np.sin(np.outer(nu, k))])
 
 
@@ -431,25 +435,39 @@ class _Iterations(ca.Callback):
             f = float(arg[ca.nlpsol_out().index("f")])
             g = np.asarray(arg[ca.nlpsol_out().index("g")]).ravel()
             excess = np.maximum(tr.lbg - g, 0.0) + np.maximum(g - tr.ubg, 0.0)
-            if tr.s.objective == "libration":
+            if tr.opt.objective == "libration":
                 what = f"amplitude {math.degrees(f):.5g} deg"
             else:  # the objective is -F_y (drag) or F_y (thrust) over force_ref
-                what = f"{tr.s.objective} {-f * tr.force_ref:.6g} N"
+                what = f"{tr.opt.objective} {-f * tr.force_ref:.6g} N"
             self.task.update(1, note=f"{what}, constraint violation "
                              f"{float(np.max(excess, initial=0.0)):.1e}")
         return [0]
 
 
 class _Transcription:
-    """The NLP of one problem and node count (built once, solved from any start)."""
+    """The NLP of one problem and node count (built once, solved from any start).
 
-    def __init__(self, problem: Problem, settings: _Settings):
-        self.problem, self.s = problem, settings
+    Parameters
+    ----------
+    problem : Problem
+        With an ``[optimize]`` table; its bound values may change later (:meth:`rebound`).
+    nodes : int
+        N.
+    terms : tuple of int or None
+        Columns of the full Fourier basis kept (0 first), None for all (:func:`_terms`).
+    ipopt : tuple of (str, object)
+        IPOPT options over :data:`IPOPT_OPTIONS` and the table's tol and max_iter.
+    """
+
+    def __init__(self, problem: Problem, nodes: int, terms: tuple[int, ...] | None,
+                 ipopt: tuple):
+        self.problem = problem
+        opt = problem.optimize
         model = problem.model
-        nx, n = model.nx, settings.nodes
+        nx, n = model.nx, nodes
         self.nx, self.n = nx, n
         # K segments of degree N/K (K = 1: the global LGL polynomial of the orbit solver).
-        grid = segmented_lgl(n, settings.segments, PERIOD)
+        grid = segmented_lgl(n, opt.segments, PERIOD)
         self.grid = grid
         self.nu = grid.nu
         h = grid.scale  # dν/dτ
@@ -458,10 +476,10 @@ class _Transcription:
         # Quadrature of a periodic function on nodes 1..N: node 0's weight joins node N's.
         self.mean_weights = grid.mean_weights()
         nu_k = self.nu[1:]
-        if settings.parametrization == "fourier":
-            basis = _basis(settings, nu_k)
+        if opt.parametrization == "fourier":
+            basis = _basis(opt.harmonics, nu_k)
             # c_full = expand @ c: the law's full coefficient vector from the free ones.
-            cols = settings.terms or tuple(range(basis.shape[1]))
+            cols = terms or tuple(range(basis.shape[1]))
             self.expand = np.eye(basis.shape[1])[:, cols]
             basis = basis[:, cols]
         else:
@@ -469,7 +487,7 @@ class _Transcription:
         self.basis = basis
         nc = basis.shape[1]
         self.nc = nc
-        libration = settings.objective == "libration"
+        libration = opt.objective == "libration"
 
         xs, ns, us = ca.SX.sym("x", nx), ca.SX.sym("nu"), ca.SX.sym("u")
         f = model.rhs(xs, ns, us)
@@ -479,7 +497,7 @@ class _Transcription:
         lib = model.libration(xs)
         force = _force_expression(problem, xs, ns, us)
         outputs = [lib[0], lib[1], force[1]]
-        if settings.deflection_max_m is not None:
+        if opt.midpoint_deflection_max_m is not None:
             r_mid, r_tip = model.midpoint(xs), model.tip(xs)[0]
             # Squared: the distance itself has no derivative at a straight chain (the start
             # from a dumbbell orbit), its square is smooth.
@@ -488,7 +506,7 @@ class _Transcription:
 
         z = ca.MX.sym("X", nx, n)
         c = ca.MX.sym("c", nc)
-        bm = ca.DM(sps.csc_matrix(basis)) if settings.parametrization == "nodes" else ca.DM(basis)
+        bm = ca.DM(sps.csc_matrix(basis)) if opt.parametrization == "nodes" else ca.DM(basis)
         u_row = ca.mtimes(bm, c).T
         nu_row = ca.DM(nu_k).T
         fz, a_map, b_map = f_map(z, nu_row, u_row)
@@ -516,47 +534,43 @@ class _Transcription:
         mean_fy = ca.dot(ca.DM(self.mean_weights), fy)
         mean_u = ca.dot(ca.DM(self.mean_weights), u_nodes)
 
-        groups: list[tuple[str, ca.MX, np.ndarray, np.ndarray]] = []
+        # Which groups exist is the NLP's structure; their bound values are set by rebound.
+        groups: list[tuple[str, ca.MX]] = []
         dyn = ca.vec(g_fun(zmat, c))
-        groups.append(("dynamics", dyn, np.zeros(nx * n), np.zeros(nx * n)))
-        if settings.parametrization == "fourier":
-            groups.append(("current_limits", u_nodes, np.full(n, settings.u_min),
-                           np.full(n, settings.u_max)))
-        if settings.theta_max is not None:
-            groups.append(("theta_max", theta, np.full(n, -settings.theta_max),
-                           np.full(n, settings.theta_max)))
-        if settings.phi_max is not None:
-            groups.append(("phi_max", phi, np.full(n, -settings.phi_max),
-                           np.full(n, settings.phi_max)))
-        if settings.deflection_max_m is not None:
-            groups.append(("midpoint_deflection_max", out[3, :].T, np.zeros(n),
-                           np.full(n, settings.deflection_max_m ** 2)))
-        if settings.mean_max is not None:
-            groups.append(("mean_current_max", mean_u, [-np.inf], [settings.mean_max]))
-        if settings.mean_eq is not None:
-            groups.append(("mean_current", mean_u, [settings.mean_eq], [settings.mean_eq]))
-        if settings.min_drag_N is not None:
-            groups.append(("min_drag", -mean_fy, [settings.min_drag_N], [np.inf]))
+        groups.append(("dynamics", dyn))
+        if opt.parametrization == "fourier":
+            groups.append(("current_limits", u_nodes))
+        if opt.theta_max_deg is not None:
+            groups.append(("theta_max", theta))
+        if opt.phi_max_deg is not None:
+            groups.append(("phi_max", phi))
+        if opt.midpoint_deflection_max_m is not None:
+            groups.append(("midpoint_deflection_max", out[3, :].T))
+        if _budget(problem, "mean_current_max") is not None:
+            groups.append(("mean_current_max", mean_u))
+        if _budget(problem, "mean_current") is not None:
+            groups.append(("mean_current", mean_u))
+        if opt.min_drag_N is not None:
+            groups.append(("min_drag", -mean_fy))
         if libration:
-            groups.append(("amplitude_theta_upper", theta - extra, np.full(n, -np.inf),
-                           np.zeros(n)))
-            groups.append(("amplitude_theta_lower", theta + extra, np.zeros(n),
-                           np.full(n, np.inf)))
-            groups.append(("amplitude_phi_upper", phi - extra, np.full(n, -np.inf), np.zeros(n)))
-            groups.append(("amplitude_phi_lower", phi + extra, np.zeros(n), np.full(n, np.inf)))
-        self.groups = [(name, expr.size1()) for name, expr, _, _ in groups]
-        self.lbg = np.concatenate([np.asarray(lo, float) for _, _, lo, _ in groups])
-        self.ubg = np.concatenate([np.asarray(hi, float) for _, _, _, hi in groups])
-        g_path = ca.vertcat(*[expr for _, expr, _, _ in groups[1:]])
+            groups.append(("amplitude_theta_upper", theta - extra))
+            groups.append(("amplitude_theta_lower", theta + extra))
+            groups.append(("amplitude_phi_upper", phi - extra))
+            groups.append(("amplitude_phi_lower", phi + extra))
+        self.groups = [(name, expr.size1()) for name, expr in groups]
+        rows = sum(size for _, size in self.groups)
+        self.lbg, self.ubg = np.empty(rows), np.empty(rows)
+        self.rebound(problem)
+        g_path = ca.vertcat(*[expr for _, expr in groups[1:]])
 
         # The force objective in units of the vertical tether's force at I_max, so that
         # IPOPT's tolerances mean the same for a 1 A and a 30 A tether.
         p = problem.params
-        self.force_ref = max(settings.u_max * amperes_per_unit(problem) * p.field_scale_T
+        self.force_ref = max(self.limits[1] * amperes_per_unit(problem) * p.field_scale_T
                              * p.length_m, 1e-12)
-        if settings.objective == "drag":
+        if opt.objective == "drag":
             obj = mean_fy / self.force_ref
-        elif settings.objective == "thrust":
+        elif opt.objective == "thrust":
             obj = -mean_fy / self.force_ref
         else:
             obj = extra
@@ -568,8 +582,8 @@ class _Transcription:
         opts = {"print_time": False, "error_on_fail": False,
                 "hess_lag": self._hessian(f, outputs, (xs, ns, us), path_terms, g.size1(),
                                           zc.size1(), bm, nu_row, h)}
-        for key, val in {**IPOPT_OPTIONS, "tol": settings.tol, "max_iter": settings.max_iter,
-                         **dict(settings.ipopt)}.items():
+        for key, val in {**IPOPT_OPTIONS, "tol": opt.tol, "max_iter": opt.max_iter,
+                         **dict(ipopt)}.items():
             opts["ipopt." + key] = val
         # IPOPT calls it once per iteration: the progress line's count and objective.
         self.iterations = _Iterations(zc.size1(), g.size1(), self)
@@ -578,9 +592,8 @@ class _Transcription:
         self.diag = ca.Function("opt_diag", [zc], [mean_fy, mean_u, u_nodes, g])
         self.lbx = np.full(zc.size1(), -np.inf)
         self.ubx = np.full(zc.size1(), np.inf)
-        if settings.parametrization == "nodes":
-            self.lbx[nx * n: nx * n + nc] = settings.u_min
-            self.ubx[nx * n: nx * n + nc] = settings.u_max
+        if opt.parametrization == "nodes":
+            self.lbx[nx * n: nx * n + nc], self.ubx[nx * n: nx * n + nc] = self.limits
         if libration:
             self.lbx[-1] = 0.0
 
@@ -632,24 +645,30 @@ class _Transcription:
         return ca.Function("opt_hess_l", [w, ca.MX.sym("p", 0), lam_f, lam_g],
                            [ca.triu(hess)], ["x", "p", "lam_f", "lam_g"], ["hess"])
 
-    def rebound(self, settings: _Settings) -> None:
-        """Take the bound values of ``settings`` (same structure): only lbg/ubg change."""
-        values = {
-            "current_limits": (settings.u_min, settings.u_max),
-            "theta_max": (-(settings.theta_max or 0.0), settings.theta_max),
-            "phi_max": (-(settings.phi_max or 0.0), settings.phi_max),
-            "midpoint_deflection_max": (0.0, (settings.deflection_max_m or 0.0) ** 2),
-            "mean_current_max": (-np.inf, settings.mean_max),
-            "mean_current": (settings.mean_eq, settings.mean_eq),
-            "min_drag": (settings.min_drag_N, np.inf),
-        }
+    @property
+    def opt(self) -> OptimizeSettings:
+        """The ``[optimize]`` table of the problem the NLP was last bounded from."""
+        return self.problem.optimize
+
+    @property
+    def limits(self) -> tuple[float, float]:
+        """(u_min, u_max), the current limits in the law's unit."""
+        return self.problem.current.limits
+
+    def rebound(self, problem: Problem) -> None:
+        """Take the bound values of ``problem`` (same structure): only lbg/ubg change.
+
+        Parameters
+        ----------
+        problem : Problem
+            A problem of the same structure (:func:`_structure`).
+        """
+        self.problem = problem
+        bounds = _group_bounds(problem)
         i = 0
         for name, size in self.groups:
-            if name in values:
-                lo, hi = values[name]
-                self.lbg[i: i + size], self.ubg[i: i + size] = lo, hi
+            self.lbg[i: i + size], self.ubg[i: i + size] = bounds[name]
             i += size
-        self.s = settings
 
     def coefficients_from(self, u_values: np.ndarray) -> np.ndarray:
         """Least-squares current parameters c from the current at nodes 1..N."""
@@ -670,20 +689,25 @@ _CACHE: dict = {}
 _CACHE_SIZE = 2
 
 
-def _transcription(problem: Problem, settings: _Settings) -> _Transcription:
-    """The NLP for this problem's structure, built once; its bounds set from ``settings``."""
-    data = problem.settings.to_data()
-    opt = data.get("optimize", {})
-    for key in _BOUND_KEYS:
-        if key in opt:
-            opt[key] = "present"  # which groups exist is structure, their values are not
-    key = (to_toml(data), settings.nodes, settings.terms, settings.ipopt)
+def _structure(problem: Problem) -> tuple:
+    """What the NLP is built from: the values of the tether, orbit and current tables and of
+    ``[optimize]``, whose bounds count by their presence only (which groups exist is
+    structure, their values are not)."""
+    s = problem.settings
+    opt = tuple((key, value is not None) if key in _BOUND_KEYS else (key, value)
+                for key, value in s.optimize.frozen_items())
+    return (s.tether.frozen_items(), s.orbit.frozen_items(), s.current.frozen_items(), opt)
+
+
+def _transcription(problem: Problem, nodes: int, terms: tuple[int, ...] | None,
+                   ipopt: tuple) -> _Transcription:
+    """The NLP for this problem's structure, built once; its bounds set from ``problem``."""
+    key = (_structure(problem), nodes, terms, ipopt)
     tr = _CACHE.pop(key, None)
     if tr is None:
-        tr = _Transcription(problem, settings)
+        tr = _Transcription(problem, nodes, terms, ipopt)
     else:
-        tr.problem = problem
-        tr.rebound(settings)
+        tr.rebound(problem)
     _CACHE[key] = tr
     while len(_CACHE) > _CACHE_SIZE:
         _CACHE.pop(next(iter(_CACHE)))
@@ -694,8 +718,7 @@ def _transcription(problem: Problem, settings: _Settings) -> _Transcription:
 def _start(problem: Problem, tr: _Transcription, guess):
     """States (N + 1, nx) and node currents (N,) to start from."""
     nx, nu = tr.nx, tr.nu
-    s = tr.s
-    mid = 0.5 * (s.u_min + s.u_max)
+    mid = 0.5 * (tr.limits[0] + tr.limits[1])
     if guess is None and problem.kind == "dumbbell":
         # Cold start: the equilibrium (the exact orbit at zero current) and a constant
         # current in mid-range; IPOPT finds the orbit and the law together.
@@ -773,18 +796,19 @@ def optimize(problem: Problem, nodes: int | None = None, guess=None,
         If the problem has no ``[optimize]`` table, or ``[optimize] segments`` does not
         divide N.
     """
-    settings = _settings(problem, nodes, terms, ipopt_options)
-    _check_consistent(problem, settings)
+    opt = _optimize_table(problem)
+    n = _nodes(problem, nodes)
+    cols = _terms(terms, opt.harmonics) if opt.parametrization == "fourier" else _no_terms(terms)
+    _check_consistent(problem)
     start = time.perf_counter()
-    with progress.task(f"{problem.name}: building the NLP and its derivatives (N = "
-                       f"{settings.nodes})"):
-        tr = _transcription(problem, settings)
+    with progress.task(f"{problem.name}: building the NLP and its derivatives (N = {n})"):
+        tr = _transcription(problem, n, cols, tuple(sorted((ipopt_options or {}).items())))
     x0, u0 = _start(problem, tr, guess)
     z0 = x0[1:].copy()
     z0[-1] = 0.5 * (x0[0] + x0[-1])
-    c0 = tr.coefficients_from(np.clip(u0, settings.u_min, settings.u_max))
+    c0 = tr.coefficients_from(np.clip(u0, *tr.limits))
     w0 = [z0.ravel(), c0]
-    if settings.objective == "libration":
+    if opt.objective == "libration":
         lib = np.asarray(problem.model.libration.map(tr.n + 1)(x0.T))
         w0.append([max(float(np.max(np.abs(lib[:2]))), 1e-3)])
     with progress.task(f"{problem.name}: IPOPT (N = {tr.n}, {tr.nx * tr.n + tr.nc} "
@@ -844,7 +868,7 @@ def _failure(problem: Problem, tr: _Transcription, w: np.ndarray, status: str) -
 
 
 def _optimal_orbit(problem, tr, w, sol, status, iterations, seconds, stability):
-    nx, n, s = tr.nx, tr.n, tr.s
+    nx, n, s = tr.nx, tr.n, tr.opt
     z = w[: nx * n].reshape(n, nx)
     c = w[nx * n: nx * n + tr.nc]
     x = np.vstack([z[-1:], z])
@@ -934,9 +958,10 @@ def _active(tr, g, lam_g, w, lam_x) -> list[dict]:
                             "limit": lo, "multiplier": -lam})
         i += size
     start = tr.nx * tr.n
-    for j in range(tr.nc if tr.s.parametrization == "nodes" else 0):
+    u_min, u_max = tr.limits
+    for j in range(tr.nc if tr.opt.parametrization == "nodes" else 0):
         v = w[start + j]
-        for bound, limit, sign in (("upper", tr.s.u_max, 1.0), ("lower", tr.s.u_min, -1.0)):
+        for bound, limit, sign in (("upper", u_max, 1.0), ("lower", u_min, -1.0)):
             if abs(v - limit) <= ACTIVE_TOL * max(1.0, abs(limit)):
                 out.append({"name": "current_limits", "node": j + 1, "bound": bound,
                             "value": v, "limit": limit, "multiplier": sign * lam_x[start + j]})
@@ -945,7 +970,7 @@ def _active(tr, g, lam_g, w, lam_x) -> list[dict]:
 
 def _law_problem(problem: Problem, tr: _Transcription, c: np.ndarray, u_nodes: np.ndarray):
     """The problem with the optimal law as its ``[current]`` table, and that table."""
-    s = tr.s
+    s = tr.opt
     if s.parametrization == "fourier":
         k = s.harmonics
         c = tr.expand @ c
@@ -959,8 +984,7 @@ def _law_problem(problem: Problem, tr: _Transcription, c: np.ndarray, u_nodes: n
         series = FourierSeries.fit(vals, harmonics=k, rtol=0.0)
         a0, a, b = series.a[0], series.a[1:], series.b[1:]
         k = series.harmonics
-    data = problem.settings.to_data()
-    current = data["current"]
+    current = problem.settings.current
     unit, factor = problem.current.file_unit, problem.current.file_units_per_unit
     table = {"law": "fourier", f"mean_{unit}": float(a0 * factor),
              f"cos_{unit}": [float(v * factor) for v in a],
@@ -968,6 +992,7 @@ def _law_problem(problem: Problem, tr: _Transcription, c: np.ndarray, u_nodes: n
     for key in ("min_A", "max_A", "min_eps", "max_eps", "current_factor"):
         if key in current:
             table[key] = current[key]
+    data = problem.settings.to_data()
     data["current"] = table
     if problem.name:
         data["name"] = problem.name
