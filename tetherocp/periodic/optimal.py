@@ -1173,12 +1173,9 @@ def with_bounds(problem: Problem, **keys) -> Problem:
     Returns
     -------
     Problem
-        Parsed again from its TOML text, so every value is checked like a file's.
+        Validated like a file (:meth:`tetherocp.problem.Problem.with_values`).
     """
-    data = problem.settings.to_data()
-    data.setdefault("optimize", {}).update(keys)
-    out = parse_problem(to_toml(data), source=problem.source)
-    return replace(out, name=problem.name)
+    return problem.with_values({f"optimize.{key}": value for key, value in keys.items()})
 
 
 def bound_continuation(text: str, bounds_deg, nodes: int | None = None,
