@@ -276,6 +276,16 @@ def test_optimize_show_plot_from_the_command_line(tmp_path, capsys):
     assert (tmp_path / "opt.png").stat().st_size > 0
 
 
+def test_an_optimum_file_starts_an_optimum_as_its_orbit_does(tmp_path):
+    problem = tetherocp.parse_problem(_dumbbell('objective = "drag"\nharmonics = 2\nnodes = 40\n'
+                                                'theta_max_deg = 30.0\nphi_max_deg = 30.0'))
+    first = optimize(problem, stability=())
+    path = first.save(tmp_path / "first.h5")
+    from_file = optimize(problem, guess=path, stability=())
+    from_orbit = optimize(problem, guess=load_optimum(path), stability=())
+    np.testing.assert_array_equal(from_file.x, from_orbit.x)
+
+
 def test_optimize_without_table_raises():
     with pytest.raises(tetherocp.ProblemError, match="optimize"):
         optimize(tetherocp.load_problem("dumbbell_i45_eps1.5"))

@@ -730,7 +730,8 @@ def _start(problem: Problem, tr: _Transcription, guess):
 
         guess = solve(problem, nodes=tr.n, stability=())
     if isinstance(guess, str | Path):
-        guess = load_optimum(guess) if _has_optimum(guess) else load(guess)
+        # An optimum's file is an orbit file: its orbit and law are all a start needs.
+        guess = load(guess)
     if not isinstance(guess, PeriodicOrbit):
         raise ValueError("guess must be None, a PeriodicOrbit or an orbit file")
     x = guess.interpolate(nu)
@@ -744,14 +745,6 @@ def _start(problem: Problem, tr: _Transcription, guess):
         n = nx // 4
         return np.repeat(x, n, axis=1).reshape(nu.size, 4, n).reshape(nu.size, nx), u
     raise ProblemError(f"guess orbit has {guess.x.shape[1]} states; this problem needs {nx}")
-
-
-def _has_optimum(path) -> bool:
-    try:
-        with open_h5(path, "tetherocp.orbit") as f:
-            return "optimum" in f
-    except (OSError, FileFormatError):
-        return False
 
 
 # --------------------------------------------------------------------------- solve
