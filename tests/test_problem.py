@@ -92,12 +92,16 @@ def test_the_law_knows_its_file_unit_and_amperes_per_unit():
     assert in_amperes.amperes_per_unit == pytest.approx(amperes, rel=1e-15)
     assert in_amperes.file_units_per_unit == in_amperes.amperes_per_unit
     assert in_amperes.mean * in_amperes.amperes_per_unit == pytest.approx(5.0, rel=1e-15)
-    in_eps = parse_problem(_edit(dumbbell, "mean_A = 5.0\namplitude_A = 1.0",
-                                 "mean_eps = 1.5\namplitude_eps = 0.5")).current
+    eps_problem = parse_problem(_edit(dumbbell, "mean_A = 5.0\namplitude_A = 1.0",
+                                      "mean_eps = 1.5\namplitude_eps = 0.5"))
+    in_eps = eps_problem.current
     assert (in_eps.unit, in_eps.file_unit, in_eps.file_units_per_unit) == ("eps", "eps", 1.0)
     assert in_eps.amperes_per_unit == in_amperes.amperes_per_unit
     flexible = parse_problem(GOOD).current
     assert (flexible.unit, flexible.file_unit, flexible.amperes_per_unit) == ("A", "A", 1.0)
+    # Without a field no current moves the rod: a dimensionless law still loads.
+    no_field = eps_problem.with_value("orbit.dipole_T_m3", 0.0).current
+    assert no_field.mean == 1.5 and no_field.amperes_per_unit == math.inf
     # A law built by hand is in its own unit.
     assert tetherocp.CurrentLaw(1.0, 0.0, 2, "eps").file_unit == "eps"
 

@@ -659,9 +659,10 @@ def _current_law(source: str, kind: str, current: CurrentSettings, params: Tethe
     if kind == "dumbbell":
         # I = ε̄ μ (m_s + m_t/3) / (f_e μ_m), the inverse of the conversion below. Each is
         # evaluated in its own order, as they always were: the law and the amperes derived
-        # from it keep their last bits.
+        # from it keep their last bits. Without a field (μ_m = 0) no current gives any ε̄.
         amperes = (params.mu_m3_s2 * (params.subsatellite_mass_kg + params.tether_mass_kg / 3)
-                   / (current["current_factor"] * params.dipole_T_m3))
+                   / (current["current_factor"] * params.dipole_T_m3)
+                   if params.dipole_T_m3 else math.inf)
     if kind == "dumbbell" and unit == "A":
         # ε̄ = f_e I μ_m / (μ (m_s + m_t/3)): the rod's inertia, not the tension mass.
         scale = (
