@@ -276,6 +276,16 @@ def test_optimize_show_plot_from_the_command_line(tmp_path, capsys):
     assert (tmp_path / "opt.png").stat().st_size > 0
 
 
+def test_an_optimum_file_starts_an_optimum_as_its_orbit_does(tmp_path):
+    problem = tetherocp.parse_problem(_dumbbell('objective = "drag"\nharmonics = 2\nnodes = 40\n'
+                                                'theta_max_deg = 30.0\nphi_max_deg = 30.0'))
+    first = optimize(problem, stability=())
+    path = first.save(tmp_path / "first.h5")
+    from_file = optimize(problem, guess=path, stability=())
+    from_orbit = optimize(problem, guess=load_optimum(path), stability=())
+    np.testing.assert_array_equal(from_file.x, from_orbit.x)
+
+
 def test_optimize_without_table_raises():
     with pytest.raises(tetherocp.ProblemError, match="optimize"):
         optimize(tetherocp.load_problem("dumbbell_i45_eps1.5"))
@@ -337,6 +347,20 @@ def test_paper_family_optimum_matches_a_brute_force_grid_and_free_form_is_no_wor
     assert -mean_force(free) >= -mean_force(family) - 1e-9 * best
 
 
+def test_nlp_cache_key_is_the_structure_of_the_typed_settings():
+    # A bound's value enters only lbg/ubg; whether it is there, and every other key, is
+    # the NLP's structure.
+    import tetherocp.periodic.optimal as optimal
+
+    problem = tetherocp.parse_problem(_dumbbell('objective = "drag"\ntheta_max_deg = 25.0'))
+    key = optimal._structure(problem)
+    hash(key)
+    assert optimal._structure(optimal.with_bounds(problem, theta_max_deg=15.0)) == key
+    assert optimal._structure(optimal.with_bounds(problem, phi_max_deg=15.0)) != key
+    assert optimal._structure(optimal.with_bounds(problem, harmonics=2)) != key
+    assert optimal._structure(problem.with_value("orbit.inclination_deg", 30.0)) != key
+
+
 @pytest.mark.slow
 def test_nlp_reused_across_bounds_gives_what_a_fresh_build_gives():
     # Only lbg/ubg change with a bound's value: the cached NLP must solve the new bound,
@@ -395,7 +419,7 @@ def test_assembled_hessian_is_casadis_ad_hessian(table, current):
         problem = tetherocp.parse_problem(text + "[optimize]\n" + table + "\n")
     else:
         problem = tetherocp.parse_problem(_dumbbell(table))
-    tr = optimal._Transcription(problem, optimal._settings(problem, None))
+    tr = optimal._Transcription(problem, optimal._nodes(problem, None), None, ())
     reference = ca.nlpsol("ad", "ipopt", tr.nlp, {}).get_function("nlp_hess_l")
     assembled = tr.solver.get_function("nlp_hess_l")
     rng = np.random.default_rng(7)

@@ -82,6 +82,30 @@ def test_dumbbell_current_in_amperes_is_converted():
     assert p.current.amplitude == pytest.approx(1.0 * scale, rel=1e-15)
 
 
+def test_the_law_knows_its_file_unit_and_amperes_per_unit():
+    # I = ε̄ μ (m_s + m_t/3) / (f_e μ_m): the inverse of the file's conversion, whichever
+    # unit the file uses; the flexible tether's law is in amperes.
+    dumbbell = _edit(GOOD, 'model = "flexible"\nsegments = 4', 'model = "dumbbell"')
+    amperes = 3.986004418e14 * (200.0 + 10.0 / 3) / (0.5 * 8.0e15)
+    in_amperes = parse_problem(dumbbell).current
+    assert (in_amperes.unit, in_amperes.file_unit) == ("eps", "A")
+    assert in_amperes.amperes_per_unit == pytest.approx(amperes, rel=1e-15)
+    assert in_amperes.file_units_per_unit == in_amperes.amperes_per_unit
+    assert in_amperes.mean * in_amperes.amperes_per_unit == pytest.approx(5.0, rel=1e-15)
+    eps_problem = parse_problem(_edit(dumbbell, "mean_A = 5.0\namplitude_A = 1.0",
+                                      "mean_eps = 1.5\namplitude_eps = 0.5"))
+    in_eps = eps_problem.current
+    assert (in_eps.unit, in_eps.file_unit, in_eps.file_units_per_unit) == ("eps", "eps", 1.0)
+    assert in_eps.amperes_per_unit == in_amperes.amperes_per_unit
+    flexible = parse_problem(GOOD).current
+    assert (flexible.unit, flexible.file_unit, flexible.amperes_per_unit) == ("A", "A", 1.0)
+    # Without a field no current moves the rod: a dimensionless law still loads.
+    no_field = eps_problem.with_value("orbit.dipole_T_m3", 0.0).current
+    assert no_field.mean == 1.5 and no_field.amperes_per_unit == math.inf
+    # A law built by hand is in its own unit.
+    assert tetherocp.CurrentLaw(1.0, 0.0, 2, "eps").file_unit == "eps"
+
+
 def test_with_value_revalidates_and_regenerates_text():
     p = parse_problem(GOOD, source="x.toml")
     q = p.with_value("current.mean_A", 2.5)
@@ -90,8 +114,35 @@ def test_with_value_revalidates_and_regenerates_text():
     assert parse_problem(q.text).current == q.current
     with pytest.raises(ProblemError, match="inclination_deg = 200.0"):
         p.with_value("orbit.inclination_deg", 200.0)
-    with pytest.raises(ProblemError, match="unknown parameter 'orbit.colour'"):
+    with pytest.raises(ProblemError, match="unknown problem parameter 'orbit.colour'"):
         p.with_value("orbit.colour", 1.0)
+
+
+def test_problem_holds_its_validated_tables():
+    from tetherocp.problem import CurrentSettings, TetherSettings, to_toml
+
+    p = parse_problem(GOOD)
+    assert isinstance(p.settings.tether, TetherSettings) and p.settings.tether.segments == 4
+    assert isinstance(p.settings["current"], CurrentSettings)
+    assert p.settings.current.mean_A == 5.0 and p.value("current.mean_A") == 5.0
+    # defaults filled in, keys without a value absent
+    assert p.value("orbit.perigee_deg") == 0.0 and "mean_eps" not in p.settings.current
+    assert p.optimize is None and "optimize" not in p.settings.tables()
+    # the tables written out and read back are the same tables
+    again = parse_problem(to_toml(p.settings.to_data()))
+    assert again.settings == p.settings and again.current == p.current
+
+
+def test_with_values_validates_the_keys_together():
+    text = GOOD + "max_A = 8.0\n\n[optimize]\nobjective = 'drag'\n"
+    p = parse_problem(text)
+    # libration needs min_drag_N: one key at a time the first change is refused
+    with pytest.raises(ProblemError, match="min_drag_N is required"):
+        p.with_value("optimize.objective", "libration")
+    q = p.with_values({"optimize.objective": "libration", "optimize.min_drag_N": 0.01})
+    assert (q.optimize.objective, q.optimize.min_drag_N) == ("libration", 0.01)
+    assert q.text == p.with_values([("optimize.min_drag_N", 0.01),
+                                    ("optimize.objective", "libration")]).text
 
 
 BAD_CASES = [

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -54,6 +55,7 @@ from tetherocp.settings import (
     REQUIRED,
     ProblemError,
     Table,
+    one_of,
     parse_table,
     parse_toml,
     read_toml,
@@ -70,10 +72,6 @@ def _within(lo, hi, lo_open=False):
     return lambda v: (lo < v if lo_open else lo <= v) and v <= hi
 
 
-def _one_of(*options):
-    return lambda v: v in options
-
-
 #: Most harmonics a ``fourier`` current law may have (far more than a periodic orbit at
 #: N = 150 nodes resolves).
 MAX_HARMONICS = 100
@@ -88,7 +86,7 @@ def _coefficients(v):
 class TetherSettings(Table):
     """``[tether]``: the model and the tether's physical parameters."""
 
-    model: str = setting(REQUIRED, "'dumbbell' or 'flexible'", _one_of("dumbbell", "flexible"))
+    model: str = setting(REQUIRED, "'dumbbell' or 'flexible'", one_of("dumbbell", "flexible"))
     segments: int | None = setting(None, "an integer from 1 to 200", _within(1, 200))
     # Physical bounds: space tethers are at most a few hundred km long (the models assume
     # L << R) and no end mass exceeds a space station's.
@@ -123,7 +121,7 @@ class CurrentSettings(Table):
     """``[current]``: the open-loop current law and the tether's current limits."""
 
     law: str = setting(REQUIRED, "'constant', 'harmonic' or 'fourier'",
-                       _one_of("constant", "harmonic", "fourier"))
+                       one_of("constant", "harmonic", "fourier"))
     mean_A: float | None = setting(None, "a finite current in A")
     amplitude_A: float | None = setting(None, "a finite current amplitude in A")
     mean_eps: float | None = setting(None, "a finite dimensionless current")
@@ -154,10 +152,10 @@ class OptimizeSettings(Table):
     # +y force; "libration": minimise the tip-line amplitude max(|θ|, |φ|) at the nodes
     # subject to a mean drag of at least min_drag_N.
     objective: str = setting(REQUIRED, "'drag', 'thrust' or 'libration'",
-                             _one_of("drag", "thrust", "libration"))
+                             one_of("drag", "thrust", "libration"))
     parametrization: str = setting("fourier", "'fourier' (coefficients of a Fourier series) "
                                    "or 'nodes' (free current at every node)",
-                                   _one_of("fourier", "nodes"))
+                                   one_of("fourier", "nodes"))
     harmonics: int = setting(4, "an integer from 0 to 50", _within(0, 50))
     nodes: int = setting(150, "an integer from 10 to 1000", _within(10, 1000))
     # K LGL segments of degree P = nodes/K each (tetherocp.collocation.segmented): the KKT
@@ -218,6 +216,14 @@ class CurrentLaw:
         The ``fourier`` law's a_1 … a_K and b_1 … b_K (same length, in the law's unit), added
         to ``mean`` (a_0); empty for the constant and harmonic laws. A fourier law has
         ``amplitude`` 0.
+    file_unit : str
+        The unit the problem file's ``[current]`` table gives the current in: ``"A"`` or
+        ``"eps"``; by default ``unit``. A dumbbell law given in amperes has unit ``"eps"``
+        and file unit ``"A"``.
+    amperes_per_unit : float
+        I / u, A per unit of the law: 1 for a law in amperes, the dumbbell's
+        μ (m_s + m_t/3) / (f_e μ_m) for ε̄. Not part of the law's identity (it follows from
+        the problem's parameters).
     """
 
     mean: float
@@ -227,6 +233,24 @@ class CurrentLaw:
     limits: tuple[float, float] = field(default=(0.0, math.inf), compare=False)
     cos: tuple[float, ...] = ()
     sin: tuple[float, ...] = ()
+    file_unit: str = field(default="", compare=False)
+    amperes_per_unit: float = field(default=1.0, compare=False)
+
+    def __post_init__(self) -> None:
+        if not self.file_unit:
+            object.__setattr__(self, "file_unit", self.unit)
+
+    @property
+    def file_units_per_unit(self) -> float:
+        """The file unit's value of one unit of the law.
+
+        Returns
+        -------
+        float
+            ``amperes_per_unit`` (A per unit) when the file gives amperes, else 1: a
+            value in the law's unit times this is the value a ``[current]`` table writes.
+        """
+        return self.amperes_per_unit if self.file_unit == "A" else 1.0
 
     @property
     def is_fourier(self) -> bool:
@@ -276,6 +300,66 @@ class CurrentLaw:
 
 
 @dataclass(frozen=True)
+class ProblemSettings:
+    """The validated tables of a problem file, every key with its value or its default.
+
+    Attributes
+    ----------
+    tether : TetherSettings
+        ``[tether]``.
+    orbit : OrbitSettings
+        ``[orbit]``.
+    current : CurrentSettings
+        ``[current]``; its ``harmonic`` is None for a ``fourier`` law, which has no such
+        key.
+    optimize : OptimizeSettings or None
+        ``[optimize]``, None for a problem without one.
+    top_level : tuple of (str, str)
+        The file's top-level keys (``name``, ``description``) with their values, in the
+        file's order.
+    """
+
+    tether: TetherSettings
+    orbit: OrbitSettings
+    current: CurrentSettings
+    optimize: OptimizeSettings | None = None
+    top_level: tuple[tuple[str, str], ...] = ()
+
+    def __getitem__(self, table: str) -> Table:
+        tables = self.tables()
+        if table not in tables:
+            raise KeyError(table)
+        return tables[table]
+
+    def tables(self) -> dict[str, Table]:
+        """The tables the problem has.
+
+        Returns
+        -------
+        dict of str to Table
+            ``tether``, ``orbit``, ``current`` and, if given, ``optimize``, in that order.
+        """
+        tables = {"tether": self.tether, "orbit": self.orbit, "current": self.current}
+        if self.optimize is not None:
+            tables["optimize"] = self.optimize
+        return tables
+
+    def to_data(self) -> dict:
+        """The problem as a TOML document of plain values (what :func:`to_toml` writes).
+
+        Returns
+        -------
+        dict
+            The top-level keys, then every table as a dict of the keys that have a value
+            (defaults included), in declaration order; a fresh copy the caller may change.
+        """
+        data: dict[str, Any] = dict(self.top_level)
+        for name, table in self.tables().items():
+            data[name] = copy.deepcopy(dict(table))
+        return data
+
+
+@dataclass(frozen=True)
 class Problem:
     """A validated, immutable problem.
 
@@ -292,8 +376,12 @@ class Problem:
     text : str
         The problem as TOML text (the file's text, or a regenerated one after
         :meth:`with_value`), stored with every result.
+    settings : ProblemSettings
+        The validated tables the problem was made from.
     source : str
         Where the problem came from (a path, or ``"<string>"``).
+    description : str
+        The file's description line.
     """
 
     name: str
@@ -301,14 +389,14 @@ class Problem:
     params: TetherParameters
     current: CurrentLaw
     text: str = field(repr=False)
+    settings: ProblemSettings = field(repr=False, compare=False)
     source: str = "<string>"
     description: str = ""
-    data: dict = field(repr=False, compare=False, default_factory=dict)
 
     @property
-    def optimize(self) -> dict | None:
+    def optimize(self) -> OptimizeSettings | None:
         """The validated ``[optimize]`` table (defaults filled in), or None without one."""
-        return self.data.get("optimize")
+        return self.settings.optimize
 
     @cached_property
     def model(self) -> TetherModel:
@@ -316,10 +404,26 @@ class Problem:
         return build_model(self.params, self.kind)
 
     def value(self, key: str) -> Any:
-        """A validated value by dotted key, e.g. ``"current.mean_A"``."""
+        """A validated value by dotted key.
+
+        Parameters
+        ----------
+        key : str
+            ``"table.key"``, e.g. ``"current.mean_A"``.
+
+        Returns
+        -------
+        object
+            The value (a default where the file gives none), in the key's unit.
+
+        Raises
+        ------
+        ProblemError
+            If the problem has no such key or the key has no value.
+        """
         table, _, name = key.partition(".")
         try:
-            return self.data[table][name]
+            return self.settings[table][name]
         except KeyError:
             raise ProblemError(f"{self.source}: no key {key!r} in this problem") from None
 
@@ -332,12 +436,45 @@ class Problem:
             ``"table.key"``, e.g. ``"current.mean_A"`` or ``"orbit.inclination_deg"``.
         value : Any
             The new value.
+
+        Returns
+        -------
+        Problem
+            Validated like a file, its :attr:`text` regenerated with the change.
+
+        Raises
+        ------
+        ProblemError
+            For an unknown key, or a value the problem does not allow.
         """
-        table, _, name = key.partition(".")
-        if table not in _ALL_TABLES or name not in _ALL_TABLES[table].keys_declared():
-            raise unknown_key(key, _ALL_TABLES, "problem parameter")
-        data = copy.deepcopy(self.data)
-        data.setdefault(table, {})[name] = value
+        return self.with_values({key: value})
+
+    def with_values(self, items) -> Problem:
+        """A copy of the problem with several dotted keys changed, validated once.
+
+        Parameters
+        ----------
+        items : mapping or iterable of (str, object)
+            ``{"optimize.theta_max_deg": 10.0, "optimize.phi_max_deg": 10.0}``; the keys
+            as for :meth:`with_value`. They are validated together, so keys that need each
+            other (``objective = "libration"`` and ``min_drag_N``) may change at once.
+
+        Returns
+        -------
+        Problem
+            Validated like a file, its :attr:`text` regenerated with the changes.
+
+        Raises
+        ------
+        ProblemError
+            For an unknown key, or values the problem does not allow.
+        """
+        data = self.settings.to_data()
+        for key, value in (items.items() if isinstance(items, Mapping) else items):
+            table, _, name = key.partition(".")
+            if table not in _ALL_TABLES or name not in _ALL_TABLES[table].keys_declared():
+                raise unknown_key(key, _ALL_TABLES, "problem parameter")
+            data.setdefault(table, {})[name] = value
         if self.name:
             data["name"] = self.name
         return _from_data(data, to_toml(data), self.source)
@@ -397,10 +534,10 @@ def parse_problem(text: str, source: str = "<string>") -> Problem:
     return _from_data(parse_toml(text, source), text, source)
 
 
-def _table(source: str, data: dict, name: str) -> dict:
-    """One validated table as a plain dict of the keys that have values."""
-    return dict(parse_table(_ALL_TABLES[name], data.get(name), source, name,
-                            missing_ok=name in _OPTIONAL_TABLES))
+def _table(source: str, data: dict, name: str) -> Table:
+    """One validated table (an optional one that the file leaves out: its defaults)."""
+    return parse_table(_ALL_TABLES[name], data.get(name), source, name,
+                       missing_ok=name in _OPTIONAL_TABLES)
 
 
 def _from_data(data: dict, text: str, source: str) -> Problem:
@@ -421,31 +558,30 @@ def _from_data(data: dict, text: str, source: str) -> Problem:
     orbit = _table(source, data, "orbit")
     current = _table(source, data, "current")
 
-    kind = tether["model"]
-    if kind == "flexible" and "segments" not in tether:
+    kind = tether.model
+    if kind == "flexible" and tether.segments is None:
         raise ProblemError(f"{source}: missing key [tether] segments (flexible model)")
-    if kind == "dumbbell" and tether.get("segments", 1) != 1:
+    if kind == "dumbbell" and tether.segments not in (None, 1):
         raise ProblemError(
-            f"{source}: [tether] segments = {tether['segments']!r} is not allowed for the "
+            f"{source}: [tether] segments = {tether.segments!r} is not allowed for the "
             "dumbbell; expected 1 or no key"
         )
     params = TetherParameters(
-        length_m=tether["length_m"],
-        subsatellite_mass_kg=tether["subsatellite_mass_kg"],
-        tether_mass_kg=tether["tether_mass_kg"],
-        radius_m=orbit["radius_m"],
-        inclination_deg=orbit["inclination_deg"],
-        perigee_deg=orbit["perigee_deg"],
-        segments=tether.get("segments", 1),
-        mu_m3_s2=orbit["mu_m3_s2"],
-        dipole_T_m3=orbit["dipole_T_m3"],
+        length_m=tether.length_m,
+        subsatellite_mass_kg=tether.subsatellite_mass_kg,
+        tether_mass_kg=tether.tether_mass_kg,
+        radius_m=orbit.radius_m,
+        inclination_deg=orbit.inclination_deg,
+        perigee_deg=orbit.perigee_deg,
+        segments=tether.segments or 1,
+        mu_m3_s2=orbit.mu_m3_s2,
+        dipole_T_m3=orbit.dipole_T_m3,
     )
     law = _current_law(source, kind, current, params, data["current"])
     optimize = None
     if "optimize" in data:
         optimize = _table(source, data, "optimize")
-        _check_optimize(source, kind, optimize, law,
-                        "eps" if any(k.endswith("_eps") for k in current) else "A")
+        _check_optimize(source, kind, optimize, law)
     # Derived numbers must be finite too: each key can be in range while the dimensionless
     # current (a ratio of them) overflows.
     for what, v in (("the orbital rate", params.omega_rad_s), ("the mean current", law.mean),
@@ -453,25 +589,25 @@ def _from_data(data: dict, text: str, source: str) -> Problem:
         if not math.isfinite(v):
             raise ProblemError(f"{source}: {what} derived from these values is {v!r}; "
                                "expected a finite number (check [current] and [orbit])")
-    validated = {k: v for k, v in data.items() if k in _TOP}
-    if current["law"] == "fourier":
-        current = {k: v for k, v in current.items() if k != "harmonic"}  # not part of the law
-    validated.update(tether=tether, orbit=orbit, current=current)
-    if optimize is not None:
-        validated["optimize"] = optimize
+    if current.law == "fourier":
+        current = replace(current, harmonic=None)  # not part of the law
+    settings = ProblemSettings(
+        tether=tether, orbit=orbit, current=current, optimize=optimize,
+        top_level=tuple((k, v) for k, v in data.items() if k in _TOP),
+    )
     return Problem(
         name=data.get("name", ""),
         kind=kind,
         params=params,
         current=law,
         text=text,
+        settings=settings,
         source=source,
         description=data.get("description", ""),
-        data=validated,
     )
 
 
-def _current_law(source: str, kind: str, current: dict, params: TetherParameters,
+def _current_law(source: str, kind: str, current: CurrentSettings, params: TetherParameters,
                  raw: dict) -> CurrentLaw:
     amps = [k for k in ("mean_A", "amplitude_A", "cos_A", "sin_A") if k in current]
     epss = [k for k in ("mean_eps", "amplitude_eps", "cos_eps", "sin_eps") if k in current]
@@ -519,6 +655,14 @@ def _current_law(source: str, kind: str, current: dict, params: TetherParameters
     if not limits[0] < limits[1]:
         raise ProblemError(f"{source}: [current] min_{unit} = {limits[0]!r} must be below "
                            f"max_{unit} = {limits[1]!r}")
+    amperes = 1.0
+    if kind == "dumbbell":
+        # I = ε̄ μ (m_s + m_t/3) / (f_e μ_m), the inverse of the conversion below. Each is
+        # evaluated in its own order, as they always were: the law and the amperes derived
+        # from it keep their last bits. Without a field (μ_m = 0) no current gives any ε̄.
+        amperes = (params.mu_m3_s2 * (params.subsatellite_mass_kg + params.tether_mass_kg / 3)
+                   / (current["current_factor"] * params.dipole_T_m3)
+                   if params.dipole_T_m3 else math.inf)
     if kind == "dumbbell" and unit == "A":
         # ε̄ = f_e I μ_m / (μ (m_s + m_t/3)): the rod's inertia, not the tension mass.
         scale = (
@@ -528,16 +672,19 @@ def _current_law(source: str, kind: str, current: dict, params: TetherParameters
         )
         return CurrentLaw(mean * scale, amplitude * scale, current["harmonic"], "eps",
                           (limits[0] * scale, limits[1] * scale),
-                          tuple(c * scale for c in cos), tuple(c * scale for c in sin))
-    return CurrentLaw(mean, amplitude, current["harmonic"], unit, limits, tuple(cos), tuple(sin))
+                          tuple(c * scale for c in cos), tuple(c * scale for c in sin),
+                          file_unit="A", amperes_per_unit=amperes)
+    return CurrentLaw(mean, amplitude, current["harmonic"], unit, limits, tuple(cos), tuple(sin),
+                      file_unit=unit, amperes_per_unit=amperes)
 
 
-def _check_optimize(source: str, kind: str, opt: dict, law: CurrentLaw, file_unit: str) -> None:
+def _check_optimize(source: str, kind: str, opt: OptimizeSettings, law: CurrentLaw) -> None:
     """Cross-key checks of a validated ``[optimize]`` table.
 
-    ``file_unit`` is the unit the ``[current]`` table gave its current in (``"A"`` or
-    ``"eps"``); the mean-current budgets must use the same one.
+    The mean-current budgets must be in the unit the ``[current]`` table gave its current
+    in (the law's ``file_unit``).
     """
+    file_unit = law.file_unit
     other = "eps" if file_unit == "A" else "A"
     for key in opt:
         if key.endswith(f"_{other}"):

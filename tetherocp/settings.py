@@ -36,8 +36,8 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["KEYS_HELP", "MAX_TOML_BYTES", "MAX_TOML_DEPTH", "REQUIRED", "ProblemError",
-           "Table", "check_nesting", "describe", "finite_number", "parse_table", "parse_toml",
-           "read_toml", "replace_value", "setting", "unknown_key"]
+           "Table", "check_nesting", "describe", "finite_number", "one_of", "parse_table",
+           "parse_toml", "read_toml", "replace_value", "setting", "unknown_key"]
 
 #: Where every key of every table is listed, for messages about an unknown key.
 KEYS_HELP = "every key: tetherocp problems --keys"
@@ -187,6 +187,22 @@ def setting(default: Any, allowed: str, check: Callable[[Any], bool] | None = No
     return dataclasses.field(default=None if default is REQUIRED else default, metadata=meta)
 
 
+def one_of(*options: Any) -> Callable[[Any], bool]:
+    """A key's check that its value is one of ``options``.
+
+    Parameters
+    ----------
+    *options : object
+        The values allowed.
+
+    Returns
+    -------
+    callable
+        ``check(value) -> bool``, for :func:`setting`.
+    """
+    return lambda v: v in options
+
+
 def finite_number(value: Any) -> bool:
     """True for a finite int or float (not a bool).
 
@@ -220,6 +236,17 @@ class Table(Mapping):
     def keys_declared(cls) -> tuple[str, ...]:
         """Every key the table accepts, in declaration order."""
         return tuple(f.name for f in dataclasses.fields(cls))
+
+    def frozen_items(self) -> tuple[tuple[str, Any], ...]:
+        """Every declared key with its value, hashable: a cache key of the table.
+
+        Returns
+        -------
+        tuple of (str, object)
+            In declaration order; None for a key without a value, a list as a tuple.
+        """
+        return tuple((k, tuple(v) if isinstance(v, list) else v)
+                     for k, v in ((k, getattr(self, k)) for k in self.keys_declared()))
 
 
 def _kind(cls: type, name: str) -> type:
