@@ -281,7 +281,8 @@ def test_an_hdf5_file_is_written_whole_after_the_block(results, tmp_path, monkey
 def test_a_full_disk_is_a_failure_named_by_the_output(tmp_path, monkeypatch, capsys):
     out = tmp_path / "o.h5"
     inject(monkeypatch, "write", errno.ENOSPC)
-    code = main(["periodic", DUMBBELL, "--nodes", "20", "--no-integration", "-o", str(out)])
+    code = main(["periodic", DUMBBELL, "--nodes", "20", "--no-integration", "-q", "-o",
+                 str(out)])
     err = capsys.readouterr().err
     assert code == 1, err
     assert err.strip() == f"tetherocp: failed: cannot write {out}: no space left on device"
@@ -292,7 +293,7 @@ def test_a_figure_that_cannot_be_written_does_not_blame_the_input(tmp_path, monk
                                                                    capsys):
     out = tmp_path / "p.png"
     inject(monkeypatch, "write", errno.ENOSPC)
-    code = main(["plot", str(ORBIT), "-o", str(out)])
+    code = main(["plot", str(ORBIT), "-q", "-o", str(out)])
     err = capsys.readouterr().err
     assert code == 1, err
     assert err.strip() == f"tetherocp: failed: cannot write {out}: no space left on device"
@@ -468,7 +469,7 @@ def test_a_compiler_that_meets_a_full_disk_is_reported_as_such(cache, tmp_path, 
                         'device" >&2\nexit 1\n')
     compiler.chmod(0o755)
     monkeypatch.setenv("CC", str(compiler))
-    code = main(["codegen", "estimate_dumbbell_fig6"])
+    code = main(["codegen", "estimate_dumbbell_fig6", "-q"])
     err = capsys.readouterr().err.strip()
     assert code == 1, err
     assert re.fullmatch(rf"tetherocp: failed: cannot write {re.escape(str(cache))}/\S+\.so: no "
@@ -500,7 +501,7 @@ def test_the_c_export_replaces_all_its_files_or_none(tmp_path, monkeypatch, caps
         return fh
 
     monkeypatch.setattr(builtins, "open", full_at_the_fifth)
-    assert main(["codegen", "--onboard", "estimate_dumbbell_fig6", "-o", str(out)]) == 1
+    assert main(["codegen", "--onboard", "estimate_dumbbell_fig6", "-q", "-o", str(out)]) == 1
     err = capsys.readouterr().err.strip()
     assert err == f"tetherocp: failed: cannot write {out / FILES[4]}: no space left on device"
     assert _listing(out) == before  # four were complete: none of them replaced an old file
@@ -565,7 +566,7 @@ def test_a_real_full_disk(tmp_path, monkeypatch, capsys):
     with _tmpfs(tmp_path / "full", "4m") as full:
         filler = _fill(full)
         # The crash of the issue was at exit: the whole process is what must not crash.
-        for argv in (["periodic", DUMBBELL, "--nodes", "20", "--no-integration", "-o",
+        for argv in (["periodic", DUMBBELL, "--nodes", "20", "--no-integration", "-q", "-o",
                       full / "o.h5"],
                      ["simulate", "simulate_dumbbell_fig8", "--set", "run.orbits=0.01", "-q",
                       "--backend", "vm", "-o", full / "r.h5"]):
@@ -574,14 +575,14 @@ def test_a_real_full_disk(tmp_path, monkeypatch, capsys):
             assert proc.stderr.strip() == (f"tetherocp: failed: cannot write {argv[-1]}: no "
                                            "space left on device")
         # The rest in this process: same code, quicker.
-        assert main(["plot", str(ORBIT), "-o", str(full / "p.png")]) == 1
-        assert main(["codegen", "--onboard", "estimate_dumbbell_fig6", "-o",
+        assert main(["plot", str(ORBIT), "-q", "-o", str(full / "p.png")]) == 1
+        assert main(["codegen", "--onboard", "estimate_dumbbell_fig6", "-q", "-o",
                      str(full / "c")]) == 1
         cache = full / "cache"
         monkeypatch.setenv("TETHEROCP_CACHE", str(cache))
         compiler = find_compiler() is not None
         if compiler:
-            assert main(["codegen", "estimate_dumbbell_fig6"]) == 1
+            assert main(["codegen", "estimate_dumbbell_fig6", "-q"]) == 1
         lines = capsys.readouterr().err.strip().splitlines()
         assert lines[:2] == [
             f"tetherocp: failed: cannot write {full / 'p.png'}: no space left on device",

@@ -600,6 +600,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "parameter) or a run (truth, estimates, errors, current).")
     p.add_argument("file", help="HDF5 file written by tetherocp")
     p.add_argument("-o", "--output", help="PNG file (default: FILE with .png)")
+    p.add_argument("-q", "--quiet", action="store_true", help=_QUIET_HELP)
     p.set_defaults(func=_cmd_plot)
 
     for name, text in (("estimate", "run an open-loop estimation scenario"),
