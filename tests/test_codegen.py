@@ -24,7 +24,10 @@ from tests.contract import STEP_RTOL, assert_step_close
 from tetherocp.codegen import (
     DEFAULT_BACKEND,
     Backend,
+    CacheError,
+    CodegenError,
     CompiledLibrary,
+    CompilerError,
     CompilerUnavailable,
     StructuredFunction,
     cache_dir,
@@ -32,9 +35,9 @@ from tetherocp.codegen import (
     compile_functions,
     compiled,
     expand_exactly,
+    find_compiler,
     select,
 )
-from tetherocp.codegen.compile import CacheError, CodegenError, CompilerError, find_compiler
 
 pytestmark = [pytest.mark.contract,
               pytest.mark.skipif(find_compiler() is None, reason="no C compiler on this machine")]

@@ -18,7 +18,7 @@ from scipy.linalg import expm
 
 from tests.conftest import PROBLEMS
 from tests.contract import assert_converged_close
-from tetherocp.codegen.compile import find_compiler
+from tetherocp.codegen.compiler import find_compiler
 from tetherocp.collocation import (
     PeriodicCollocation,
     floquet_exponents,

@@ -74,7 +74,7 @@ def test_a_terminal_line_is_rewritten_in_place_with_the_chain_and_a_bar():
 
 
 def test_a_build_says_how_many_kernels_and_where_they_are_cached(tmp_path, monkeypatch):
-    from tetherocp.codegen.compile import compile_functions, find_compiler
+    from tetherocp.codegen import compile_functions, find_compiler
 
     if find_compiler() is None:
         pytest.skip("needs a C compiler")

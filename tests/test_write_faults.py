@@ -430,33 +430,34 @@ def _entries(directory: Path) -> list[str]:
 
 
 def test_a_kernel_cache_that_cannot_take_a_library_fails_cleanly(cache, monkeypatch):
-    from tetherocp.codegen import compile as cg
+    from tetherocp.codegen import cache as kernel_cache
+    from tetherocp.codegen import compile_functions, find_compiler
 
-    if cg.find_compiler() is None:
+    if find_compiler() is None:
         pytest.skip("needs a C compiler")
 
     def full(path, data, durable=True):
         raise _oserror(errno.ENOSPC)
 
     with monkeypatch.context() as mp:
-        mp.setattr(cg, "_write_private", full)
+        mp.setattr(kernel_cache, "_write_private", full)
         with pytest.raises(OutputWriteError) as caught:
-            cg.compile_functions([_tiny_function()], "faulty")
+            compile_functions([_tiny_function()], "faulty")
     assert re.fullmatch(rf"cannot write {re.escape(str(cache))}/faulty-[0-9a-f]{{16}}\.so: "
                         "no space left on device", str(caught.value)), caught.value
     assert _entries(cache) == []  # no entry, no build folder
     with monkeypatch.context() as mp:
         inject(mp, "rename", errno.EIO)
         with pytest.raises(OutputWriteError, match="input/output error"):
-            cg.compile_functions([_tiny_function()], "faulty")
+            compile_functions([_tiny_function()], "faulty")
     assert _entries(cache) == []
     # Built, then loaded from a cache that has no room for the private copy a load makes.
-    lib = cg.compile_functions([_tiny_function()], "faulty")
+    lib = compile_functions([_tiny_function()], "faulty")
     assert float(lib["fault_kernel"]([0.5, 0.0])[0]) == pytest.approx(2 * np.sin(0.5))
     with monkeypatch.context() as mp:
-        mp.setattr(cg, "_write_private", full)
+        mp.setattr(kernel_cache, "_write_private", full)
         with pytest.raises(OutputWriteError) as caught:
-            cg.compile_functions([_tiny_function()], "faulty")
+            compile_functions([_tiny_function()], "faulty")
     assert str(caught.value).startswith(f"cannot write {cache}: no space left on device")
 
 
@@ -557,7 +558,7 @@ def _fill(folder: Path) -> Path:
 
 def test_a_real_full_disk(tmp_path, monkeypatch, capsys):
     """Every kind of output onto a tmpfs with no space left, then a sweep that fills it."""
-    from tetherocp.codegen.compile import find_compiler
+    from tetherocp.codegen.compiler import find_compiler
     from tetherocp.onboard.export import FILES
     from tetherocp.sweep import store
     from tetherocp.sweep.store import load_results

@@ -688,7 +688,7 @@ def _loading(args):
 
 def _run(args) -> int:
     """Run the command; every error becomes one line on stderr and its exit status."""
-    from tetherocp.codegen.compile import CodegenError, CompilerError
+    from tetherocp.codegen.compiler import CodegenError, CompilerError
     from tetherocp.io import FileFormatError, OutputWriteError
 
     try:

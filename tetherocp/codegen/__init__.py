@@ -4,29 +4,27 @@
 >>> lib = compile_functions([f1, f2], name="closed_loop", flags=("-O3",))  # doctest: +SKIP
 >>> lib["f1_name"](x)  # doctest: +SKIP
 
-See :mod:`tetherocp.codegen.compile` for the cache layout and its guarantees, and
-:mod:`tetherocp.codegen.kernel` for evaluating a Function on NumPy buffers. The
+The rooms: :mod:`tetherocp.codegen.forms` (the form C is generated from),
+:mod:`tetherocp.codegen.compiler` (finding and running the C compiler),
+:mod:`tetherocp.codegen.cache` (the kernel cache: its layout, keys, locking and
+verification), :mod:`tetherocp.codegen.compile` (Functions in, loaded library out; the
+back-end choice), :mod:`tetherocp.codegen.lanes` (two-lane maps) and
+:mod:`tetherocp.codegen.kernel` (evaluating a Function on NumPy buffers). The
 one-Function onboard step and the standalone C export are built from an experiment, so
 they live in the layer above the simulation, :mod:`tetherocp.onboard`.
 """
 
+from tetherocp.codegen.cache import CacheError, cache_dir
 from tetherocp.codegen.compile import (
     DEFAULT_BACKEND,
     Backend,
-    CacheError,
-    CodegenError,
     CompiledLibrary,
-    CompilerError,
-    CompilerUnavailable,
-    StructuredFunction,
-    cache_dir,
-    codegen_form,
     compile_functions,
     compiled,
-    expand_exactly,
-    find_compiler,
     select,
 )
+from tetherocp.codegen.compiler import CodegenError, CompilerError, CompilerUnavailable, find_compiler
+from tetherocp.codegen.forms import StructuredFunction, codegen_form, expand_exactly
 from tetherocp.codegen.kernel import Kernel, kernel_for
 
 __all__ = [

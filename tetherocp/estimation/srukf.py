@@ -60,7 +60,7 @@ from collections.abc import Sequence
 import casadi as ca
 import numpy as np
 
-from tetherocp.codegen.compile import StructuredFunction, expand_exactly
+from tetherocp.codegen.forms import StructuredFunction, expand_exactly
 from tetherocp.codegen.lanes import lane_map
 from tetherocp.estimation.factorizations import (
     DEFAULT_RTOL,

@@ -60,7 +60,7 @@ import casadi as ca
 import numpy as np
 
 from tetherocp import progress
-from tetherocp.codegen.compile import codegen_form
+from tetherocp.codegen.forms import codegen_form
 from tetherocp.onboard.step import onboard_nmpc_step_function, onboard_step_function
 from tetherocp.problem import Problem, ProblemError, load_problem
 from tetherocp.scenario import Scenario, load_scenario

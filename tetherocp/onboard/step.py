@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import casadi as ca
 
-from tetherocp.codegen.compile import StructuredFunction, codegen_form, expand_exactly
+from tetherocp.codegen.forms import StructuredFunction, codegen_form, expand_exactly
 from tetherocp.simulation.chunks import filter_step_graph
 
 __all__ = ["onboard_nmpc_step_function", "onboard_step_function", "onboard_steps_function"]

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import casadi as ca
 
-from tetherocp.codegen.compile import StructuredFunction, codegen_form
+from tetherocp.codegen.forms import StructuredFunction, codegen_form
 
 __all__ = ["closed_steps_function", "filter_step_graph", "filter_steps_function",
            "truth_steps_function"]

@@ -165,7 +165,7 @@ class TruthStepper:
             The SX expansion (fastest in the VM), generating C from the MX graph that
             calls ``rhs`` thirteen times (one copy of the right-hand side in C).
         """
-        from tetherocp.codegen.compile import StructuredFunction, expand_exactly
+        from tetherocp.codegen.forms import StructuredFunction, expand_exactly
 
         name = f"truth_dop853_{self._rhs.name()}"
         F = dop853_step_function(self._rhs, self.rtol, self.atol, name)
