@@ -442,14 +442,14 @@ def test_dense_newton_with_and_without_elimination_agree(duffing_reference):
 
 
 def test_gmres_several_right_hand_sides():
-    from tetherocp.collocation.krylov import _gmres
+    from tetherocp.collocation.krylov import gmres
 
     rng = np.random.default_rng(0)
     a = 3 * np.eye(60) + rng.standard_normal((60, 60)) / 8
     b = rng.standard_normal((60, 3))
     b[:, 1] = 0.0  # an already-solved column must stay exactly zero
     tol = np.full(3, 1e-12)
-    x, ok, its = _gmres(lambda v: a @ v, lambda v: v / 3, b, tol, maxiter=60)
+    x, ok, its = gmres(lambda v: a @ v, lambda v: v / 3, b, tol, maxiter=60)
     assert ok and 0 < its <= 60
     assert np.all(x[:, 1] == 0.0)
     # 2-norm residual <= 1e-12 per column, and a has condition number ~3: x to ~1e-12.

@@ -2,18 +2,24 @@
 
 The Newton matrix of the periodic transcription and the matrix of the global monodromy
 are ``kron(D, I_nx) - (T/2) blockdiag(A_k)`` (:mod:`tetherocp.collocation.transcription`,
-"Numerics"). :func:`_gmres` solves such a system for several right-hand sides at once;
-:class:`_KronSumPreconditioner` is its exact inverse with every ``A_k`` replaced by their
+"Numerics"). :func:`gmres` solves such a system for several right-hand sides at once;
+:class:`KronSumPreconditioner` is its exact inverse with every ``A_k`` replaced by their
 node average, the preconditioner that keeps the iteration count independent of ``N``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import scipy.linalg as sla
 
+__all__ = ["KronSumPreconditioner", "gmres"]
 
-def _gmres(matvec, psolve, b, tol, maxiter=80, restarts=2):
+
+def gmres(matvec: Callable[[np.ndarray], np.ndarray], psolve: Callable[[np.ndarray], np.ndarray],
+          b: np.ndarray, tol: np.ndarray, maxiter: int = 80,
+          restarts: int = 2) -> tuple[np.ndarray, bool, int]:
     """Right-preconditioned GMRES for several right-hand sides at once.
 
     The columns are independent systems run in lock-step so that every operation is
@@ -37,6 +43,7 @@ def _gmres(matvec, psolve, b, tol, maxiter=80, restarts=2):
     Returns
     -------
     x : numpy.ndarray, shape (n, nb)
+        The solutions, one column per right-hand side.
     converged : bool
         Whether every column met its tolerance (by the Arnoldi residual estimate,
         confirmed by a true residual at the start of the next cycle).
@@ -102,7 +109,7 @@ def _gmres(matvec, psolve, b, tol, maxiter=80, restarts=2):
     return x, bool(np.all(np.linalg.norm(r, axis=0) <= tol)), total
 
 
-class _KronSumPreconditioner:
+class KronSumPreconditioner:
     """Exact inverse of ``kron(dmat, I) - kron(I, hA)`` (node-major), a Sylvester solve.
 
     With ``Z`` the ``nx x N`` matrix of a node-major vector, the operator is
@@ -112,6 +119,14 @@ class _KronSumPreconditioner:
     node average of ``(T/2) A_k``: the rest of the Jacobian is then a compact
     (smoothing) perturbation, and GMRES converges in a number of iterations that does
     not grow with ``N``.
+
+    Parameters
+    ----------
+    dmat : numpy.ndarray, shape (N, N)
+        The differentiation part of the collocation matrix (rows and columns of the
+        unknown nodes).
+    nx : int
+        State dimension.
     """
 
     def __init__(self, dmat: np.ndarray, nx: int):
@@ -120,10 +135,29 @@ class _KronSumPreconditioner:
         self.t, self.u = sla.schur(dmat.T, output="real")
         self.s = self.q = None
 
-    def update(self, ha: np.ndarray):
+    def update(self, ha: np.ndarray) -> None:
+        """Take a new ``hA`` (its real Schur form is computed here, once per update).
+
+        Parameters
+        ----------
+        ha : numpy.ndarray, shape (nx, nx)
+            ``(T/2)`` times the node average of the Jacobian blocks ``A_k``.
+        """
         self.s, self.q = sla.schur(ha, output="real")
 
     def __call__(self, b: np.ndarray) -> np.ndarray:
+        """Apply the inverse to the columns of ``b`` (after :meth:`update`).
+
+        Parameters
+        ----------
+        b : numpy.ndarray, shape (N nx, nb)
+            Node-major right-hand sides.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N nx, nb)
+            ``(kron(dmat, I) - kron(I, hA))^-1 b``.
+        """
         nb = b.shape[1]
         rmat = b.T.reshape(nb, self.n, self.nx).transpose(0, 2, 1)  # (nb, nx, N)
         c = -(self.q.T @ rmat @ self.u)

@@ -2,8 +2,9 @@
 
 The methods here are those of :class:`~tetherocp.collocation.PeriodicCollocation` behind
 its :meth:`~tetherocp.collocation.PeriodicCollocation.monodromy` (mixed in by
-:class:`CollocatedMonodromy`); the transcription and its linear solvers are in
-:mod:`tetherocp.collocation.transcription`.
+:class:`CollocatedMonodromy`); the transcription is in
+:mod:`tetherocp.collocation.transcription`, the linear solvers of its matrices in
+:mod:`tetherocp.collocation.newton`.
 
 Monodromy
 ---------
@@ -84,7 +85,7 @@ from tetherocp.codegen.kernel import kernel_for
 from tetherocp.collocation.floquet import variational_function
 from tetherocp.collocation.lgl import barycentric_interpolate, interpolation_matrix, lgl
 
-__all__ = ["CollocatedMonodromy", "lobatto_integration_matrix"]
+__all__ = ["CollocatedMonodromy", "is_second_order", "lobatto_integration_matrix"]
 
 #: LGL degree m of the sub-intervals of the segmented monodromy (Lobatto IIIA, order 2m).
 SEGMENT_DEGREE = 10
@@ -137,10 +138,25 @@ def lobatto_integration_matrix(m: int) -> tuple[np.ndarray, np.ndarray]:
     return grid.tau, q
 
 
-def _is_second_order(jac_x, nx: int) -> bool:
+def is_second_order(jac_x: ca.SX | ca.MX, nx: int) -> bool:
     """Whether ``A = df/dx`` has the constant top half ``[0, I]`` (``x = [q; q']``).
 
     Decided on the symbolic Jacobian, so it holds at every point, not just where tested.
+    The Newton matrix's and the segmented monodromy's dense solves then eliminate the
+    ``q`` unknowns exactly (half the order, 8x fewer flops).
+
+    Parameters
+    ----------
+    jac_x : casadi.SX or casadi.MX
+        The symbolic Jacobian ``df/dx``, shape (nx, nx).
+    nx : int
+        State dimension.
+
+    Returns
+    -------
+    bool
+        True when the first ``nx / 2`` rows are exactly ``[0, I]``; False for odd ``nx``
+        and for MX expressions whose constancy cannot be decided.
     """
     if nx % 2:
         return False
@@ -160,10 +176,9 @@ class CollocatedMonodromy:
 
     A mixin: the methods read the host's grid (``grid``, ``nu``, ``period``, ``nx``,
     ``n``), its model and per-node Jacobian Functions (``rhs``, ``n_param``, ``_f_jac``),
-    its linear solver
-    of the collocation matrices (``_linear_solve``) and the state set up in its
-    constructor (``_a_kernel``, ``_segment_scheme``, ``_second_order``,
-    ``last_monodromy_stats``).
+    the linear solver of the collocation matrices (``_linear_solve``, from
+    :mod:`tetherocp.collocation.newton`) and the state set up in its constructor
+    (``_a_kernel``, ``_segment_scheme``, ``_second_order``, ``last_monodromy_stats``).
     """
 
     def _monodromy_global(self, x: np.ndarray, p: np.ndarray, method: str) -> np.ndarray:

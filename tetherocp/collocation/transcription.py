@@ -1,7 +1,9 @@
 """Legendre–Gauss–Lobatto collocation of forced periodic orbits, and its solvers.
 
-The monodromy along a solved orbit is in :mod:`tetherocp.collocation.monodromy`, the
-Krylov solver of the collocation's linear systems in :mod:`tetherocp.collocation.krylov`.
+The Newton back end and the linear solves of the collocation matrices are in
+:mod:`tetherocp.collocation.newton` (with the Krylov solver of
+:mod:`tetherocp.collocation.krylov`), the monodromy along a solved orbit in
+:mod:`tetherocp.collocation.monodromy`.
 
 Transcription
 -------------
@@ -64,33 +66,10 @@ Two back ends solve the square system:
     multipliers (and hence Hessian work). Gradient-based NLP scaling is switched off so
     that ``tol`` means the max-norm collocation residual, as for the Newton back end.
 ``"newton"``
-    A damped Newton iteration (Armijo backtracking on ``||r||_2``) on the same residual
-    with the same assembled Jacobian. The Newton systems are solved either by dense
-    LAPACK LU (``scipy.linalg.lu_factor``; ``O((N nx)^3)``, which grows too costly for
-    the flexible models' ``N nx`` in the thousands; for second-order models
-    ``x = [q; q']`` the ``q`` rows are eliminated first, exactly, leaving a matrix of
-    order ``N nx / 2`` and 8x fewer flops) or by right-preconditioned GMRES
-    whose preconditioner is the exact inverse of the Jacobian with every ``A_k``
-    replaced by their node average ``A_bar``:
-    ``kron(D, I) - (T/2) kron(I, A_bar)`` is a Kronecker sum, inverted by one Sylvester
-    solve on precomputed Schur forms (``O(nx N (nx + N))``). The remainder
-    ``(T/2) blockdiag(A_k - A_bar)`` is a compact (smoothing) perturbation after
-    preconditioning, so GMRES needs few iterations (observed 2–10 per Newton step)
-    independent of ``N``. If GMRES does not converge the step falls back to LU.
-    With LU, a factorisation is reused for chord steps (``z -= J_old^-1 r``) once a full
-    Newton step has cut ``||r||_2`` by the factor ``chord_contraction`` (1e-2): the
-    Jacobian then changes little over the remaining steps, a chord step contracts about
-    as much as the step the factors were made for, and it costs one residual and one
-    back-substitution (dumbbell, N = 60: about 0.05 ms, a Newton step 0.19 ms). A chord
-    step that contracts less is discarded and the Jacobian re-evaluated at the same
-    point; the iteration converges to the same root.
-    Option ``linear_solver``: ``"auto"`` (LU when the matrix it factorises has order
-    at most :data:`DENSE_MAX`, else GMRES), ``"dense"``, ``"gmres"``. The residual and
-    the Jacobian blocks are evaluated through preallocated buffers
-    (:class:`~tetherocp.codegen.kernel.Kernel`; for small models on the dense path
-    compiled to C, see ``backend`` of :class:`PeriodicCollocation`), and a step's
-    Jacobian only when the line search's last residual (that of the new point) is not
-    yet converged.
+    A damped Newton iteration on the same residual with the same assembled Jacobian,
+    its systems solved by dense LU (with the exact elimination of the ``q`` rows of a
+    second-order model) or by Kronecker-sum preconditioned GMRES, with chord steps once
+    the iteration contracts fast: :mod:`tetherocp.collocation.newton`.
 """
 
 from __future__ import annotations
@@ -100,20 +79,19 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
-import scipy.linalg as sla
 import scipy.sparse as sps
 
 from tetherocp.codegen.compile import select
 from tetherocp.codegen.kernel import Kernel
-from tetherocp.collocation.krylov import _gmres, _KronSumPreconditioner
 from tetherocp.collocation.lgl import barycentric_interpolate, lgl
 from tetherocp.collocation.monodromy import (
     MONODROMY_TOL,
     SEGMENT_DEGREE,
     CollocatedMonodromy,
-    _is_second_order,
+    is_second_order,
     lobatto_integration_matrix,
 )
+from tetherocp.collocation.newton import NEWTON_DEFAULTS, CollocationNewton
 
 __all__ = ["CollocationResult", "PeriodicCollocation"]
 
@@ -131,33 +109,6 @@ IPOPT_DEFAULTS: dict = {
     # METIS ordering was the fastest MUMPS ordering on these KKT matrices (measured).
     "mumps_pivot_order": 5,
 }
-
-#: Newton options and their defaults.
-NEWTON_DEFAULTS: dict = {
-    "tol": 1e-10,  # max-norm collocation residual at which the iteration stops
-    "max_iter": 100,  # steps (Newton and chord)
-    # A full step this small relative to max|x| means round-off is reached: accept if the
-    # residual is below acceptable_tol (the analogue of IPOPT's acceptable level).
-    "step_tol": 1e-14,
-    "acceptable_tol": 1e-7,
-    "armijo": 1e-4,  # sufficient-decrease constant of the backtracking line search
-    "min_step": 2.0**-20,  # smallest line-search step before giving up
-    # "dense" (LAPACK LU of the N nx square Jacobian), "gmres" (Kronecker-sum
-    # preconditioned GMRES, LU fallback) or "auto" (dense up to N nx = 500).
-    "linear_solver": "auto",
-    # Chord steps (dense LU only): after a full Newton step that cut ||r||_2 at least by
-    # this factor, the next steps reuse its factorisation for as long as each cuts ||r||_2
-    # by this factor again (a step that does not is discarded and the Jacobian is
-    # re-evaluated at the same point). 0 disables them.
-    "chord_contraction": 1e-2,
-    "verbose": False,
-}
-
-#: Largest order of the dense matrix (``N nx``, or ``N nx / 2`` after the second-order
-#: elimination) for which "auto" uses LU. Measured from the equilibrium (CPU ms, LU
-#: against GMRES): dumbbell N = 250 (order 500) 29 / 40, N = 350 (700) 68 / 70; flexible
-#: n = 4 N = 40 (320) 12 / 14, N = 60 (480) 27 / 20; n = 8 N = 30 (480) 22 / 15.
-DENSE_MAX = 500
 
 #: Largest per-node Jacobian Function (instructions) whose Newton kernels are compiled
 #: (``backend``): the compile time grows with it, the saving only with the calls. The
@@ -239,23 +190,6 @@ class CollocationResult:
         return barycentric_interpolate(self.tau, self.x, tau_eval)
 
 
-def _lu_factor(mat: np.ndarray):
-    """LAPACK LU (``getrf``) of ``mat`` (overwritten), or None if it is exactly singular.
-
-    LAPACK is called directly: SciPy's ``lu_factor``/``lu_solve`` wrappers (the same
-    ``getrf``/``getrs`` calls) cost about 20 us each, a tenth of a coarse Newton step.
-    """
-    lu, piv, info = sla.lapack.dgetrf(mat, overwrite_a=True)
-    return (lu, piv) if info == 0 else None
-
-
-def _lu_apply(lu, b: np.ndarray) -> np.ndarray:
-    """``mat^-1 b`` from :func:`_lu_factor`'s factors (``getrs``); NaN if there are none."""
-    if lu is None:
-        return np.full_like(b, np.nan)
-    x, info = sla.lapack.dgetrs(lu[0], lu[1], b)
-    return x if info == 0 else np.full_like(b, np.nan)
-
 
 def _as_param(p, n_param: int) -> np.ndarray:
     p = np.atleast_1d(np.asarray(p if p is not None else [], dtype=float)).ravel()
@@ -264,7 +198,7 @@ def _as_param(p, n_param: int) -> np.ndarray:
     return p
 
 
-class PeriodicCollocation(CollocatedMonodromy):
+class PeriodicCollocation(CollocationNewton, CollocatedMonodromy):
     """Periodic orbits of a forced system by LGL collocation, with their monodromy.
 
     Built once per ``(rhs, nodes)``; the parameters ``p`` are an input of the built
@@ -290,7 +224,7 @@ class PeriodicCollocation(CollocatedMonodromy):
         Solver options. For ``"ipopt"``: IPOPT option names without prefix (e.g.
         ``{"max_iter": 5, "print_level": 5}``) override :data:`IPOPT_DEFAULTS`; a key
         containing a dot (e.g. ``"ipopt.linear_solver"``) is passed to ``casadi.nlpsol``
-        verbatim. For ``"newton"``: keys of :data:`NEWTON_DEFAULTS`.
+        verbatim. For ``"newton"``: keys of :data:`~tetherocp.collocation.newton.NEWTON_DEFAULTS`.
     backend : {"auto", "c", "vm"}, optional
         Where the Newton iteration's residual and Jacobian-block Functions run when its
         linear solves are dense and the model is small (per-node Jacobian of at most
@@ -352,14 +286,7 @@ class PeriodicCollocation(CollocatedMonodromy):
         self._d_per = self._d_ivp.copy()
         self._d_per[:, -1] += d[1:, 0]
         self._d_col0 = np.ascontiguousarray(d[1:, 0])
-        self._dmat = {"per": self._d_per, "ivp": self._d_ivp}
-        self._dmat_sq = {k: v @ v for k, v in self._dmat.items()}
-        self._precond = {
-            "per": _KronSumPreconditioner(self._d_per, self.nx),
-            "ivp": _KronSumPreconditioner(self._d_ivp, self.nx),
-        }
-        self._dense_max = DENSE_MAX
-        self._gmres_maxiter = 60  # Krylov dimension per cycle (observed need: 2-25)
+        self._init_linear_solvers(self._d_per, self._d_ivp)
         self._last_stats: dict = {}
         self.last_monodromy_stats: dict = {}
         self._a_kernel: Kernel | None = None  # f and A at one point (built on first use)
@@ -407,7 +334,7 @@ class PeriodicCollocation(CollocatedMonodromy):
             f_node = ca.Function("f_node", [x, nu, p], [f])
             jac_x = ca.jacobian(f, x)
             jac_node = ca.Function("jac_node", [x, nu, p], [jac_x, ca.jacobian(f, p)])
-            self._second_order = _is_second_order(jac_x, self.nx)
+            self._second_order = is_second_order(jac_x, self.nx)
             return f_node, jac_node
         raise RuntimeError("unreachable")
 
@@ -652,197 +579,10 @@ class PeriodicCollocation(CollocatedMonodromy):
         return (z, str(stats.get("return_status", "unknown")), bool(stats.get("success", False)),
                 int(stats.get("iter_count", 0)))
 
-    def _newton_residual(self, zmat, p):
-        """The imposed residual ``D_per X - (T/2) f`` (nodes 1..N), node-major."""
-        f = self._f_nodes_kernel(zmat.T, p)  # (nx, N)
-        return (self._d_per @ zmat - self._h * f.T).ravel()
-
-    def _linear_solve(self, which: str, a_dense: np.ndarray, b: np.ndarray, tol: np.ndarray,
-                      method: str, stats: dict) -> np.ndarray:
-        """Solve ``(kron(dmat, I) - (T/2) blockdiag(A_k)) x = b`` for ``b`` (N nx, nb).
-
-        ``which`` is ``"per"`` (periodic, the Newton matrix) or ``"ivp"`` (the monodromy
-        matrix). ``method`` is ``"dense"`` (LAPACK LU) or ``"gmres"`` (Kronecker-sum
-        preconditioned GMRES, falling back to LU if it does not converge).
-        """
-        nx, n, h = self.nx, self.n, self._h
-        dmat = self._dmat[which]
-        if method == "gmres":
-            blocks = a_dense.reshape(nx, n, nx).transpose(1, 0, 2)  # (N, nx, nx)
-            prec = self._precond[which]
-            prec.update(h * blocks.mean(axis=0))
-
-            def matvec(v):
-                nb = v.shape[1]
-                vv = v.T.reshape(nb, n, nx)
-                out = dmat @ vv - h * (blocks @ vv[..., None])[..., 0]
-                return out.reshape(nb, -1).T
-
-            x, ok, its = _gmres(matvec, prec, b, tol, maxiter=self._gmres_maxiter)
-            stats["gmres_iterations"] = stats.get("gmres_iterations", 0) + its
-            if ok:
-                return x
-            stats["gmres_fallbacks"] = stats.get("gmres_fallbacks", 0) + 1
-        stats["dense_factorizations"] = stats.get("dense_factorizations", 0) + 1
-        return self._factorize(which, a_dense)(b)
-
-    def _factorize(self, which: str, a_dense: np.ndarray):
-        """Dense LU of ``kron(dmat, I) - (T/2) blockdiag(A_k)``, as a solver ``b -> x``.
-
-        ``b`` is (N nx, nb). The factors are kept in the returned callable, so one
-        factorisation serves several right-hand sides, also later ones (the chord steps
-        of :meth:`_solve_newton`). Second-order models go through
-        :meth:`_factorize_second_order`. A singular matrix gives a solver returning NaN.
-        """
-        if self._second_order:
-            return self._factorize_second_order(which, a_dense)
-        lu = _lu_factor(self._assemble(self._dmat[which], a_dense))
-        return lambda b: _lu_apply(lu, b)
-
-    def _factorize_second_order(self, which: str, a_dense: np.ndarray):
-        """The dense solver for ``x = [q; v]``, ``A_k = [[0, I], [G_k, H_k]]``, on
-        ``N nx / 2`` unknowns.
-
-        With ``Dk = kron(dmat, I)`` the ``q`` rows read ``Dk x_q - h x_v = b_q``: they give
-        ``x_v = (Dk x_q - b_q) / h`` exactly, and the ``v`` rows become
-        ``((Dk - h H) Dk - h^2 G) x_q = h b_v + (Dk - h H) b_q`` (``G``, ``H`` block
-        diagonal). The same solution as the full LU to round-off, with 8x fewer flops
-        (dumbbell, N = 150: a 300^2 LU instead of 600^2).
-        """
-        nx, n, h = self.nx, self.n, self._h
-        n2 = nx // 2
-        dmat = self._dmat[which]
-        blocks = a_dense.reshape(nx, n, nx).transpose(1, 0, 2)  # (N, nx, nx), A_k
-        g, hh = blocks[:, n2:, :n2], blocks[:, n2:, n2:]
-        # Component-major unknowns (a, k): m[a, k, b, j] = (dmat^2)[k, j] delta_ab
-        # - h H_k[a, b] dmat[k, j] - h^2 delta_kj G_k[a, b]. In this order the innermost
-        # loops of the assembly run over nodes (length N), not over n2 components.
-        m = np.empty((n2, n, n2, n))
-        np.multiply((-h * hh).transpose(1, 2, 0)[:, :, :, None], dmat,
-                    out=m.transpose(0, 2, 1, 3))
-        d2 = self._dmat_sq[which]
-        for ia in range(n2):
-            m[ia, :, ia, :] += d2
-        ik = np.arange(n)
-        m[:, ik, :, ik] -= (h * h) * g
-        lu = _lu_factor(m.reshape(n2 * n, n2 * n))
-
-        def solve(b: np.ndarray) -> np.ndarray:
-            nb = b.shape[1]
-            bb = b.reshape(n, nx, nb)
-            bq, bv = bb[:, :n2], bb[:, n2:]
-            dbq = (dmat @ bq.reshape(n, n2 * nb)).reshape(n, n2, nb)
-            rhs = h * bv + dbq - h * (hh @ bq)  # (N, n2, nb)
-            xq = _lu_apply(lu, rhs.transpose(1, 0, 2).reshape(n2 * n, nb))
-            out = np.empty((n, nx, nb))
-            out[:, :n2] = xq.reshape(n2, n, nb).transpose(1, 0, 2)
-            dxq = (dmat @ out[:, :n2].reshape(n, n2 * nb)).reshape(n, n2, nb)
-            out[:, n2:] = (dxq - bq) / h
-            return out.reshape(n * nx, nb)
-
-        return solve
-
-    @property
-    def dense_size(self) -> int:
-        """Order of the matrix a dense linear solve factorises: ``N nx / 2`` for
-        second-order models (:meth:`_factorize_second_order`), ``N nx`` otherwise."""
-        return self.n * (self.nx // 2 if self._second_order else self.nx)
-
     @property
     def last_solve_stats(self) -> dict:
         """Linear-algebra counters of the last :meth:`solve` (its result's ``stats``)."""
         return dict(self._last_stats)
-
-    def _method(self, method: str) -> str:
-        if method == "auto":
-            # Dense LU is exact and cheap for small systems; for large ones (e.g. 32 states
-            # at N = 150: LU of 2400^2 after the second-order elimination ~ 0.3 s)
-            # preconditioned GMRES is far cheaper.
-            return "dense" if self.dense_size <= self._dense_max else "gmres"
-        if method not in ("dense", "gmres"):
-            raise ValueError(f"linear solver must be 'auto', 'dense' or 'gmres', got {method!r}")
-        return method
-
-    def _solve_newton(self, zmat, p, tol):
-        opt = self.options
-        method = self._method(opt["linear_solver"])
-        z = zmat.ravel().copy()
-        shape = (self.n, self.nx)
-        iters = 0
-        stats = self._last_stats
-        # The factorised Newton matrix of the last full step, while chord steps may reuse
-        # it: in the quadratic range a factorisation costs several times a residual, and
-        # the chord step's contraction, about that of the step it was factorised for, is
-        # then still far below 1. The iteration converges to the same root.
-        chord = None
-        # The residual at an accepted point is the line search's last one: the Jacobian
-        # blocks are evaluated only when another step is taken.
-        r = self._newton_residual(zmat, p)
-        while True:
-            rmax = np.max(np.abs(r))
-            if not np.isfinite(rmax):
-                return z.reshape(shape), r, "Invalid_Number_Detected", False, iters
-            if opt["verbose"]:
-                print(f"newton {iters:3d}  max|r| = {rmax:.3e}")
-            if rmax <= tol:
-                return z.reshape(shape), r, "Solve_Succeeded", True, iters
-            if iters >= opt["max_iter"]:
-                return z.reshape(shape), r, "Maximum_Iterations_Exceeded", False, iters
-            norm0 = np.linalg.norm(r)
-            if chord is not None:
-                z_try = z + chord(-r[:, None])[:, 0]
-                r_try = self._newton_residual(z_try.reshape(shape), p)
-                norm_try = np.linalg.norm(r_try)
-                if np.isfinite(norm_try) and norm_try <= opt["chord_contraction"] * norm0:
-                    iters += 1
-                    stats["chord_steps"] = stats.get("chord_steps", 0) + 1
-                    z, r = z_try, r_try
-                    continue
-                stats["chord_rejections"] = stats.get("chord_rejections", 0) + 1
-                chord = None
-            a = self._a_blocks_kernel(z.reshape(shape).T, p)
-            if not np.all(np.isfinite(a)):
-                return z.reshape(shape), r, "Invalid_Number_Detected", False, iters
-            if method == "dense":
-                stats["dense_factorizations"] = stats.get("dense_factorizations", 0) + 1
-                solver = self._factorize("per", a)
-                dz = solver(-r[:, None])[:, 0]
-            else:
-                # Inexact Newton forcing term min(1e-4, ||r||) keeps quadratic
-                # convergence; the floor is far below tol so the last step is as good
-                # as an exact one.
-                ltol = np.array([max(min(1e-4, norm0) * norm0, 1e-3 * tol)])
-                dz = self._linear_solve("per", a, -r[:, None], ltol, method, stats)[:, 0]
-            if not np.all(np.isfinite(dz)):
-                return z.reshape(shape), r, "Singular_Jacobian", False, iters
-            iters += 1
-            # Backtracking on ||r||_2 (Armijo): the Newton direction is a descent direction.
-            alpha = 1.0
-            while True:
-                z_try = z + alpha * dz
-                r_try = self._newton_residual(z_try.reshape(shape), p)
-                norm_try = np.linalg.norm(r_try)
-                if np.isfinite(norm_try) and norm_try <= (1.0 - opt["armijo"] * alpha) * norm0:
-                    break
-                alpha *= 0.5
-                if alpha < opt["min_step"]:
-                    break
-            if alpha < opt["min_step"]:
-                # No decrease along the Newton direction: converged to round-off if the
-                # residual is already small, else a genuine failure.
-                if rmax <= opt["acceptable_tol"]:
-                    return z.reshape(shape), r, "Solved_To_Acceptable_Level", True, iters
-                return z.reshape(shape), r, "Line_Search_Failed", False, iters
-            z, r = z_try, r_try
-            if (method == "dense" and alpha == 1.0
-                    and norm_try <= opt["chord_contraction"] * norm0):
-                chord = solver
-            if alpha == 1.0 and np.max(np.abs(dz)) <= opt["step_tol"] * (1 + np.max(np.abs(z))):
-                rmax = np.max(np.abs(r_try))
-                if rmax <= tol:
-                    return z.reshape(shape), r, "Solve_Succeeded", True, iters
-                if rmax <= opt["acceptable_tol"]:
-                    return z.reshape(shape), r, "Solved_To_Acceptable_Level", True, iters
 
     # ------------------------------------------------------------------ monodromy
     def monodromy(self, x_nodes: np.ndarray, p=None, method: str = "auto",
@@ -865,7 +605,8 @@ class PeriodicCollocation(CollocatedMonodromy):
             sized from the largest ``|eig A|`` along the orbit, checked against half as
             many sub-intervals. ``"global"``: the orbit's own nodes with node 0's rows
             dropped (the Newton matrix's blocks), solved by dense LU up to
-            :data:`DENSE_MAX` and by Kronecker-sum preconditioned GMRES otherwise;
+            :data:`~tetherocp.collocation.newton.DENSE_MAX` and by Kronecker-sum
+            preconditioned GMRES otherwise;
             ``"dense"`` / ``"gmres"``: the same with that linear solver (GMRES falls
             back to LU if it does not converge). The global scheme is wrong for modes
             the orbit's grid does not resolve.
