@@ -4,11 +4,12 @@ The order is that of the design notes, from the bottom: constants, io, fourier, 
 models → problem/scenario settings → codegen back end (``codegen/``) → control,
 estimation (``estimation/``), periodic core (``collocation/``) → tether orbits
 (``periodic/``) → simulation (``simulation/``) → onboard step and C export (``onboard/``)
-→ sweeps (``sweep/``), report, demo → cli. A folder holds one layer, and the codegen back
-end and the periodic core know nothing about tethers: they import no model and no
-settings. The import graph is read with :mod:`ast` from the sources, function-level
-imports included (they defer loading, they do not remove the dependency); imports under
-``if TYPE_CHECKING:`` are skipped. The root package ``tetherocp`` (the public facade, whose
+→ sweeps (``sweep/``), report, demo, the reader of every kind of result file
+(``results``) → cli. A folder holds one layer, and the codegen back end and the periodic
+core know nothing about tethers: they import no model and no settings. The import graph
+is read with :mod:`ast` from the sources, function-level imports included (they defer
+loading, they do not remove the dependency); imports under ``if TYPE_CHECKING:`` are
+skipped. The root package ``tetherocp`` (the public facade, whose
 names load on first use) belongs to no layer: every submodule import runs it first anyway.
 """
 
@@ -40,7 +41,7 @@ LAYERS = [
     ("onboard step and C export", ["tetherocp.onboard", "tetherocp.onboard.*"]),
     ("sweeps, report, demo", ["tetherocp.sweep", "tetherocp.sweep.*", "tetherocp.paper",
                               "tetherocp.paper.*",
-                              "tetherocp.demo"]),
+                              "tetherocp.demo", "tetherocp.results"]),
     ("cli", ["tetherocp.cli"]),
 ]
 

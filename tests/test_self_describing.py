@@ -68,6 +68,45 @@ def files(tmp_path_factory):
 KINDS = ["orbit", "optimum", "branch", "run", "run without a filter", "sweep", "chart",
          "consistency"]
 
+# The kind each file's schema names, as tetherocp.results reads it.
+FILE_KINDS = {"orbit": "orbit", "optimum": "optimum", "branch": "branch", "run": "run",
+              "run without a filter": "run", "sweep": "sweep", "chart": "sweep",
+              "consistency": "consistency"}
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_load_any_reads_every_file_with_the_reader_its_schema_names(files, kind):
+    from tetherocp.periodic.continuation import Branch
+    from tetherocp.periodic.optimal import OptimalOrbit
+    from tetherocp.periodic.orbit import PeriodicOrbit
+    from tetherocp.results import KINDS as RESULT_KINDS
+    from tetherocp.results import identify, load_any
+    from tetherocp.simulation.runfile import RunFile
+    from tetherocp.sweep import SweepResults
+
+    read_as = {"orbit": PeriodicOrbit, "optimum": OptimalOrbit, "branch": Branch,
+               "run": RunFile, "sweep": SweepResults, "consistency": dict}
+    assert set(read_as) == set(RESULT_KINDS)
+    found, schema = identify(files[kind])
+    assert found == FILE_KINDS[kind]
+    assert schema.startswith("tetherocp.") and "/" in schema
+    assert type(load_any(files[kind])) is read_as[found]
+
+
+def test_load_any_refuses_a_schema_it_has_no_reader_for(tmp_path):
+    from tetherocp.io import FileFormatError
+    from tetherocp.results import load_any
+
+    path = tmp_path / "future.h5"
+    with h5py.File(path, "w") as f:
+        f.attrs["schema"] = "tetherocp.hologram/1"
+    with pytest.raises(FileFormatError, match="no reader for schema 'tetherocp.hologram/1'"):
+        load_any(path)
+    with h5py.File(path, "w") as f:
+        f.attrs["schema"] = "someone.else/1"
+    with pytest.raises(FileFormatError, match="not a tetherocp file"):
+        load_any(path)
+
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_every_dataset_has_a_unit_and_every_matrix_its_columns(files, kind):

@@ -7,19 +7,21 @@ The short API::
     problem = tetherocp.load_problem("flexible_n8_fig9")        # a path, or a shipped name
     orbit = tetherocp.periodic.solve(problem, nodes=150)          # or tetherocp.periodic.load
     result = tetherocp.run_scenario("simulate_case4_filtered", overrides={"run.orbits": 1.0})
+    orbit = tetherocp.load_any("flexible_n8_fig9")     # any result file, read by its schema
 
-``tetherocp.periodic`` and :func:`run_scenario` import their layers on first use, so
-``import tetherocp`` stays quick. Long steps (building and compiling kernels, solving,
-running) say nothing unless asked: ``progress=True`` for one call, or
-``tetherocp.progress.enable()`` for every call after it (messages on stderr).
+``tetherocp.periodic``, :func:`run_scenario` and :func:`~tetherocp.results.load_any` import
+their layers on first use, so ``import tetherocp`` stays quick. Long steps (building and
+compiling kernels, solving, running) say nothing unless asked: ``progress=True`` for one
+call, or ``tetherocp.progress.enable()`` for every call after it (messages on stderr).
 """
 
 from tetherocp.problem import CurrentLaw, Problem, ProblemError, load_problem, parse_problem
 from tetherocp.provenance import __version__
 from tetherocp.scenario import Scenario, load_scenario
 
-__all__ = ["CurrentLaw", "Problem", "ProblemError", "Scenario", "__version__", "load_problem",
-           "load_scenario", "parse_problem", "periodic", "progress", "run_scenario"]
+__all__ = ["CurrentLaw", "Problem", "ProblemError", "Scenario", "__version__", "load_any",
+           "load_problem", "load_scenario", "parse_problem", "periodic", "progress",
+           "run_scenario"]
 
 
 def run_scenario(scenario, progress: bool = False, reference=None, backend: str = "auto", *,
@@ -69,8 +71,13 @@ def __getattr__(name: str):
         import importlib
 
         return importlib.import_module(f"tetherocp.{name}")
+    if name == "load_any":
+        # its readers reach every layer; its home documents it (tetherocp.results)
+        from tetherocp.results import load_any
+
+        return load_any
     raise AttributeError(f"module 'tetherocp' has no attribute {name!r}")
 
 
 def __dir__():
-    return sorted(set(globals()) | {"periodic", "progress"})
+    return sorted(set(globals()) | {"load_any", "periodic", "progress"})

@@ -213,129 +213,110 @@ class _Reading:
         return False
 
 
+def _show_orbit(path, schema: str, orbit) -> None:
+    print(f"{path}: periodic orbit ({schema})")
+    print(f"  problem: {orbit.problem.name} — {orbit.problem.description}")
+    print(f"  model: {orbit.problem.model!r}")
+    print(f"  current: {orbit.problem.current}")
+    print(f"  solver: {orbit.solver}, status {orbit.status}, {orbit.iterations} iterations, "
+          f"{orbit.solve_seconds:.3f} s, N = {orbit.nodes - 1}, residual {orbit.max_residual:.2e}")
+    _print_stability(orbit)
+    if getattr(orbit, "optimum", None) is not None:
+        opt = orbit.optimum
+        unit = "deg" if opt.objective == "libration" else "N"
+        print(f"  optimum: {opt.objective} = {opt.objective_value:.6g} {unit}, mean "
+              f"along-track force {opt.mean_force_N:.6g} N, mean current "
+              f"{opt.mean_current_A:.6g} A ({opt.parametrization}, {opt.status})")
+        _print_active(opt)
+        print("  optimal law:")
+        for line in opt.current_table.rstrip().splitlines():
+            print(f"    {line}")
+
+
+def _show_branch(path, schema: str, branch) -> None:
+    branch.print_summary()
+
+
+def _show_run(path, schema: str, run) -> None:
+    from tetherocp.simulation.metrics import summary_lines
+
+    a = run.attrs
+    filtering = "estimate/x" in run
+    print(f"{path}: run ({schema}) of scenario {a.get('scenario_name')}, status "
+          f"{a.get('status', 'ok')}")
+    if filtering:
+        print(f"  mode {a.get('mode')}, truth n = {a.get('truth_n')}, filter n = "
+              f"{a.get('filter_n')}, filter step {a.get('step_s')} s, measurements every "
+              f"{a.get('measurement_interval_s')} s")
+    else:
+        print(f"  mode {a.get('mode')}, truth n = {a.get('truth_n')}, no filter, control "
+              f"step {a.get('step_s')} s")
+    for line in summary_lines(run.metrics, str(a.get("mode")),
+                              f"over the final {float(run.metrics.get('metric_orbits', 0)):g} "
+                              "orbits"):
+        print(f"  {line}")
+    print("  metrics:")
+    for key, value in sorted(run.metrics.items()):
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            print(f"    {key}: {value}")
+            continue
+        # NaN is how a settling time says "never" (the run ended before it settled)
+        text = "never" if math.isnan(v) and key.endswith("_orbits") else f"{v:.6g}"
+        print(f"    {key}: {text}")
+
+
+def _show_sweep(path, schema: str, results) -> None:
+    from tetherocp.sweep.report import show_sweep
+
+    show_sweep(results)
+
+
+# What `show` prints for each kind of result file (tetherocp.results.KINDS).
+_VIEWERS = {"orbit": _show_orbit, "optimum": _show_orbit, "branch": _show_branch,
+            "run": _show_run, "sweep": _show_sweep}
+
+
 def _cmd_show(args) -> int:
-    from tetherocp.io import file_schema
+    from tetherocp.results import identify, load_any
 
-    schema = file_schema(args.file)
-    if schema.startswith("tetherocp.orbit"):
-        from tetherocp.periodic.orbit import load
-
-        with _Reading(args.file):
-            orbit = load(args.file)
-            if _has_optimum(args.file):
-                from tetherocp.periodic.optimal import load_optimum
-
-                orbit = load_optimum(args.file)
-        print(f"{args.file}: periodic orbit ({schema})")
-        print(f"  problem: {orbit.problem.name} — {orbit.problem.description}")
-        print(f"  model: {orbit.problem.model!r}")
-        print(f"  current: {orbit.problem.current}")
-        print(f"  solver: {orbit.solver}, status {orbit.status}, {orbit.iterations} iterations, "
-              f"{orbit.solve_seconds:.3f} s, N = {orbit.nodes - 1}, residual {orbit.max_residual:.2e}")
-        with _Reading(args.file):
-            _print_stability(orbit)
-        if getattr(orbit, "optimum", None) is not None:
-            opt = orbit.optimum
-            unit = "deg" if opt.objective == "libration" else "N"
-            print(f"  optimum: {opt.objective} = {opt.objective_value:.6g} {unit}, mean "
-                  f"along-track force {opt.mean_force_N:.6g} N, mean current "
-                  f"{opt.mean_current_A:.6g} A ({opt.parametrization}, {opt.status})")
-            _print_active(opt)
-            print("  optimal law:")
-            for line in opt.current_table.rstrip().splitlines():
-                print(f"    {line}")
-        return 0
-    if schema.startswith("tetherocp.branch"):
-        from tetherocp.periodic.continuation import load_branch
-
-        with _Reading(args.file):
-            load_branch(args.file).print_summary()
-        return 0
-    if schema.startswith("tetherocp.run"):
-        from tetherocp.simulation.runfile import load_run
-
-        with _Reading(args.file):
-            run = load_run(args.file)
-        from tetherocp.simulation.metrics import summary_lines
-
-        a = run.attrs
-        filtering = "estimate/x" in run
-        print(f"{args.file}: run ({schema}) of scenario {a.get('scenario_name')}, status "
-              f"{a.get('status', 'ok')}")
-        if filtering:
-            print(f"  mode {a.get('mode')}, truth n = {a.get('truth_n')}, filter n = "
-                  f"{a.get('filter_n')}, filter step {a.get('step_s')} s, measurements every "
-                  f"{a.get('measurement_interval_s')} s")
-        else:
-            print(f"  mode {a.get('mode')}, truth n = {a.get('truth_n')}, no filter, control "
-                  f"step {a.get('step_s')} s")
-        for line in summary_lines(run.metrics, str(a.get("mode")),
-                                  f"over the final {float(run.metrics.get('metric_orbits', 0)):g} "
-                                  "orbits"):
-            print(f"  {line}")
-        print("  metrics:")
-        for key, value in sorted(run.metrics.items()):
-            try:
-                v = float(value)
-            except (TypeError, ValueError):
-                print(f"    {key}: {value}")
-                continue
-            # NaN is how a settling time says "never" (the run ended before it settled)
-            text = "never" if math.isnan(v) and key.endswith("_orbits") else f"{v:.6g}"
-            print(f"    {key}: {text}")
-        return 0
-    if schema.startswith("tetherocp.sweep"):
-        from tetherocp.sweep.report import show_sweep
-
-        with _Reading(args.file):
-            show_sweep(args.file)
-        return 0
-    raise ProblemError(f"{args.file}: no viewer for schema {schema!r}")
-
-
-def _cmd_plot(args) -> int:
-    from tetherocp.io import check_output, file_schema
-
-    schema = file_schema(args.file)
-    out = args.output or str(Path(args.file).with_suffix(".png"))
-    check_output(out, [("input file", args.file)])
-    with _Reading(args.file), progress.task(f"drawing {out}"):
-        if schema.startswith("tetherocp.orbit"):
-            from tetherocp.periodic.orbit import load
-            from tetherocp.plots import plot_optimum, plot_orbit
-
-            if _has_optimum(args.file):
-                from tetherocp.periodic.optimal import load_optimum
-
-                plot_optimum(load_optimum(args.file), out)
-            else:
-                plot_orbit(load(args.file), out)
-        elif schema.startswith("tetherocp.branch"):
-            from tetherocp.periodic.continuation import load_branch
-            from tetherocp.plots import plot_branch
-
-            plot_branch(load_branch(args.file), out)
-        elif schema.startswith("tetherocp.run"):
-            from tetherocp.plots import plot_run
-            from tetherocp.simulation.runfile import load_run
-
-            plot_run(load_run(args.file), out)
-        elif schema.startswith("tetherocp.sweep"):
-            from tetherocp.sweep.report import plot_sweep
-
-            plot_sweep(args.file, out)
-        else:
-            raise ProblemError(f"{args.file}: no plot for schema {schema!r}")
-    print(f"wrote {out}")
+    kind, schema = identify(args.file)
+    view = _VIEWERS.get(kind)
+    if view is None:
+        raise ProblemError(f"{args.file}: no viewer for schema {schema!r}")
+    with _Reading(args.file):
+        view(args.file, schema, load_any(args.file))
     return 0
 
 
-def _has_optimum(path) -> bool:
-    """Whether an orbit file holds an optimum (written by ``tetherocp optimize``)."""
-    from tetherocp.io import open_h5
+def _plotter(kind: str):
+    """The figure `plot` draws for a kind of result file, or None."""
+    if kind == "sweep":
+        # apart: the sweep package is not imported for the other kinds
+        from tetherocp.sweep.report import plot_sweep
 
-    with open_h5(path, "tetherocp.orbit") as f:
-        return "optimum" in f
+        return plot_sweep
+    from tetherocp import plots
+
+    return {"orbit": plots.plot_orbit, "optimum": plots.plot_optimum,
+            "branch": plots.plot_branch, "run": plots.plot_run}.get(kind)
+
+
+def _cmd_plot(args) -> int:
+    from tetherocp.io import check_output
+    from tetherocp.results import identify, load_any
+
+    kind, schema = identify(args.file)
+    out = args.output or str(Path(args.file).with_suffix(".png"))
+    check_output(out, [("input file", args.file)])
+    plot = _plotter(kind)
+    if plot is None:
+        raise ProblemError(f"{args.file}: no plot for schema {schema!r}")
+    with _Reading(args.file), progress.task(f"drawing {out}"):
+        plot(load_any(args.file), out)
+    print(f"wrote {out}")
+    return 0
 
 
 def _cmd_run(args) -> int:

@@ -61,9 +61,25 @@ def _axis_text(key: str, values: np.ndarray) -> str:
     return f"{key}: {len(vals)} value{'s' if len(vals) != 1 else ''} ({shown})"
 
 
-def summary_text(path: str | Path) -> str:
-    """The text :func:`show_sweep` prints."""
-    res = load_results(path)
+def _results(path: str | Path | SweepResults) -> SweepResults:
+    """A sweep file's results, read unless the caller has read them already."""
+    return path if isinstance(path, SweepResults) else load_results(path)
+
+
+def summary_text(path: str | Path | SweepResults) -> str:
+    """The text :func:`show_sweep` prints.
+
+    Parameters
+    ----------
+    path : str, pathlib.Path or SweepResults
+        A ``tetherocp.sweep`` HDF5 file (finished or not), or its results already read.
+
+    Returns
+    -------
+    str
+        The summary, several lines without a final newline.
+    """
+    res = _results(path)
     a = res.attrs
     lines = []
     state = "complete" if bool(a.get("complete")) else \
@@ -136,14 +152,14 @@ def _grid_text(res: SweepResults) -> list[str]:
     return out
 
 
-def show_sweep(path: str | Path, file=None) -> None:
+def show_sweep(path: str | Path | SweepResults, file=None) -> None:
     """Print a summary of a sweep results file: axes, runs done and failed, metric
     statistics (and the max ``|μ|`` grid of a stability chart).
 
     Parameters
     ----------
-    path : str or pathlib.Path
-        A ``tetherocp.sweep`` HDF5 file (finished or not).
+    path : str, pathlib.Path or SweepResults
+        A ``tetherocp.sweep`` HDF5 file (finished or not), or its results already read.
     file : file-like, optional
         Where to print (default: standard output).
     """
@@ -151,7 +167,7 @@ def show_sweep(path: str | Path, file=None) -> None:
 
 
 # -- figures ---------------------------------------------------------------------------------
-def plot_sweep(path: str | Path, out_png: str | Path) -> Path:
+def plot_sweep(path: str | Path | SweepResults, out_png: str | Path) -> Path:
     """Draw the standard figure of a sweep results file.
 
     * a stability chart: contours of max ``|μ|`` and of the in-plane and out-of-plane
@@ -163,8 +179,8 @@ def plot_sweep(path: str | Path, out_png: str | Path) -> Path:
 
     Parameters
     ----------
-    path : str or pathlib.Path
-        A ``tetherocp.sweep`` HDF5 file.
+    path : str, pathlib.Path or SweepResults
+        A ``tetherocp.sweep`` HDF5 file, or its results already read.
     out_png : str or pathlib.Path
         Output PNG.
 
@@ -173,7 +189,7 @@ def plot_sweep(path: str | Path, out_png: str | Path) -> Path:
     pathlib.Path
         ``out_png``.
     """
-    res = load_results(path)
+    res = _results(path)
     if res.kind == "stability":
         return _plot_chart(res, out_png)
     x_axes = [k for k, v in res.axes.items()
