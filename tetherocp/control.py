@@ -55,6 +55,11 @@ def lateral_sign(reference: str, sign: str = "auto") -> float:
         ``"first_mass"`` or ``"tangent"`` (the reading of ℰ).
     sign : str
         ``"auto"`` (the reading's own sign), ``"printed"`` or ``"flipped"``.
+
+    Returns
+    -------
+    float
+        +1.0 for the printed sign, -1.0 for the flipped one.
     """
     if reference not in LATERAL_READINGS:
         raise ValueError(f"unknown reading of the lateral energy {reference!r}; expected one "
@@ -76,6 +81,12 @@ def lateral_energy(model: TetherModel, reference: str) -> ca.Function:
         The model whose state the controller reads.
     reference : str
         ``"first_mass"`` or ``"tangent"`` (see the module notes).
+
+    Returns
+    -------
+    casadi.Function
+        ``(x, nu) -> E`` on the model's state; nondimensional (units of the energy-rate
+        function of Eq. 12).
     """
     if reference == "first_mass":
         return model.first_mass_energy_rate
@@ -111,6 +122,11 @@ class ReferenceEnergy:
             Orbit states, shape (M, nx), on the uniform grid (M ≥ 64 recommended).
         lateral_reference : str
             The reading of ℰ (see the module notes).
+
+        Returns
+        -------
+        ReferenceEnergy
+            The Fourier series of E and ℰ along the orbit, functions of ν (rad).
         """
         x = np.asarray(states_uniform, dtype=float)
         m = x.shape[0]

@@ -40,6 +40,11 @@ class FourierSeries:
             Highest harmonic kept (default: all below the Nyquist frequency).
         rtol : float
             Trailing harmonics whose magnitude is below ``rtol`` × the largest are dropped.
+
+        Returns
+        -------
+        FourierSeries
+            ``a_0 + sum_k (a_k cos kν + b_k sin kν)`` interpolating the samples, in their unit.
         """
         f = np.asarray(samples, dtype=float)
         m = f.size
@@ -69,6 +74,16 @@ class FourierSeries:
 
         Uses the angle-addition recurrence for cos kν, sin kν, so only one sine and one
         cosine are evaluated; the recurrence's round-off grows like K ε, negligible here.
+
+        Parameters
+        ----------
+        nu : casadi.SX or casadi.MX
+            The true anomaly ν (rad), scalar.
+
+        Returns
+        -------
+        casadi.SX or casadi.MX
+            The series at ν, in the unit of the samples it was fitted to.
         """
         c1, s1 = ca.cos(nu), ca.sin(nu)
         total = self.a[0]

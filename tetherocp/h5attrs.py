@@ -43,6 +43,11 @@ def state_units(state_names: Sequence[str], squared: bool = False) -> list[str]:
         A model's :attr:`~tetherocp.models.TetherModel.state_names`.
     squared : bool
         Units of variances (covariance diagonals) instead.
+
+    Returns
+    -------
+    list of str
+        One unit per state, in the order of ``state_names``.
     """
     units = ["rad per unit true anomaly" if name.endswith("_rate") else "rad"
              for name in state_names]
@@ -57,6 +62,11 @@ def state_unit(squared: bool = False) -> str:
     ----------
     squared : bool
         The unit of a matrix of variances instead.
+
+    Returns
+    -------
+    str
+        The matrix's ``unit`` attribute text.
     """
     if squared:
         return "rad^2 (angles), (rad per unit true anomaly)^2 (rates): see column_units"
@@ -79,6 +89,11 @@ def unit_of_name(name: str, default: str = DIMENSIONLESS) -> str:
         A key (``"table.key"``) or metric name.
     default : str
         The unit of a name without a unit suffix.
+
+    Returns
+    -------
+    str
+        The unit (``"deg"``, ``"N"``, ``"1"`` …).
     """
     for suffix, unit in _SUFFIX_UNITS:
         if name.endswith(suffix):

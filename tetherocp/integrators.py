@@ -19,6 +19,12 @@ def cvodes_options(rtol: float, atol: float, max_num_steps: int) -> dict:
         Relative and absolute local error tolerances.
     max_num_steps : int
         Internal steps allowed per output interval (a bound on a runaway state's cost).
+
+    Returns
+    -------
+    dict
+        CVODES options: the tolerances, the step bound and the non-stiff Adams method with
+        functional iteration.
     """
     return {
         "abstol": atol,

@@ -166,7 +166,13 @@ def write_error(path: str | Path, exc: BaseException, doing: str = "") -> Output
 
 
 def ipopt_version() -> str:
-    """Version of the IPOPT bundled with CasADi, or ``"unknown"``."""
+    """Version of the IPOPT bundled with CasADi, or ``"unknown"``.
+
+    Returns
+    -------
+    str
+        IPOPT's version string, or ``"unknown"`` when a probe solve cannot tell.
+    """
     try:
         x = ca.MX.sym("x")
         solver = ca.nlpsol("probe", "ipopt", {"x": x, "f": x**2}, {"print_time": False,
@@ -369,6 +375,18 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically (see :func:`atomic_path`).
 
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The file to write (replaced when it exists).
+    data : bytes
+        Its complete contents.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
     Raises
     ------
     OutputWriteError
@@ -380,7 +398,20 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` (UTF-8) to ``path`` atomically (see :func:`atomic_path`)."""
+    """Write ``text`` (UTF-8) to ``path`` atomically (see :func:`atomic_path`).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The file to write (replaced when it exists).
+    text : str
+        Its complete contents.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+    """
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
@@ -737,6 +768,20 @@ def _check_contents(f: h5py.File, path: Path) -> None:
 def check_h5(f: h5py.File, path: str | Path, schema_prefix: str | None = None) -> str:
     """Check an open file's schema and declared contents; return its schema.
 
+    Parameters
+    ----------
+    f : h5py.File
+        The open file.
+    path : str or pathlib.Path
+        Its path (for messages).
+    schema_prefix : str, optional
+        The kind expected (``"tetherocp.orbit"``); any tetherocp schema when None.
+
+    Returns
+    -------
+    str
+        The file's ``schema`` attribute.
+
     Raises
     ------
     FileFormatError
@@ -756,6 +801,18 @@ def check_h5(f: h5py.File, path: str | Path, schema_prefix: str | None = None) -
 
 def open_h5(path: str | Path, schema_prefix: str | None = None) -> h5py.File:
     """Open a tetherocp HDF5 file for reading, checking its schema and declared sizes.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The file.
+    schema_prefix : str, optional
+        The kind expected (``"tetherocp.orbit"``); any tetherocp schema when None.
+
+    Returns
+    -------
+    h5py.File
+        Open read-only; the caller closes it (a ``with`` block).
 
     Raises
     ------
@@ -780,7 +837,18 @@ def open_h5(path: str | Path, schema_prefix: str | None = None) -> h5py.File:
 
 
 def file_schema(path: str | Path) -> str:
-    """The ``schema`` attribute of a tetherocp file."""
+    """The ``schema`` attribute of a tetherocp file.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        A tetherocp HDF5 file.
+
+    Returns
+    -------
+    str
+        Its kind and version (``"tetherocp.orbit/1"``).
+    """
     with open_h5(path) as f:
         return str(f.attrs["schema"])
 
@@ -804,6 +872,11 @@ def read_array(group, name: str, path: str | Path, shape: tuple | None = None,
         complex).
     finite : bool
         Also require every element to be finite.
+
+    Returns
+    -------
+    numpy.ndarray
+        The dataset's values (a NumPy scalar for a scalar dataset).
 
     Raises
     ------

@@ -135,6 +135,11 @@ class VectorSeries:
             Shape (M, m).
         rtol : float
             Trailing harmonics below ``rtol`` × each component's largest are dropped.
+
+        Returns
+        -------
+        VectorSeries
+            One Fourier series per column, in the samples' units.
         """
         s = np.asarray(samples, dtype=float)
         return cls(tuple(FourierSeries.fit(s[:, i], rtol=rtol) for i in range(s.shape[1])))
@@ -145,7 +150,18 @@ class VectorSeries:
 
     def expression(self, nu):
         """The vector as a CasADi column of ν: one sine and one cosine for every component
-        (the harmonics by the angle-addition recurrence, shared)."""
+        (the harmonics by the angle-addition recurrence, shared).
+
+        Parameters
+        ----------
+        nu : casadi.SX or casadi.MX
+            True anomaly ν, rad, scalar.
+
+        Returns
+        -------
+        casadi.SX or casadi.MX
+            Column of the m components at ν.
+        """
         top = max(f.harmonics for f in self.series)
         c1, s1 = ca.cos(nu), ca.sin(nu)
         cos_k, sin_k = [1.0], [0.0]
@@ -407,7 +423,20 @@ class ShootingNmpc:
         return self.nx + self.nz * np.arange(self.N)
 
     def split(self, w) -> tuple[np.ndarray, np.ndarray]:
-        """States (N+1, nx) and controls (N,) of a numeric w."""
+        """States (N+1, nx) and controls (N,) of a numeric w.
+
+        Parameters
+        ----------
+        w : array_like, shape (nw,)
+            NLP variables.
+
+        Returns
+        -------
+        X : numpy.ndarray, shape (N + 1, nx)
+            The states at the shooting nodes.
+        U : numpy.ndarray, shape (N,)
+            The decision of each interval.
+        """
         w = np.asarray(w, dtype=float).ravel()
         X = np.vstack([w[k * self.nz:k * self.nz + self.nx] for k in range(self.N + 1)])
         return X, w[self.u_index]
@@ -583,6 +612,11 @@ class ShootingNmpc:
             The measured or estimated state.
         nu0 : float
             True anomaly of the first interval, rad.
+
+        Returns
+        -------
+        lb, ub : numpy.ndarray, shape (nw,)
+            Lower and upper bounds on w (infinite where there is none).
         """
         lb, ub = np.full(self.nw, -np.inf), np.full(self.nw, np.inf)
         lb[:self.nx] = ub[:self.nx] = np.asarray(x0, dtype=float).ravel()
@@ -601,6 +635,11 @@ class ShootingNmpc:
         ----------
         solver : {"hpipm", "qrqp"}
             The structured interior-point solver, or CasADi's active-set solver.
+
+        Returns
+        -------
+        casadi.Function
+            The ``conic`` solver (built once per solver name).
         """
         if solver not in QP_SOLVERS:
             raise ValueError(f"unknown QP solver {solver!r}; expected one of {QP_SOLVERS}")
@@ -635,7 +674,13 @@ class ShootingNmpc:
         return self._rti["qrqp"]
 
     def ipopt(self) -> ca.Function:
-        """IPOPT on the NLP (exact Hessian, tight tolerance): the reference solver."""
+        """IPOPT on the NLP (exact Hessian, tight tolerance): the reference solver.
+
+        Returns
+        -------
+        casadi.Function
+            The ``nlpsol`` (built on first use).
+        """
         if self._ipopt is None:
             self._ipopt = ca.nlpsol(f"{self.name}_ipopt", "ipopt", self._nlp, {
                 "print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
@@ -676,6 +721,11 @@ class ShootingNmpc:
             Variables.
         nu0 : float
             True anomaly of the first interval, rad.
+
+        Returns
+        -------
+        float
+            The objective (nondimensional: weighted squared deviations).
         """
         f = ca.Function("cost", [self._nlp["x"], self._nlp["p"]], [self._nlp["f"]])
         return float(f(w, np.concatenate([np.zeros(self.nx), [nu0]])))
@@ -688,6 +738,11 @@ class ShootingNmpc:
         qp_solver : {"hpipm", "qrqp"}
             With qrqp the whole step is one Function (``rti``); HPIPM is called on the
             QP data from outside (its CasADi interface is not code-generated).
+
+        Returns
+        -------
+        dict of str to casadi.Function
+            ``shift``, ``guess`` and ``rti`` (qrqp) or ``qp_data`` (HPIPM).
         """
         out = {"shift": self.shift, "guess": self.guess}
         if qp_solver == "qrqp":
@@ -762,7 +817,13 @@ class NmpcController:
         self.reset()
 
     def functions(self) -> dict[str, ca.Function]:
-        """The Functions to compile with a run (see :meth:`ShootingNmpc.functions`)."""
+        """The Functions to compile with a run (see :meth:`ShootingNmpc.functions`).
+
+        Returns
+        -------
+        dict of str to casadi.Function
+            The per-step Functions by label.
+        """
         return self.core.functions(self.qp_solver)
 
     def bind(self, kernels: dict | None = None) -> None:
@@ -824,6 +885,11 @@ class NmpcController:
             Current state (estimate).
         nu : float
             True anomaly, rad.
+
+        Returns
+        -------
+        numpy.ndarray, shape (nw,)
+            The NLP variables w to start from.
         """
         x = np.asarray(x, dtype=float).ravel()
         follows = (self.w is not None and
@@ -847,6 +913,12 @@ class NmpcController:
             Current state (estimate).
         nu : float
             True anomaly, rad.
+
+        Returns
+        -------
+        numpy.ndarray, shape (nw,)
+            The NLP variables w after the step (RTI) or at convergence (IPOPT); kept for the
+            next call's warm start.
         """
         x = np.asarray(x, dtype=float).ravel()
         cold = not (self.w is not None and abs(nu - self.nu_last - self.core.dnu)
@@ -900,6 +972,11 @@ class NmpcController:
             The reference law at the steps.
         decision : float
             What :meth:`__call__` returned for their interval.
+
+        Returns
+        -------
+        numpy.ndarray
+            The current at each step, in the unit of the reference law, shaped like ``u_ref``.
         """
         u_ref = np.asarray(u_ref, dtype=float)
         if not self.offset:

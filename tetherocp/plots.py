@@ -17,6 +17,18 @@ def save(fig, path: str | Path) -> Path:
     The figure goes to a temporary name first (:func:`tetherocp.io.atomic_path`), so an
     interrupted run leaves the previous figure, never an empty or partial one. The format
     follows the suffix of ``path`` (PNG when it has none).
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure (closed afterwards, also on failure).
+    path : str or pathlib.Path
+        Output file.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
     """
     from tetherocp.io import atomic_path
 
@@ -58,6 +70,20 @@ def plot_orbit(orbit, path, samples: int = 400) -> Path:
 
     Panels: the tip path and tether shapes in the orbital plane (x radial, y along-track)
     and across it (z), the libration angles of the tip line and the current, over one orbit.
+
+    Parameters
+    ----------
+    orbit : tetherocp.periodic.PeriodicOrbit
+        The orbit.
+    path : str or pathlib.Path
+        Output figure.
+    samples : int
+        Points over one orbit for the interpolated curves.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
     """
     model = orbit.problem.model
     nu = np.linspace(0.0, 2 * np.pi, samples)
@@ -125,6 +151,18 @@ def plot_run(run, path) -> Path:
     the tip-line angles, truth against reference), and the current, applied and reference.
     Legends sit above their panels, outside the data; a panel with nothing to show is left
     out rather than drawn empty.
+
+    Parameters
+    ----------
+    run : tetherocp.simulation.runfile.RunFile
+        A run file, as :func:`~tetherocp.simulation.runfile.load_run` reads it.
+    path : str or pathlib.Path
+        Output figure.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
     """
     orbits = run["time/nu"] / (2 * np.pi)
     has_est = "estimate/tip_m" in run and bool(np.isfinite(run["estimate/tip_m"]).any())
@@ -216,7 +254,20 @@ def _key_label(key: str) -> str:
 
 
 def plot_branch(branch, path) -> Path:
-    """max |μ| and libration amplitudes against the continuation parameter, with events."""
+    """max |μ| and libration amplitudes against the continuation parameter, with events.
+
+    Parameters
+    ----------
+    branch : tetherocp.periodic.continuation.Branch
+        The branch.
+    path : str or pathlib.Path
+        Output figure.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+    """
     values = branch.values
     fig, axes = plt.subplots(2, 1, figsize=(7, 7.5), sharex=True, layout="constrained")
     axes[0].plot(values, branch.max_moduli, marker=".", label="max |μ| of the point")
@@ -253,6 +304,11 @@ def plot_optimum(orbit, path, samples: int = 400) -> Path:
         Output figure.
     samples : int
         Points over one orbit for the interpolated curves.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
     """
     problem, opt = orbit.problem, orbit.optimum
     model = problem.model

@@ -60,6 +60,19 @@ class Task:
     Use it through :func:`task`. Methods may be called from any thread; they only record,
     the drawing happens in a background thread.
 
+    Parameters
+    ----------
+    text : str
+        What is being done.
+    total : int or None
+        Units of work in all, for a bar.
+    unit : str
+        Name of a unit of work.
+    delay : float
+        Seconds the task runs before it is shown.
+    transient : bool
+        A stand-in that ends, without a line, when another task starts.
+
     Attributes
     ----------
     text : str
@@ -111,11 +124,23 @@ class Task:
         self.note = note
 
     def elapsed(self) -> float:
-        """Seconds since the task started."""
+        """Seconds since the task started.
+
+        Returns
+        -------
+        float
+            Seconds since the task started (monotonic clock).
+        """
         return time.monotonic() - self.start
 
     def status(self) -> str:
-        """Count, bar, note and elapsed time, as shown after the text."""
+        """Count, bar, note and elapsed time, as shown after the text.
+
+        Returns
+        -------
+        str
+            The text shown after the task's own, e.g. ``"[####....] 3/8 steps, 1.2 s"``.
+        """
         parts = []
         if self.total:
             done = min(self.count, self.total) / self.total
@@ -156,7 +181,13 @@ def disable() -> None:
 
 
 def is_enabled() -> bool:
-    """Whether progress is shown."""
+    """Whether progress is shown.
+
+    Returns
+    -------
+    bool
+        True while progress is shown.
+    """
     return _stream is not None
 
 

@@ -41,7 +41,13 @@ def git_revision() -> str:
 
 
 def versions() -> dict[str, str]:
-    """``tetherocp_version``, ``git_revision``, ``casadi_version`` and ``numpy_version``."""
+    """``tetherocp_version``, ``git_revision``, ``casadi_version`` and ``numpy_version``.
+
+    Returns
+    -------
+    dict of str to str
+        The four versions, as the root attributes of every file written.
+    """
     return {
         "tetherocp_version": __version__,
         "git_revision": git_revision(),

@@ -117,6 +117,23 @@ DEFAULT_BACKEND = Backend.AUTO
 class CompiledLibrary(Mapping[str, ca.Function]):
     """Functions loaded from one compiled shared library, looked up by name.
 
+    Parameters
+    ----------
+    name : str
+        Library name given to :func:`compile_functions`.
+    path : pathlib.Path
+        The shared library.
+    source_path : pathlib.Path
+        The generated C source.
+    key : str
+        The cache key (sha256 in hex), kept as :attr:`hash`.
+    build_seconds : float
+        Wall time of the compiler run in seconds (0.0 from the cache).
+    from_cache : bool
+        Whether the library was loaded from the cache.
+    functions : dict of str to casadi.Function
+        The loaded Functions by name.
+
     Attributes
     ----------
     name : str

@@ -68,6 +68,17 @@ class CompilerUnavailable(CodegenError):
 class CompilerError(CodegenError):
     """The C compiler failed; the message carries the command and the tail of its stderr.
 
+    Parameters
+    ----------
+    message : str
+        What failed, with the command and the tail of its stderr.
+    command : sequence of str
+        The command that was run.
+    returncode : int
+        Its exit status.
+    stderr : str
+        Its complete standard error.
+
     Attributes
     ----------
     command : list of str

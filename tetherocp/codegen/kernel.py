@@ -90,6 +90,11 @@ def kernel_for(function: ca.Function, backend: str = "auto") -> Kernel:
     backend : str
         ``"vm"``, ``"c"`` or ``"auto"`` (C when a compiler is found; see
         :class:`tetherocp.codegen.Backend`).
+
+    Returns
+    -------
+    Kernel
+        ``function`` (or its compiled version) bound to NumPy buffers.
     """
     from tetherocp.codegen import Backend, compiled
 

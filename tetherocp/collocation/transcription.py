@@ -447,11 +447,33 @@ class PeriodicCollocation(CollocationNewton, CollocatedMonodromy):
         return jac
 
     def unknowns_from(self, x_nodes: np.ndarray) -> np.ndarray:
-        """The solver's unknowns (nodes 1..N, shape (N, nx)) from nodal states (N+1, nx)."""
+        """The solver's unknowns (nodes 1..N, shape (N, nx)) from nodal states (N+1, nx).
+
+        Parameters
+        ----------
+        x_nodes : numpy.ndarray, shape (N + 1, nx) or (nx,)
+            Nodal states (a constant state is broadcast).
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, nx)
+            The unknowns of nodes 1..N; node N is the mean of nodes 0 and N (the wrap).
+        """
         return self._unknowns(self._check_x(x_nodes, "x_nodes"))
 
     def nodes_from(self, z: np.ndarray) -> np.ndarray:
-        """Nodal states (N+1, nx) from the unknowns (N, nx); node 0 repeats node N."""
+        """Nodal states (N+1, nx) from the unknowns (N, nx); node 0 repeats node N.
+
+        Parameters
+        ----------
+        z : numpy.ndarray, shape (N, nx) or (N nx,)
+            The solver's unknowns, node-major.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N + 1, nx)
+            Nodal states; row 0 repeats row N.
+        """
         return self._nodes_from(np.asarray(z, dtype=float).reshape(self.n, self.nx))
 
     def linearization(self, x_nodes: np.ndarray, p=None):

@@ -57,7 +57,18 @@ class ChiSquareBand:
     level: float
 
     def contains(self, value) -> np.ndarray:
-        """Whether ``value`` lies in the interval (elementwise)."""
+        """Whether ``value`` lies in the interval (elementwise).
+
+        Parameters
+        ----------
+        value : float or array_like
+            Values of the statistic (NEES, NIS: nondimensional).
+
+        Returns
+        -------
+        numpy.ndarray of bool
+            ``lower <= value <= upper``, elementwise.
+        """
         v = np.asarray(value, dtype=float)
         return (v >= self.lower) & (v <= self.upper)
 
@@ -149,7 +160,13 @@ class Consistency:
         return "consistent"
 
     def overconfident_states(self) -> np.ndarray:
-        """Indices of the states whose rms normalised error exceeds the band's root."""
+        """Indices of the states whose rms normalised error exceeds the band's root.
+
+        Returns
+        -------
+        numpy.ndarray of int
+            State indices whose errors are larger than the filter's own σ says.
+        """
         return np.flatnonzero(self.normalised_rms > np.sqrt(self.normalised_band.upper))
 
 

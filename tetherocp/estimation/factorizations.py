@@ -89,7 +89,18 @@ def _rows(n: int) -> ca.DM:
 
 
 def symmetrise(P):
-    """Return ``(P + P^T) / 2`` (removes the asymmetric rounding of a product)."""
+    """Return ``(P + P^T) / 2`` (removes the asymmetric rounding of a product).
+
+    Parameters
+    ----------
+    P : numpy.ndarray, shape (n, n)
+        A nearly symmetric matrix (a covariance, in the units of its state squared).
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, n)
+        Its symmetric part.
+    """
     return 0.5 * (P + P.T)
 
 

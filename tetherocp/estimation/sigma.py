@@ -98,7 +98,18 @@ class SigmaPoints:
             raise ValueError(f"SigmaPoints: kappa must be finite or None, got {self.kappa!r}")
 
     def kappa_for(self, L: int) -> float:
-        """Return kappa for dimension ``L`` (``3 - L`` when ``kappa`` is None)."""
+        """Return kappa for dimension ``L`` (``3 - L`` when ``kappa`` is None).
+
+        Parameters
+        ----------
+        L : int
+            The dimension of the (possibly augmented) state.
+
+        Returns
+        -------
+        float
+            The scaling parameter κ (nondimensional).
+        """
         return 3.0 - L if self.kappa is None else float(self.kappa)
 
     def weights(self, L: int) -> SigmaWeights:

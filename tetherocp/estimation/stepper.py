@@ -20,6 +20,15 @@ __all__ = ["FilterResult", "FilterStepper", "NonFiniteFilterError", "run_filter"
 class NonFiniteFilterError(FloatingPointError):
     """A state, factor or measurement became non-finite during :func:`run_filter`.
 
+    Parameters
+    ----------
+    step : int
+        Step index at which it happened.
+    stage : str
+        ``"initial"``, ``"predict"`` or ``"update"``.
+    detail : str
+        What was not finite, for the message.
+
     Attributes
     ----------
     step : int
@@ -173,11 +182,27 @@ class FilterStepper:
         self.fallback_steps: list[tuple[int, str]] = []
 
     def variances(self) -> np.ndarray:
-        """Diagonal of P = S S^T."""
+        """Diagonal of P = S S^T.
+
+        Returns
+        -------
+        numpy.ndarray, shape (nx,)
+            The variance of each state, in its unit squared (rad², (rad per unit ν)²).
+        """
         return np.einsum("ij,ij->i", self.S, self.S)
 
     def predict(self, k: int, p_f, sqrtQ) -> None:
-        """Predict to step ``k`` with process parameters ``p_f`` and noise root ``sqrtQ``."""
+        """Predict to step ``k`` with process parameters ``p_f`` and noise root ``sqrtQ``.
+
+        Parameters
+        ----------
+        k : int
+            The step predicted to (for error messages and the fallback record).
+        p_f : array_like
+            Parameters ``p`` of the process model ``f`` for this step.
+        sqrtQ : array_like
+            Lower-triangular root of the process-noise covariance of the step.
+        """
         _check_finite(k, "predict", p_f=p_f, sqrtQ=sqrtQ)
         xn, Sn, ok = self._predict(self.x, self.S, p_f, sqrtQ)
         Sn = np.tril(Sn)
@@ -194,6 +219,12 @@ class FilterStepper:
         sqrtR : array-like
             Lower-triangular noise root of the FULL measurement vector; a subset's root
             is the Cholesky factor of ``R[rows][:, rows]``.
+        k : int
+            The step (for error messages and the update record).
+        y : array_like, shape (ny,)
+            The measurements in the measurement model's units; NaN where a sensor was not read.
+        p_h : array_like
+            Parameters ``p`` of the measurement model ``h`` for this step.
 
         Returns
         -------

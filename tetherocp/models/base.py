@@ -122,7 +122,13 @@ class TetherModel:
                      self.measurement_groups.items() for axis in "xyz"[:len(rows)])
 
     def equilibrium(self) -> np.ndarray:
-        """Straight tether on the local vertical at rest: the zero state."""
+        """Straight tether on the local vertical at rest: the zero state.
+
+        Returns
+        -------
+        numpy.ndarray, shape (nx,)
+            Zeros: every angle (rad) and rate (rad per unit ν) at rest.
+        """
         return np.zeros(self.nx)
 
     def __repr__(self) -> str:
@@ -135,7 +141,19 @@ class TetherModel:
 
 
 def state_names(n: int) -> tuple[str, ...]:
-    """State names in the models' order: θ_1 … θ_n, φ_1 … φ_n, then their ν-rates."""
+    """State names in the models' order: θ_1 … θ_n, φ_1 … φ_n, then their ν-rates.
+
+    Parameters
+    ----------
+    n : int
+        Number of segments (1: the dumbbell).
+
+    Returns
+    -------
+    tuple of str
+        ``theta``, ``phi``, ``theta_rate``, ``phi_rate`` for n = 1; ``theta_1`` …
+        ``theta_n``, ``phi_1`` … ``phi_n`` and their ``_rate`` names otherwise.
+    """
     if n == 1:
         return ("theta", "phi", "theta_rate", "phi_rate")
     q = [f"theta_{j}" for j in range(1, n + 1)] + [f"phi_{j}" for j in range(1, n + 1)]

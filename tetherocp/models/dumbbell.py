@@ -29,6 +29,11 @@ def dumbbell_accelerations(q, q_rate, nu, eps, inclination_rad, perigee_rad):
         Dimensionless current ε̄.
     inclination_rad, perigee_rad : float
         Orbit inclination and argument of perigee, rad.
+
+    Returns
+    -------
+    casadi.SX
+        [θ'', φ''], rad per unit ν squared.
     """
     theta, phi = q[0], q[1]
     dtheta, dphi = q_rate[0], q_rate[1]
@@ -49,7 +54,20 @@ def dumbbell_accelerations(q, q_rate, nu, eps, inclination_rad, perigee_rad):
 
 
 def dumbbell_tension_factor(q, q_rate):
-    """Bracket of Eq. (3): φ'² + (θ'+1)² cos²φ + 3 cos²θ cos²φ − 1 (dimensionless)."""
+    """Bracket of Eq. (3): φ'² + (θ'+1)² cos²φ + 3 cos²θ cos²φ − 1 (dimensionless).
+
+    Parameters
+    ----------
+    q : casadi.SX
+        [θ, φ], rad.
+    q_rate : casadi.SX
+        [θ', φ'], rad per unit ν.
+
+    Returns
+    -------
+    casadi.SX
+        The bracket; the tension is (m_s + m_t/2) ω² l times it, N.
+    """
     theta, phi = q[0], q[1]
     cp2 = ca.cos(phi) ** 2
     return q_rate[1] ** 2 + (q_rate[0] + 1) ** 2 * cp2 + 3 * ca.cos(theta) ** 2 * cp2 - 1
@@ -59,6 +77,17 @@ def dumbbell_expressions(params: TetherParameters, x, nu, eps) -> dict:
     """Expressions of the dumbbell model for symbols ``x``, ``nu``, ``eps``.
 
     ``params.inclination_deg`` and ``params.perigee_deg`` may be CasADi symbols.
+
+    Parameters
+    ----------
+    params : TetherParameters
+        The tether, orbit and field.
+    x : casadi.SX
+        State [θ, φ, θ', φ'] (rad, rad per unit ν).
+    nu : casadi.SX
+        True anomaly, rad.
+    eps : casadi.SX
+        Dimensionless current ε̄.
 
     Returns
     -------

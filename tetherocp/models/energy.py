@@ -24,6 +24,11 @@ def energy_rate(angles, nu, inclination_rad, perigee_rad):
         True anomaly, rad.
     inclination_rad, perigee_rad : float
         Orbit inclination and argument of perigee, rad.
+
+    Returns
+    -------
+    casadi.SX
+        E, nondimensional (per unit ν).
     """
     theta, phi, theta_rate, phi_rate = (angles[k] for k in range(4))
     e, _, _ = triad(theta, phi)

@@ -39,6 +39,16 @@ def lumped_masses(params: TetherParameters) -> np.ndarray:
 
     Each segment's mass m_t/n is split half to each end; the half at the main satellite is
     dropped (that end does not move): m_1 = m_s + m_t/(2n), m_j = m_t/n for j ≥ 2.
+
+    Parameters
+    ----------
+    params : TetherParameters
+        The tether: segments, subsatellite and tether masses (kg).
+
+    Returns
+    -------
+    numpy.ndarray, shape (n,)
+        m_1 … m_n, kg.
     """
     n = params.segments
     masses = np.full(n, params.tether_mass_kg / n)
@@ -55,6 +65,11 @@ def solve_tridiagonal(lower, diag, upper, rhs):
         ``lower[j]`` multiplies unknown j−1 in row j (``lower[0]`` unused), ``upper[j]``
         multiplies unknown j+1 (``upper[-1]`` unused). The matrix must not need pivoting
         (here it is symmetric and diagonally dominant).
+
+    Returns
+    -------
+    list of casadi.SX
+        The unknowns, in the rows' order.
     """
     n = len(diag)
     c_prime, d_prime = [None] * n, [None] * n
@@ -77,6 +92,17 @@ def flexible_expressions(params: TetherParameters, x, nu, current) -> dict:
 
     ``params.inclination_deg`` and ``params.perigee_deg`` may themselves be CasADi
     symbols (continuation in the field geometry); everything else must be numeric.
+
+    Parameters
+    ----------
+    params : TetherParameters
+        The tether, orbit and field.
+    x : casadi.SX
+        State [θ_1 … θ_n, φ_1 … φ_n, θ'_1 … φ'_n] (rad, rad per unit ν).
+    nu : casadi.SX
+        True anomaly, rad.
+    current : casadi.SX
+        Tether current, A.
 
     Returns
     -------
