@@ -85,7 +85,19 @@ class BranchPoint:
 
 @dataclass
 class Event:
-    """A located event on the branch: ``"stability"`` (max ``|μ|`` = 1) or ``"fold"``."""
+    """A located event on the branch: ``"stability"`` (max ``|μ|`` = 1) or ``"fold"``.
+
+    Attributes
+    ----------
+    kind : str
+        ``"stability"`` or ``"fold"``.
+    value : float
+        Parameter value where it was located, in the key's unit.
+    max_modulus : float
+        Largest ``|μ|`` of the orbit there.
+    between : tuple of int
+        Indices of the branch points it lies between.
+    """
 
     kind: str
     value: float
@@ -95,7 +107,25 @@ class Event:
 
 @dataclass
 class Branch:
-    """A continued branch of periodic orbits."""
+    """A continued branch of periodic orbits.
+
+    Attributes
+    ----------
+    problem : Problem
+        The problem at the branch's start.
+    key : str
+        The continued parameter (``"current.mean_eps"`` …).
+    method : str
+        ``"natural"`` or ``"arclength"``.
+    nodes : int
+        Polynomial degree N of every orbit.
+    points : list of BranchPoint
+        The orbits, in the order they were found.
+    events : list of Event
+        Stability changes and folds located on the branch.
+    seconds : float
+        Wall time of the continuation, s.
+    """
 
     problem: Problem
     key: str
@@ -130,7 +160,18 @@ class Branch:
             print("  no stability change or fold on this branch")
 
     def save(self, path: str | Path) -> Path:
-        """Write the branch atomically."""
+        """Write the branch atomically.
+
+        Parameters
+        ----------
+        path : str or pathlib.Path
+            Output HDF5 file (schema ``tetherocp.branch/1``).
+
+        Returns
+        -------
+        pathlib.Path
+            ``path``.
+        """
         return save_branch(self, path)
 
 
@@ -177,6 +218,11 @@ def continue_orbit(problem: Problem, key: str, to: float, steps: int = 20, nodes
     progress : bool
         Show on stderr a bar of the points and what is being computed
         (:mod:`tetherocp.progress`).
+
+    Returns
+    -------
+    Branch
+        The orbits found, with their multipliers and the located events.
 
     Raises
     ------

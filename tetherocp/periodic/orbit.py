@@ -150,6 +150,11 @@ class PeriodicOrbit:
     def interpolate(self, nu) -> np.ndarray:
         """States at arbitrary ν (wrapped into one period) by barycentric interpolation.
 
+        Parameters
+        ----------
+        nu : float or array_like, shape (K,)
+            True anomaly, rad; wrapped into [0, 2π).
+
         Returns
         -------
         numpy.ndarray
@@ -169,7 +174,14 @@ class PeriodicOrbit:
         return barycentric_weights(self.tau)
 
     def amplitudes_deg(self) -> dict[str, float]:
-        """Peak in-plane and out-of-plane libration angles of the tip line, deg."""
+        """Peak in-plane and out-of-plane libration angles of the tip line, deg.
+
+        Returns
+        -------
+        dict of str to float
+            ``in_plane_deg`` and ``out_of_plane_deg``: the largest ``|θ|`` and ``|φ|`` of the
+            tip line over the nodes, deg.
+        """
         model = self.problem.model
         lib = np.asarray(model.libration.map(self.nodes)(self.x.T)).T
         return {
@@ -178,7 +190,18 @@ class PeriodicOrbit:
         }
 
     def periodicity_error(self, rtol: float = 1e-12) -> float:
-        """Max ``|x(2π) − x(0)|`` after integrating one period from x(0) at ``rtol``."""
+        """Max ``|x(2π) − x(0)|`` after integrating one period from x(0) at ``rtol``.
+
+        Parameters
+        ----------
+        rtol : float
+            Relative and absolute tolerance of the integration (CVODES).
+
+        Returns
+        -------
+        float
+            The max-norm of the closure error, in the states' units (rad, rad per unit ν).
+        """
         from tetherocp.models import propagate
 
         model = self.problem.model
@@ -187,7 +210,18 @@ class PeriodicOrbit:
         return float(np.max(np.abs(xs[-1] - self.x[0])))
 
     def save(self, path: str | Path) -> Path:
-        """Write the orbit to ``path`` atomically (the orbit format of docs/formats.rst)."""
+        """Write the orbit to ``path`` atomically (the orbit format of docs/formats.rst).
+
+        Parameters
+        ----------
+        path : str or pathlib.Path
+            Output HDF5 file.
+
+        Returns
+        -------
+        pathlib.Path
+            ``path``.
+        """
         return save(self, path)
 
 
@@ -196,6 +230,20 @@ def collocation_for(problem: Problem, nodes: int, solver: str | None = None) -> 
 
     Parameters that vary within a family — current mean and amplitude, inclination,
     perigee — are NLP parameters, so re-solving them never rebuilds it.
+
+    Parameters
+    ----------
+    problem : Problem
+        The problem (its model structure: kind and segments).
+    nodes : int
+        Polynomial degree N.
+    solver : {"newton", "ipopt"}, optional
+        Back end (default: that of :class:`~tetherocp.collocation.PeriodicCollocation`).
+
+    Returns
+    -------
+    PeriodicCollocation
+        Built once per model structure, node count and solver.
     """
     key = (structure_key(problem), int(nodes), solver)
     if key not in _COLLOCATIONS:
@@ -263,6 +311,11 @@ def solve(problem: Problem, nodes: int = 150, guess=None, solver: str | None = N
         Monodromy methods to compute: ``"collocation"`` and/or ``"integration"``.
     homotopy_steps : int
         Steps of the current homotopy used when the direct solve fails.
+
+    Returns
+    -------
+    PeriodicOrbit
+        The orbit at the LGL nodes, with its stability by each method of ``stability``.
 
     Raises
     ------
@@ -339,7 +392,24 @@ def _orbit_from(problem: Problem, result: CollocationResult, iterations: int,
 def compute_stability(orbit: PeriodicOrbit, colloc: PeriodicCollocation | None = None,
                       p=None, methods: tuple[str, ...] = ("collocation", "integration")
                       ) -> dict[str, Stability]:
-    """Monodromy and multipliers of ``orbit`` by each of ``methods``."""
+    """Monodromy and multipliers of ``orbit`` by each of ``methods``.
+
+    Parameters
+    ----------
+    orbit : PeriodicOrbit
+        The solved orbit.
+    colloc : PeriodicCollocation, optional
+        The collocation it was solved with (default: :func:`collocation_for` its problem).
+    p : array_like, optional
+        The family's parameters of the orbit (default: those of its problem).
+    methods : tuple of str
+        ``"collocation"`` and/or ``"integration"``.
+
+    Returns
+    -------
+    dict of str to Stability
+        The monodromy matrix and Floquet multipliers by method.
+    """
     problem = orbit.problem
     colloc = colloc or collocation_for(problem, orbit.nodes - 1)
     p = family_parameters(problem) if p is None else p
@@ -371,6 +441,11 @@ def orbit_file(orbit: PeriodicOrbit, path: str | Path) -> Iterator[h5py.File]:
         The orbit.
     path : str or pathlib.Path
         Output HDF5 file.
+
+    Yields
+    ------
+    h5py.File
+        The file open for writing, its orbit and stability groups written.
     """
     with atomic_h5(Path(path), ORBIT_SCHEMA, orbit.problem.text) as f:
         f.attrs["ipopt_version"] = ipopt_version()
@@ -392,6 +467,11 @@ def save(orbit: PeriodicOrbit, path: str | Path) -> Path:
         The orbit.
     path : str or pathlib.Path
         Output HDF5 file.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
     """
     with orbit_file(orbit, path):
         pass
@@ -399,7 +479,15 @@ def save(orbit: PeriodicOrbit, path: str | Path) -> Path:
 
 
 def write_orbit_group(g, orbit: PeriodicOrbit) -> None:
-    """Datasets and attributes of one orbit into HDF5 group ``g``."""
+    """Datasets and attributes of one orbit into HDF5 group ``g``.
+
+    Parameters
+    ----------
+    g : h5py.Group
+        The group to write into (``/orbit``).
+    orbit : PeriodicOrbit
+        The orbit.
+    """
     names = orbit.problem.model.state_names
     label(g.create_dataset("nu", data=orbit.nu), "rad", note="true anomaly at the LGL nodes")
     label(g.create_dataset("tau", data=orbit.tau), DIMENSIONLESS, note="LGL nodes on [-1, 1]")
@@ -420,7 +508,17 @@ def write_orbit_group(g, orbit: PeriodicOrbit) -> None:
 def write_stability_group(g, stability: dict[str, Stability],
                           state_names: tuple[str, ...] | None = None) -> None:
     """The first method's monodromy and multipliers at the group level, each method in a
-    subgroup of its own."""
+    subgroup of its own.
+
+    Parameters
+    ----------
+    g : h5py.Group
+        The group to write into (``/stability``).
+    stability : dict of str to Stability
+        Stability by method; the first is also written at the group level.
+    state_names : tuple of str, optional
+        Names of the monodromy's rows and columns (default: ``x0``, ``x1`` …).
+    """
     first = next(iter(stability.values()))
     nx = first.monodromy.shape[0]
     names = list(state_names) if state_names is not None else [f"x{i}" for i in range(nx)]
@@ -480,6 +578,20 @@ def read_orbit_group(g, problem: Problem, path="<file>") -> PeriodicOrbit:
     interpolation divides by node differences), states ``x`` (M, 4 n) and ``current``
     (M,), all finite.
 
+    Parameters
+    ----------
+    g : h5py.Group
+        The ``/orbit`` group.
+    problem : Problem
+        The file's problem, which fixes the state dimension.
+    path : str or pathlib.Path
+        The file (for messages).
+
+    Returns
+    -------
+    PeriodicOrbit
+        The orbit, without stability.
+
     Raises
     ------
     FileFormatError
@@ -520,6 +632,20 @@ def read_stability_group(g, nx: int | None = None, path="<file>") -> dict[str, S
     With ``nx``, each method's ``monodromy`` must be (nx, nx) and ``multipliers`` (nx,),
     both finite; otherwise only square, matching shapes are required.
 
+    Parameters
+    ----------
+    g : h5py.Group
+        The ``/stability`` group.
+    nx : int, optional
+        The state dimension the matrices must have.
+    path : str or pathlib.Path
+        The file (for messages).
+
+    Returns
+    -------
+    dict of str to Stability
+        Stability by method, the group's own first method first.
+
     Raises
     ------
     FileFormatError
@@ -551,6 +677,11 @@ def load(path: str | Path) -> PeriodicOrbit:
     path : str or pathlib.Path
         An orbit file, or the name of a shipped reference orbit (``"flexible_n8_fig9"``,
         see ``tetherocp problems``); a path that exists wins.
+
+    Returns
+    -------
+    PeriodicOrbit
+        The orbit with its problem and stability.
 
     Raises
     ------

@@ -15,6 +15,22 @@ def run_scenario(scenario, progress: bool = False, reference=None,
     ``backend`` is ``"vm"``, ``"c"`` or ``"auto"`` (see :func:`tetherocp.simulation.run`).
     ``progress=True`` shows on stderr what is being built and compiled, then a bar of the
     run's steps (see :mod:`tetherocp.progress`).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        A validated scenario.
+    progress : bool
+        Show on stderr what is being built and compiled, then a bar of the run's steps.
+    reference : tetherocp.periodic.PeriodicOrbit, optional
+        The reference orbit, if already loaded (else the one the scenario names).
+    backend : {"auto", "c", "vm"}
+        Where the per-step Functions run.
+
+    Returns
+    -------
+    RunResult
+        The recorded run with its ``metrics`` (scalars in the units their keys name).
     """
     from tetherocp import progress as _progress
 

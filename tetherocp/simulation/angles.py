@@ -6,7 +6,18 @@ import numpy as np
 
 
 def wrap(angle):
-    """Angles wrapped into (−π, π]."""
+    """Angles wrapped into (−π, π].
+
+    Parameters
+    ----------
+    angle : float or array_like
+        Angles, rad.
+
+    Returns
+    -------
+    numpy.ndarray
+        The same angles in (−π, π], rad.
+    """
     return -np.mod(-np.asarray(angle) + np.pi, 2 * np.pi) + np.pi
 
 
@@ -16,6 +27,20 @@ def align_aliases(x_est: np.ndarray, x_true: np.ndarray, n: int) -> np.ndarray:
     e(θ + π, π − φ) = e(θ, φ): the two branches are the same tether, so a filter that
     converged on the other branch has not erred. Angles are also wrapped to within π of
     the truth.
+
+    Parameters
+    ----------
+    x_est : numpy.ndarray, shape (K, 4 n)
+        Estimated states (rad, rad per unit ν).
+    x_true : numpy.ndarray, shape (K, 4 n)
+        True states at the same instants, on the filter's n segments.
+    n : int
+        Number of segments.
+
+    Returns
+    -------
+    numpy.ndarray, shape (K, 4 n)
+        The estimates on the branch nearest the truth, angles within π of it.
     """
     est = np.array(x_est, dtype=float)
     th, ph = slice(0, n), slice(n, 2 * n)

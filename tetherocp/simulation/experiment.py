@@ -112,12 +112,41 @@ class Experiment:
         return self.scenario.control.mode
 
     def reference_law(self, nu):
-        """u_ref(ν), in the model's control unit."""
+        """u_ref(ν), in the model's control unit.
+
+        Parameters
+        ----------
+        nu : casadi.SX or casadi.MX
+            True anomaly, rad.
+
+        Returns
+        -------
+        casadi.SX or casadi.MX
+            The reference current (ε̄ for the dumbbell, A for the flexible tether).
+        """
         return self.scenario.problem.current.expression(nu)
 
 
 def noise_roots(scenario: Scenario, model: TetherModel, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """Process-noise root of the scenario's reading, and the measurement-noise root."""
+    """Process-noise root of the scenario's reading, and the measurement-noise root.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario (its ``[filter]`` process noise and ``[sensors]`` noise levels).
+    model : TetherModel
+        The filter model.
+    h : float
+        The filter's step in true anomaly, rad.
+
+    Returns
+    -------
+    sqrt_q : numpy.ndarray
+        Lower-triangular root of the process noise of one step (see
+        :func:`~tetherocp.simulation.noise.process_noise_root`).
+    sqrt_r : numpy.ndarray
+        Diagonal root of the measurement noise: N for the tension components, m for the GPS.
+    """
     cfg, sensors = scenario.filter, scenario.sensors
     sqrt_q = process_noise_root(model, cfg.process_noise_angle, cfg.process_noise_rate, h,
                                 cfg.process_noise, cfg.process_noise_shape_angle,
@@ -155,7 +184,22 @@ def _initial_factor(scenario: Scenario, model: TetherModel) -> np.ndarray:
 
 def initial_error_covariance(model: TetherModel, std: float, kind: str) -> np.ndarray:
     """Covariance of :func:`initial_error`: σ² I, or σ² on every pair of segments within
-    each of the four blocks (θ, φ, θ', φ') for the rigid draw."""
+    each of the four blocks (θ, φ, θ', φ') for the rigid draw.
+
+    Parameters
+    ----------
+    model : TetherModel
+        The filter model.
+    std : float
+        σ of each state's initial error (rad, rad per unit ν).
+    kind : {"independent", "rigid"}
+        How :func:`initial_error` draws it.
+
+    Returns
+    -------
+    numpy.ndarray, shape (nx, nx)
+        The covariance, rad² and (rad per unit ν)².
+    """
     if kind == "independent":
         return np.eye(model.nx) * std**2
     return np.kron(np.eye(4), np.ones((model.n, model.n))) * std**2
@@ -168,6 +212,22 @@ def initial_error(model: TetherModel, std: float, kind: str,
     ``"rigid"`` draws four numbers (θ, φ, θ', φ') and gives them to every segment, so the
     estimated chain is the truth's turned and spun as a whole: no kinks between segments.
     The draws come first from the generator in both cases.
+
+    Parameters
+    ----------
+    model : TetherModel
+        The filter model.
+    std : float
+        σ of each state's error (rad, rad per unit ν).
+    kind : {"independent", "rigid"}
+        One draw per state, or one per block shared by the segments.
+    rng : numpy.random.Generator
+        The run's generator.
+
+    Returns
+    -------
+    numpy.ndarray, shape (nx,)
+        The error to add to the true initial state.
     """
     n = model.n
     if kind == "independent":
@@ -187,6 +247,11 @@ def nmpc_horizon(scenario: Scenario, h: float) -> int:
         With ``control.law = "nmpc"``.
     h : float
         The filter's step in true anomaly, rad.
+
+    Returns
+    -------
+    int
+        The number of control intervals, at least 1.
     """
     ctrl = scenario.control
     if ctrl.horizon_steps is not None:
@@ -248,6 +313,11 @@ def build_experiment(scenario: Scenario, reference=None) -> Experiment:
         A validated scenario.
     reference : PeriodicOrbit, optional
         The reference orbit, if already loaded (else read from ``scenario.reference_path``).
+
+    Returns
+    -------
+    Experiment
+        Everything a run needs: models, Functions, noise roots and initial states.
 
     Raises
     ------

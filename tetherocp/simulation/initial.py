@@ -10,7 +10,22 @@ from tetherocp.models import TetherModel
 def offset_state(model: TetherModel, x, in_plane_rad: float = 0.0,
                  out_of_plane_rad: float = 0.0) -> np.ndarray:
     """Add a rigid rotation of the tether: ``in_plane_rad`` to every θ_j, ``out_of_plane_rad``
-    to every φ_j."""
+    to every φ_j.
+
+    Parameters
+    ----------
+    model : TetherModel
+        The model of ``x``.
+    x : array_like, shape (4 n,)
+        A state.
+    in_plane_rad, out_of_plane_rad : float
+        The rotation's angles, rad.
+
+    Returns
+    -------
+    numpy.ndarray, shape (4 n,)
+        The rotated state (a copy).
+    """
     x = np.array(x, dtype=float)
     n = model.n
     x[:n] += in_plane_rad
@@ -25,6 +40,20 @@ def bow_state(model: TetherModel, x, bow_m: float) -> np.ndarray:
     main satellite over L, so zero at both ends and ``bow_m`` at the midpoint) and the
     segment angles are recomputed from the displaced chain; the rates are kept. The links
     stay at their fixed lengths, so the tip moves by O(bow²/L).
+
+    Parameters
+    ----------
+    model : TetherModel
+        The model of ``x``.
+    x : array_like, shape (4 n,)
+        A state.
+    bow_m : float
+        Along-track displacement of the midpoint, m.
+
+    Returns
+    -------
+    numpy.ndarray, shape (4 n,)
+        The bowed state (a copy; ``x`` itself for the dumbbell or no bow).
     """
     x = np.array(x, dtype=float)
     n = model.n

@@ -149,6 +149,9 @@ class RunResult:
     divergence : dict
         For a diverged run: ``step`` (filter step), ``stage`` (``"predict"``,
         ``"update"``, ``"estimate"``, ``"control"`` or ``"truth"``) and ``reason``.
+    metrics : dict
+        Scalars of the run (:func:`~tetherocp.simulation.metrics.compute_metrics`), in the
+        units their keys name; empty until computed.
     """
 
     experiment: Experiment

@@ -88,7 +88,22 @@ def metric_unit(name: str) -> str:
 
 
 def mapped(fn, states: np.ndarray, out: int = 0) -> np.ndarray:
-    """Evaluate a model Function of x over many states; rows are samples."""
+    """Evaluate a model Function of x over many states; rows are samples.
+
+    Parameters
+    ----------
+    fn : casadi.Function
+        A Function of the state (``x -> ...``).
+    states : numpy.ndarray, shape (K, nx)
+        The states, one per row.
+    out : int
+        Which output, when ``fn`` has several.
+
+    Returns
+    -------
+    numpy.ndarray
+        One row per state, in the output's unit.
+    """
     res = fn.map(states.shape[0])(states.T)
     if isinstance(res, tuple | list):
         res = res[out]
@@ -96,7 +111,18 @@ def mapped(fn, states: np.ndarray, out: int = 0) -> np.ndarray:
 
 
 def positions(result: RunResult) -> dict[str, np.ndarray]:
-    """Tip and midpoint of truth and estimate, m, each of shape (K, 3)."""
+    """Tip and midpoint of truth and estimate, m, each of shape (K, 3).
+
+    Parameters
+    ----------
+    result : RunResult
+        A run.
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+        ``tip_true``, ``tip_est``, ``mid_true``, ``mid_est``: (K, 3), m, orbital frame.
+    """
     tm, fm = result.experiment.truth_model, result.experiment.filter_model
     return {
         "tip_true": mapped(tm.tip, result.x_true),
@@ -120,6 +146,21 @@ def current_convergence_orbits(nu: np.ndarray, u: np.ndarray, u_ref: np.ndarray,
     """Orbits until the one-orbit running mean of |u/u_ref − 1| stays below ``tolerance``.
 
     Returns NaN if it never does.
+
+    Parameters
+    ----------
+    nu : numpy.ndarray, shape (K,)
+        True anomaly of the samples, rad.
+    u, u_ref : numpy.ndarray, shape (K,)
+        Applied and reference current at the samples (ε̄ or A: only their ratio counts).
+    tolerance : float
+        Fraction of the reference current.
+
+    Returns
+    -------
+    float
+        Orbits (nondimensional); 0.0 when it is within ``tolerance`` from the start, NaN
+        if it never settles.
     """
     orbits = nu / (2 * np.pi)
     dev = np.abs(u - u_ref) / np.maximum(np.abs(u_ref), 1e-12)
@@ -319,6 +360,11 @@ def summary_lines(metrics: dict, mode: str, window: str = "") -> list[str]:
 def deviation_per_orbit(result: RunResult) -> dict[str, np.ndarray]:
     """Largest distance of the truth's tip and midpoint from the reference, per orbit, m.
 
+    Parameters
+    ----------
+    result : RunResult
+        A run with a reference orbit.
+
     Returns
     -------
     dict
@@ -362,6 +408,11 @@ def settling_orbits(result: RunResult, tolerance: float = SETTLE_TOLERANCE) -> f
         A run with a reference orbit.
     tolerance : float
         Fraction of the reference's amplitude.
+
+    Returns
+    -------
+    float
+        Whole orbits (a count, as a float); NaN if the last orbit is above ``tolerance``.
     """
     exp = result.experiment
     ref = exp.reference

@@ -52,7 +52,20 @@ from tetherocp.scenario import NOISE_MODELS
 
 
 def process_noise_variances(model: TetherModel, q_angle: float, q_rate: float) -> np.ndarray:
-    """Diagonal of Q in the model's state order: Q_a on the angles, Q_r on the rates."""
+    """Diagonal of Q in the model's state order: Q_a on the angles, Q_r on the rates.
+
+    Parameters
+    ----------
+    model : TetherModel
+        The filter model.
+    q_angle, q_rate : float
+        The scenario's Q on the angle and on the rate equations.
+
+    Returns
+    -------
+    numpy.ndarray, shape (nx,)
+        ``q_angle`` on the 2 n angles, ``q_rate`` on the 2 n rates.
+    """
     n = model.n
     return np.concatenate([np.full(2 * n, q_angle), np.full(2 * n, q_rate)])
 
@@ -100,6 +113,16 @@ def lower_root(F: np.ndarray) -> np.ndarray:
 
     From the QR factorisation Fᵀ = Q R (G = Rᵀ), which also holds where F Fᵀ is singular
     (a Cholesky factorisation would refuse it).
+
+    Parameters
+    ----------
+    F : numpy.ndarray, shape (n, m)
+        Any factor of the covariance F Fᵀ.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, n) or (n, m) when m < n
+        G, lower-triangular with a non-negative diagonal.
     """
     r = np.linalg.qr(np.asarray(F, dtype=float).T, mode="r")
     G = r.T

@@ -154,6 +154,11 @@ def save_run(result: RunResult, path: str | Path) -> Path:
         A finished (or diverged) run; its metrics are stored as attributes of /metrics.
     path : str or pathlib.Path
         The run file.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
     """
     exp = result.experiment
     sc = exp.scenario
@@ -192,7 +197,20 @@ def save_run(result: RunResult, path: str | Path) -> Path:
 
 @dataclass
 class RunFile:
-    """A run file read back: arrays by HDF5 path, root attributes and metrics."""
+    """A run file read back: arrays by HDF5 path, root attributes and metrics.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+        The file.
+    attrs : dict
+        Its root attributes (``scenario_name``, ``mode``, ``truth_n``, ``filter_n`` …).
+    metrics : dict
+        The run's metrics, in the units their keys name.
+    data : dict of str to numpy.ndarray
+        Every dataset by its HDF5 path (``"truth/x"``, ``"time/nu"`` …), also read as
+        ``run["truth/x"]``.
+    """
 
     path: Path
     attrs: dict
@@ -223,6 +241,13 @@ _RUN_OPTIONAL = (("estimate/state_error", ("filter",)), ("measurements/y", (None
 
 def check_run_members(f, path) -> None:
     """Check a run file's attributes and every member's shape before anything is read.
+
+    Parameters
+    ----------
+    f : h5py.File
+        The open run file.
+    path : str or pathlib.Path
+        Its path (for messages).
 
     Raises
     ------
@@ -277,7 +302,18 @@ def check_run_members(f, path) -> None:
 
 
 def load_run(path: str | Path) -> RunFile:
-    """Read every dataset of a run file into memory (after :func:`check_run_members`)."""
+    """Read every dataset of a run file into memory (after :func:`check_run_members`).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        A run file.
+
+    Returns
+    -------
+    RunFile
+        Its arrays, attributes and metrics.
+    """
     data: dict[str, np.ndarray] = {}
     with open_h5(path, "tetherocp.run") as f:
         check_run_members(f, path)

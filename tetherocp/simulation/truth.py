@@ -200,12 +200,32 @@ class TruthStepper:
 
     def count_whole_steps(self, count: int) -> None:
         """Count ``count`` intervals integrated outside :meth:`step` by single accepted
-        whole-interval steps (see :meth:`whole_step_ready`)."""
+        whole-interval steps (see :meth:`whole_step_ready`).
+
+        Parameters
+        ----------
+        count : int
+            Intervals integrated so.
+        """
         self.steps_taken += int(count)
 
     # --------------------------------------------------------------------- step
     def step(self, x, nu0: float, u) -> np.ndarray:
         """State at ν0 + h from ``x`` at ν0 under the constant control ``u``.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            The truth state at ``nu0``.
+        nu0 : float
+            True anomaly at the start of the interval, rad.
+        u : float or array_like
+            The control held over the interval (ε̄ or A).
+
+        Returns
+        -------
+        numpy.ndarray, shape (nx,)
+            The state at ``nu0 + h``.
 
         Raises
         ------
