@@ -479,7 +479,13 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with every sub-command."""
+    """The argument parser with every sub-command.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        The ``tetherocp`` parser; each sub-command's parser sets ``func`` to its handler.
+    """
     parser = _Parser(
         prog="tetherocp",
         description="Periodic orbits, estimation and control of electrodynamic tethers.",
@@ -630,7 +636,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``tetherocp`` console script."""
+    """Entry point of the ``tetherocp`` console script.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments after the program name (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        The exit status: 0 success, 1 failure, 2 bad input, 130 interrupted, 141 when the
+        reader of the output went away.
+    """
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -52,6 +52,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def cmd_codegen(args) -> int:
     """Run ``tetherocp codegen``; returns the exit status (0).
 
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed ``tetherocp codegen`` arguments (``file``, ``output``, ``onboard``).
+
+    Returns
+    -------
+    int
+        The exit status, 0.
+
     Raises
     ------
     tetherocp.problem.ProblemError

@@ -41,7 +41,19 @@ def _cell(v) -> str:
 
 
 class Report:
-    """Collects table rows and figures while the experiments run."""
+    """Collects table rows and figures while the experiments run.
+
+    Parameters
+    ----------
+    out : pathlib.Path
+        The report's folder (its runs go to ``out/runs``).
+    backend : {"auto", "c", "vm"}
+        Where the runs' kernels run.
+    quick : bool
+        One orbit per run and fewer noise levels.
+    reuse : bool
+        Read runs already in ``out/runs`` instead of running them again.
+    """
 
     def __init__(self, out: Path, backend: str, quick: bool, reuse: bool = False) -> None:
         self.out = out
@@ -56,20 +68,68 @@ class Report:
         self.tables: list[tuple[str, list[str]]] = []
 
     def table(self, title: str, header: list[str], rows: list[list]) -> None:
-        """A further markdown table under ``title``."""
+        """A further markdown table under ``title``.
+
+        Parameters
+        ----------
+        title : str
+            The table's heading.
+        header : list of str
+            Column titles.
+        rows : list of list
+            One list of cells per row (numbers are formatted, text kept).
+        """
         lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
         for row in rows:
             lines.append("| " + " | ".join(_cell(v) for v in row) + " |")
         self.tables.append((title, lines))
 
     def row(self, quantity: str, paper, ours: float, command: str, unit: str = "") -> None:
+        """One row of the main table: a quantity of the paper beside ours.
+
+        Parameters
+        ----------
+        quantity : str
+            What is compared.
+        paper : float or str
+            The paper's value (a number in ``unit``) or a word (``"figure only"``).
+        ours : float
+            Ours, in ``unit``.
+        command : str
+            The command that recomputes it.
+        unit : str
+            The unit of both values (``"m"``, ``"deg"``; empty for a ratio).
+        """
         ratio = (ours / paper) if isinstance(paper, int | float) and paper else float("nan")
         self.rows.append((quantity, paper, ours, ratio, command, unit))
 
     def figure(self, path: Path, caption: str) -> None:
+        """A figure of the report, with its caption.
+
+        Parameters
+        ----------
+        path : pathlib.Path
+            The PNG, inside the report's folder.
+        caption : str
+            Its caption.
+        """
         self.figures.append((path.name, caption))
 
     def scenario(self, name: str, **overrides):
+        """A shipped scenario with the report's settings (one orbit when quick).
+
+        Parameters
+        ----------
+        name : str
+            The shipped scenario's name.
+        **overrides
+            ``{"table.key": value}`` settings on top.
+
+        Returns
+        -------
+        tetherocp.Scenario
+            The scenario to run.
+        """
         sc = load_scenario(PROBLEMS / f"{name}.toml")
         if self.quick:
             sc = sc.with_value("run.orbits", min(sc.run.orbits, 1.0))
@@ -77,6 +137,24 @@ class Report:
         return sc.with_values(overrides)
 
     def run(self, name: str, tag: str | None = None, **overrides):
+        """Run a shipped scenario (or read its run back with ``reuse``) and store it.
+
+        Parameters
+        ----------
+        name : str
+            The shipped scenario's name.
+        tag : str, optional
+            The run file's stem under ``runs/`` (default: ``name``).
+        **overrides
+            Settings on top, with ``__`` for the dot (``sensors__tension_std_N=4.0``).
+
+        Returns
+        -------
+        result : tetherocp.simulation.RunResult or types.SimpleNamespace
+            The run (only its ``metrics`` when it was read back).
+        path : pathlib.Path
+            Its run file.
+        """
         sc = self.scenario(name, **{k.replace("__", "."): v for k, v in overrides.items()})
         path = self.runs / f"{tag or name}.h5"
         if self.reuse and path.exists():
@@ -90,6 +168,18 @@ class Report:
         return result, path
 
     def write(self, seconds: float) -> Path:
+        """Write the report's README.md: the table, the further tables, notes and figures.
+
+        Parameters
+        ----------
+        seconds : float
+            Wall time of the whole reproduction, s.
+
+        Returns
+        -------
+        pathlib.Path
+            The README.md written.
+        """
         lines = [
             "# Reproduction of Williams, *Electrodynamic Tethers Under Forced-Current Variations "
             "Part 2*",
@@ -122,6 +212,13 @@ class Report:
 
 
 def orbits_section(rep: Report) -> None:
+    """The shipped reference orbits' largest Floquet multipliers and their figures (Figs. 4, 7-9, 22a).
+
+    Parameters
+    ----------
+    rep : Report
+        Collects the section's table rows, tables, notes and figures.
+    """
     print("periodic orbits", flush=True)
     for stem, paper in (("dumbbell_i45_eps1.5", "Fig. 4"), ("dumbbell_i25_eps1.2_var", "Figs. 7-8"),
                         ("flexible_n8_fig9", "Fig. 9 (unstable)"),
@@ -136,6 +233,13 @@ def orbits_section(rep: Report) -> None:
 
 
 def dumbbell_estimation(rep: Report) -> None:
+    """Dumbbell estimation against the tension noise σ (Figs. 5-6).
+
+    Parameters
+    ----------
+    rep : Report
+        Collects the section's table rows, tables, notes and figures.
+    """
     print("dumbbell estimation (Figs. 5-6)", flush=True)
     stds, paths = [], {}
     sigmas = SIGMAS[::4] if rep.quick else SIGMAS
@@ -173,6 +277,13 @@ def dumbbell_estimation(rep: Report) -> None:
 
 
 def flexible_estimation(rep: Report) -> None:
+    """Flexible-tether estimation, cases 1-3 (Figs. 18-21): the position errors.
+
+    Parameters
+    ----------
+    rep : Report
+        Collects the section's table rows, tables, notes and figures.
+    """
     print("flexible estimation (cases 1-3, Figs. 18-21)", flush=True)
     paper = {1: (1.34, 5.00), 2: (2.66, 34.54), 3: (1.50, 8.53)}
     for case, (tip, mid) in paper.items():
@@ -194,6 +305,13 @@ def flexible_estimation(rep: Report) -> None:
 
 
 def dumbbell_closed_loop(rep: Report) -> None:
+    """The dumbbell's filtered closed loop (Figs. 7-8), at several noise levels.
+
+    Parameters
+    ----------
+    rep : Report
+        Collects the section's table rows, tables, notes and figures.
+    """
     print("dumbbell closed loop (Figs. 7-8)", flush=True)
     result, path = rep.run("simulate_dumbbell_fig8", tag="fig7_sigma4")
     m = result.metrics
@@ -234,6 +352,14 @@ def dumbbell_closed_loop(rep: Report) -> None:
 
 
 def flexible_feedback(rep: Report) -> None:
+    """Exact feedback on the flexible tether (Figs. 9-17): libration only, with the lateral
+    term, and a shape disturbance.
+
+    Parameters
+    ----------
+    rep : Report
+        Collects the section's table rows, tables, notes and figures.
+    """
     print("flexible exact feedback (Figs. 9-17)", flush=True)
     for name, caption in (("simulate_fig9_libration_only", "Fig. 10: libration-only feedback"),
                           ("simulate_fig9_exact", "Figs. 11-14: libration + lateral feedback"),
@@ -257,6 +383,13 @@ def flexible_feedback(rep: Report) -> None:
 
 
 def case4(rep: Report) -> None:
+    """Case 4 (Figs. 22-25): the current's convergence with exact and filtered feedback.
+
+    Parameters
+    ----------
+    rep : Report
+        Collects the section's table rows, tables, notes and figures.
+    """
     print("case 4 (Figs. 22-25)", flush=True)
     conv = {}
     for mode in ("exact", "filtered"):
@@ -299,7 +432,13 @@ HEADLINES = (
 
 
 def noise_readings(rep: Report) -> None:
-    """Every headline number under each process-noise reading, with filter consistency."""
+    """Every headline number under each process-noise reading, with filter consistency.
+
+    Parameters
+    ----------
+    rep : Report
+        Collects the section's table rows, tables, notes and figures.
+    """
     from tetherocp.scenario import NOISE_MODELS
 
     print("process-noise readings", flush=True)
@@ -342,7 +481,13 @@ DIVERGENCE = ("estimate_case1", "simulate_case4_filtered", "simulate_dumbbell_fi
 
 
 def divergence_rates(rep: Report) -> None:
-    """Start-up divergences over 100 seeds (``tetherocp sweep``), literal and default start."""
+    """Start-up divergences over 100 seeds (``tetherocp sweep``), literal and default start.
+
+    Parameters
+    ----------
+    rep : Report
+        Collects the section's table rows, tables, notes and figures.
+    """
     from dataclasses import replace
 
     from tetherocp.sweep import load_results, load_sweep, run_sweep
@@ -385,7 +530,13 @@ def _per_orbit(run, key: str) -> np.ndarray:
 
 
 def lateral_readings(rep: Report) -> None:
-    """Figs. 11-17 and case 4 under each reading of ℰ (and the sign it needs)."""
+    """Figs. 11-17 and case 4 under each reading of ℰ (and the sign it needs).
+
+    Parameters
+    ----------
+    rep : Report
+        Collects the section's table rows, tables, notes and figures.
+    """
     print("readings of the lateral energy", flush=True)
     rows = []
     for name in ("simulate_fig9_exact", "simulate_fig9_shape", "simulate_case4_exact",
@@ -415,6 +566,11 @@ def closed_loop_multipliers(rep: Report) -> None:
     periodic orbit of the closed loop x' = f(x, ν, u(x, ν)). Its largest multiplier is the
     growth per orbit of the worst disturbance: the evidence for how fast Fig. 10's lateral
     modes can grow, and for which gains and readings damp them.
+
+    Parameters
+    ----------
+    rep : Report
+        Collects the section's table rows, tables, notes and figures.
     """
     import casadi as ca
 
@@ -445,7 +601,13 @@ def closed_loop_multipliers(rep: Report) -> None:
 
 def libration_only_disturbance(rep: Report) -> None:
     """Fig. 10 from three initial disturbances: when the lateral growth shows depends on how
-    much of the disturbance is in the lateral modes at the start."""
+    much of the disturbance is in the lateral modes at the start.
+
+    Parameters
+    ----------
+    rep : Report
+        Collects the section's table rows, tables, notes and figures.
+    """
     print("libration-only feedback vs initial disturbance (Fig. 10)", flush=True)
     rows = []
     for std in (0.0, 0.02, 0.1):
@@ -460,7 +622,13 @@ def libration_only_disturbance(rep: Report) -> None:
 
 
 def fig7_evidence(rep: Report) -> None:
-    """What sets the Fig. 7 angle errors: the process noise, or the tension measurements."""
+    """What sets the Fig. 7 angle errors: the process noise, or the tension measurements.
+
+    Parameters
+    ----------
+    rep : Report
+        Collects the section's table rows, tables, notes and figures.
+    """
     print("Fig. 7: what limits the angle errors", flush=True)
     rows = []
     cases = (("as shipped (held Q, tension fused every 10 s)", {}),
@@ -583,6 +751,11 @@ def optimal_current(rep: Report) -> None:
     trapezoid rule on the interpolated orbit for both. Then: a filtered energy-rate closed
     loop around the Figs. 7-8 optimum (the paper's Fig. 7 settings and disturbance), and the
     trade-off of mean drag against the libration bound.
+
+    Parameters
+    ----------
+    rep : Report
+        Collects the section's table rows, tables, notes and figures.
     """
     from tetherocp.periodic.optimal import amperes_per_unit, mean_force
 
@@ -735,7 +908,18 @@ SECTIONS = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: ``python -m tetherocp.paper [--quick] [--out report]``."""
+    """Entry point: ``python -m tetherocp.paper [--quick] [--out report]``.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        The exit status, 0.
+    """
     parser = argparse.ArgumentParser(prog="python -m tetherocp.paper",
                                      description="Run every experiment of the paper and write "
                                      "report/README.md with the figures.")

@@ -97,6 +97,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def cmd_sweep(args) -> int:
     """Handler of ``tetherocp sweep``: run the sweep, print a one-paragraph summary.
 
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed ``tetherocp sweep`` arguments.
+
     Returns
     -------
     int
@@ -293,6 +298,11 @@ def _monte_carlo_options(p: argparse.ArgumentParser, set_help: str) -> None:
 def cmd_consistency(args) -> int:
     """Handler of ``tetherocp consistency``: run, write the statistics and the figure.
 
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed ``tetherocp consistency`` arguments.
+
     Returns
     -------
     int
@@ -403,6 +413,11 @@ def add_tune_parser(subparsers) -> argparse.ArgumentParser:
 
 def cmd_tune(args) -> int:
     """Handler of ``tetherocp tune``: tune, write the scenario, print the table.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed ``tetherocp tune`` arguments.
 
     Returns
     -------

@@ -46,6 +46,13 @@ DEFAULT_RUNS = 50
 class NotEnoughRuns(RuntimeError):
     """Fewer than two runs finished (the others diverged or failed): no statistics.
 
+    Parameters
+    ----------
+    message : str
+        What happened.
+    runs, diverged, failed : int
+        Runs in all, and how many diverged or raised.
+
     Attributes
     ----------
     runs, diverged, failed : int
@@ -106,7 +113,14 @@ class ConsistencyRun:
     problem_text: str
 
     def summary(self) -> str:
-        """A few lines for a terminal."""
+        """A few lines for a terminal.
+
+        Returns
+        -------
+        str
+            ANEES and NIS against their bands, the 99 % bound coverage, the position error (m)
+            and the overconfident states.
+        """
         c = self.stats
         b = c.nees_band
         lines = [

@@ -72,7 +72,13 @@ class SweepSummary:
 
 
 def default_workers() -> int:
-    """Number of usable cores (the default of ``--workers``)."""
+    """Number of usable cores (the default of ``--workers``).
+
+    Returns
+    -------
+    int
+        The cores this process may run on, at least 1.
+    """
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - not on Linux
@@ -251,6 +257,13 @@ def probe_scheduler(address: str, timeout_s: float = 5.0) -> None:
 
     Dask's client retries a refused connection until its timeout (10 s); a plain socket
     connect says at once whether anything listens there. Other protocols are left to Dask.
+
+    Parameters
+    ----------
+    address : str
+        The scheduler, ``tcp://HOST:PORT`` or ``HOST:PORT``.
+    timeout_s : float
+        How long to wait for the connection, s.
 
     Raises
     ------

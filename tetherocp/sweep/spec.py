@@ -36,7 +36,37 @@ _INT64 = (-(2**63), 2**63 - 1)
 @dataclass(frozen=True)
 class SweepFileSettings(Table):
     """The keys at a sweep file's top level (the tables ``[axes]`` and ``[overrides]`` are
-    read on their own)."""
+    read on their own).
+
+    Attributes
+    ----------
+    name : str or None
+        The sweep's name (default: the file stem).
+    description : str
+        A line about the sweep.
+    scenario : str or None
+        The base scenario file (``kind = "runs"``), relative to the sweep file, or a shipped
+        name.
+    problem : str or None
+        The base problem file (``kind = "stability"``), likewise.
+    kind : {"runs", "stability"}
+        Scenario runs, or a chart of periodic orbits and their stability.
+    combine : {"grid", "zip"}
+        Every combination of the axes' values, or their i-th values together.
+    seed : int
+        The sweep seed.
+    seed_runs : bool
+        Derive every run's ``run.seed`` from the sweep seed.
+    traces : bool
+        Store every run's full trace (every orbit of a chart).
+    stable_threshold_m : float or None
+        Tip deviation below which a finished run counts as stable, m (default: a fraction of
+        the tether length).
+    nodes : int
+        Polynomial degree N of a chart's collocation.
+    backend : {"auto", "c", "vm"}
+        Where the runs' per-step kernels run.
+    """
 
     name: str | None = setting(None, "a string")
     description: str = setting("", "a string")
@@ -127,6 +157,14 @@ class Sweep:
         Per-step kernels: ``"auto"`` (default: compiled C when a compiler is found, as for
         every other command), ``"c"`` or ``"vm"`` (runs only; not part of the definition,
         since the back ends give the same results).
+    description : str
+        A line about the sweep.
+    reference_path : pathlib.Path or None
+        The base scenario's reference orbit, when it names one.
+    reference_sha256 : str
+        Its sha256 (hex); empty without a reference.
+    inputs : tuple
+        ``(label, path)`` of every file the sweep reads, so an output never overwrites one.
     """
 
     name: str
@@ -167,11 +205,28 @@ class Sweep:
         return len(self._points)
 
     def point(self, index: int) -> dict:
-        """Axis values of run ``index``: ``{key: value}`` in axis order."""
+        """Axis values of run ``index``: ``{key: value}`` in axis order.
+
+        Parameters
+        ----------
+        index : int
+            Run index, 0 to ``size - 1``.
+
+        Returns
+        -------
+        dict
+            ``{key: value}`` in axis order, each value in its key's unit.
+        """
         return dict(zip((a.key for a in self.axes), self._points[index], strict=True))
 
     def points(self) -> list[dict]:
-        """Axis values of every run, by index."""
+        """Axis values of every run, by index.
+
+        Returns
+        -------
+        list of dict
+            :meth:`point` of every run.
+        """
         return [self.point(i) for i in range(self.size)]
 
     def run_seed(self, index: int) -> int | None:
@@ -182,6 +237,16 @@ class Sweep:
         that share a replicate share their noise across the other axes: common random
         numbers), otherwise the run index. It depends only on the sweep seed and the run,
         never on the worker or the order of execution.
+
+        Parameters
+        ----------
+        index : int
+            Run index.
+
+        Returns
+        -------
+        int or None
+            A seed in int64's non-negative range, or None.
         """
         if not self.seed_runs or self.kind != "runs":
             return None
@@ -199,6 +264,12 @@ class Sweep:
         holds the hash of every file the runs read: the base file, its problem and, for
         runs, the scenario's reference orbit (replacing the reference would otherwise mix
         two references in one table).
+
+        Returns
+        -------
+        dict
+            Plain JSON data: name, kind, hashes of the files read, seeds, overrides, axes and
+            the stability threshold (m).
         """
         out = {
             "name": self.name,
@@ -221,13 +292,31 @@ class Sweep:
         return out
 
     def definition_json(self) -> str:
-        """:meth:`definition` as canonical JSON text."""
+        """:meth:`definition` as canonical JSON text.
+
+        Returns
+        -------
+        str
+            JSON with sorted keys.
+        """
         return json.dumps(self.definition(), sort_keys=True)
 
     # -- tasks ----------------------------------------------------------------------------
     def run_spec(self, index: int) -> dict:
         """Plain-data description of run ``index`` for a worker (see
-        :func:`tetherocp.sweep.tasks.run_one`)."""
+        :func:`tetherocp.sweep.tasks.run_one`).
+
+        Parameters
+        ----------
+        index : int
+            Run index.
+
+        Returns
+        -------
+        dict
+            The run's index, base scenario (path and sha256), settings, traces flag, back end
+            and reference (path and sha256).
+        """
         settings = list(self.overrides) + list(self.point(index).items())
         seed = self.run_seed(index)
         if seed is not None:
@@ -244,7 +333,13 @@ class Sweep:
         }
 
     def rows(self) -> list[list[int]]:
-        """Stability chart: the point indices of each row (first axis), in solve order."""
+        """Stability chart: the point indices of each row (first axis), in solve order.
+
+        Returns
+        -------
+        list of list of int
+            One list per value of the first axis (one list for a single axis).
+        """
         if len(self.axes) == 1:
             return [list(range(self.size))]
         n_col = len(self.axes[1].values)
@@ -252,7 +347,19 @@ class Sweep:
 
     def row_spec(self, row: int) -> dict:
         """Plain-data description of chart row ``row`` for a worker (see
-        :func:`tetherocp.sweep.tasks.solve_row`)."""
+        :func:`tetherocp.sweep.tasks.solve_row`).
+
+        Parameters
+        ----------
+        row : int
+            Index of the row, 0 to ``len(rows()) - 1``.
+
+        Returns
+        -------
+        dict
+            The row's index, base problem (path and sha256), overrides, points, nodes and traces
+            flag.
+        """
         indices = self.rows()[row]
         return {
             "row": int(row),
@@ -270,7 +377,18 @@ def _sha(text: str) -> str:
 
 
 def file_sha256(path: str | Path) -> str:
-    """sha256 (hex) of a file's bytes."""
+    """sha256 (hex) of a file's bytes.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The file.
+
+    Returns
+    -------
+    str
+        64 hex digits.
+    """
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
@@ -316,6 +434,11 @@ def expand_axis(source: str, key: str, spec) -> tuple:
         A list of values, ``{start, stop, step}`` (stop included when it lies on the
         grid), ``{linspace = [start, stop, n]}`` or ``{range = [start, stop]}`` /
         ``{range = [start, stop, step]}`` (integers, stop excluded, like Python's range).
+
+    Returns
+    -------
+    tuple
+        The axis values, in order (in the key's unit).
 
     Raises
     ------
@@ -426,6 +549,11 @@ def load_sweep(path: str | Path, overrides=()) -> Sweep:
         replace a file override of the same key, and may not name an axis. They are part
         of the sweep's definition, so ``--resume`` needs the same ones.
 
+    Returns
+    -------
+    Sweep
+        The validated sweep.
+
     Raises
     ------
     ProblemError
@@ -439,7 +567,23 @@ def load_sweep(path: str | Path, overrides=()) -> Sweep:
 
 def parse_sweep(text: str, path: str | Path, overrides=()) -> Sweep:
     """Validate sweep TOML ``text`` as if read from ``path`` (relative paths and shipped
-    names resolve as in a scenario file); see :func:`load_sweep`."""
+    names resolve as in a scenario file); see :func:`load_sweep`.
+
+    Parameters
+    ----------
+    text : str
+        The sweep file's TOML.
+    path : str or pathlib.Path
+        Where it is taken to be (for relative paths and messages).
+    overrides : iterable of (str, object)
+        Settings applied to every run after the file's ``[overrides]`` (as in
+        :func:`load_sweep`).
+
+    Returns
+    -------
+    Sweep
+        The validated sweep.
+    """
     return _sweep_from_data(parse_toml(text, str(path)), text, path, overrides)
 
 

@@ -85,7 +85,22 @@ _TABLE_COLUMNS = {
 
 
 def stable_flag(record: dict, kind: str, threshold_m: float) -> float:
-    """The ``stable`` column of one record (1.0, 0.0 or NaN)."""
+    """The ``stable`` column of one record (1.0, 0.0 or NaN).
+
+    Parameters
+    ----------
+    record : dict
+        A finished run's record (``status`` and ``metrics``).
+    kind : {"runs", "stability"}
+        The sweep's kind.
+    threshold_m : float
+        Tip deviation below which a run is stable, m.
+
+    Returns
+    -------
+    float
+        1.0 stable, 0.0 not (or failed), NaN when the record cannot tell.
+    """
     if record["status"] != "ok":
         return 0.0
     m = record["metrics"]
@@ -114,7 +129,17 @@ def _column(group, name: str, dtype, fill=None):
 
 
 class SweepStore:
-    """A sweep's results file opened for appending (use :meth:`create` or :meth:`resume`)."""
+    """A sweep's results file opened for appending (use :meth:`create` or :meth:`resume`).
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The results file.
+    f : h5py.File
+        It, open for appending.
+    sweep : Sweep
+        The sweep it holds.
+    """
 
     def __init__(self, path: Path, f: h5py.File, sweep: Sweep):
         self.path = path
@@ -133,7 +158,20 @@ class SweepStore:
     # -- opening --------------------------------------------------------------------------
     @classmethod
     def create(cls, path: str | Path, sweep: Sweep) -> SweepStore:
-        """Create the file (header and empty table; atomically), then open it to append."""
+        """Create the file (header and empty table; atomically), then open it to append.
+
+        Parameters
+        ----------
+        path : str or pathlib.Path
+            The results file to create.
+        sweep : Sweep
+            The sweep.
+
+        Returns
+        -------
+        SweepStore
+            The new file, open for appending.
+        """
         path = Path(path)
         with atomic_h5(path, SWEEP_SCHEMA, sweep.problem_text) as f:
             f.attrs["scenario"] = sweep.scenario_text
@@ -190,6 +228,18 @@ class SweepStore:
     def resume(cls, path: str | Path, sweep: Sweep) -> SweepStore:
         """Reopen an existing results file of the same sweep to complete it.
 
+        Parameters
+        ----------
+        path : str or pathlib.Path
+            The results file.
+        sweep : Sweep
+            The sweep, which must have the file's definition.
+
+        Returns
+        -------
+        SweepStore
+            The file, open for appending.
+
         Raises
         ------
         ProblemError
@@ -217,16 +267,33 @@ class SweepStore:
 
     # -- state ----------------------------------------------------------------------------
     def done(self) -> set[int]:
-        """Indices already in the table."""
+        """Indices already in the table.
+
+        Returns
+        -------
+        set of int
+            Run indices.
+        """
         return set(self._done)
 
     def rows(self) -> int:
-        """Rows written so far."""
+        """Rows written so far.
+
+        Returns
+        -------
+        int
+            The table's length.
+        """
         return int(self._table["index"].shape[0])
 
     # -- writing --------------------------------------------------------------------------
     def append(self, records: list[dict]) -> None:
         """Append finished records (see :func:`tetherocp.sweep.tasks.run_one`) and flush.
+
+        Parameters
+        ----------
+        records : list of dict
+            Records of finished runs; those already in the table are skipped.
 
         Raises
         ------
@@ -362,6 +429,11 @@ class SweepStore:
     def close(self, complete: bool | None = None) -> None:
         """Mark the file complete (when every run is in) and close it.
 
+        Parameters
+        ----------
+        complete : bool, optional
+            The mark to write (default: whether every run is in).
+
         Raises
         ------
         OutputWriteError
@@ -446,7 +518,18 @@ class SweepResults:
         return int(np.sum(~self.ok))
 
     def traces(self, index: int) -> dict[str, np.ndarray]:
-        """The stored trace of run ``index`` (empty when the sweep stored none)."""
+        """The stored trace of run ``index`` (empty when the sweep stored none).
+
+        Parameters
+        ----------
+        index : int
+            Run index.
+
+        Returns
+        -------
+        dict of str to numpy.ndarray
+            The trace's datasets by path inside the run's group, in the run file's units.
+        """
         out: dict[str, np.ndarray] = {}
         with _open_for_reading(self.path) as f:
             key = f"traces/{int(index)}"
@@ -476,6 +559,16 @@ def load_results(path: str | Path) -> SweepResults:
     The header (kind, run count, axis keys) and the shape of every column are checked
     before any column is read: every table column has one row per finished run, run
     indices lie in [0, n_total) without repeats, and chart grids have the sweep's shape.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        A ``tetherocp.sweep`` HDF5 file.
+
+    Returns
+    -------
+    SweepResults
+        Its axes, table columns, metrics (in the units their keys name) and chart grids.
 
     Raises
     ------

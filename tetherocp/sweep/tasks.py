@@ -32,7 +32,13 @@ CHART_METRICS = ("max_multiplier", "in_plane_deg", "out_of_plane_deg", "iteratio
 
 
 def worker_name() -> str:
-    """``host:pid`` of this process (stored per run, to see where it ran)."""
+    """``host:pid`` of this process (stored per run, to see where it ran).
+
+    Returns
+    -------
+    str
+        ``"host:pid"``.
+    """
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
@@ -52,7 +58,15 @@ _CHECKED_FILES: set[tuple[str, str]] = set()
 
 def checked_reference(path: str, sha256: str) -> None:
     """Check (once per process) that the reference orbit is the one the sweep was defined
-    with: a replaced reference would mix two references in one table."""
+    with: a replaced reference would mix two references in one table.
+
+    Parameters
+    ----------
+    path : str
+        The file.
+    sha256 : str
+        Its sha256 (hex) when the sweep was defined; empty: not checked.
+    """
     from tetherocp.sweep.spec import file_sha256
 
     if not sha256 or (path, sha256) in _CHECKED_FILES:
@@ -69,7 +83,21 @@ def checked_reference(path: str, sha256: str) -> None:
 
 
 def base_scenario(path: str, sha256: str):
-    """The base scenario of a sweep, loaded once per process."""
+    """The base scenario of a sweep, loaded once per process.
+
+    Parameters
+    ----------
+    path : str
+        The file.
+    sha256 : str
+        The sha256 (hex) of its text when the sweep was defined; the file must still
+        have it.
+
+    Returns
+    -------
+    Scenario
+        The scenario (cached per path and digest).
+    """
     from tetherocp.scenario import load_scenario
 
     key = (path, sha256)
@@ -80,7 +108,21 @@ def base_scenario(path: str, sha256: str):
 
 
 def base_problem(path: str, sha256: str) -> Problem:
-    """The base problem of a chart, loaded once per process."""
+    """The base problem of a chart, loaded once per process.
+
+    Parameters
+    ----------
+    path : str
+        The file.
+    sha256 : str
+        The sha256 (hex) of its text when the sweep was defined; the file must still
+        have it.
+
+    Returns
+    -------
+    Problem
+        The problem (cached per path and digest).
+    """
     key = (path, sha256)
     if key not in _BASES:
         _checked_text(path, sha256, "problem")
@@ -90,6 +132,13 @@ def base_problem(path: str, sha256: str) -> Problem:
 
 def apply_settings(scenario, settings):
     """Apply ``[key, value]`` pairs to a scenario (problem tables change its problem).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The base scenario.
+    settings : list of (str, value)
+        ``["table.key", value]`` pairs of one run.
 
     Returns
     -------
@@ -109,6 +158,18 @@ def resolved_reference(scenario, problem_settings):
     orbit, the run needs the periodic orbit of its own problem. It is solved at the stored
     orbit's node count, warm-started from the stored orbit (from the equilibrium, with the
     current homotopy, if that fails), and cached per process.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The run's scenario (its ``reference_path`` names the stored orbit).
+    problem_settings : list of (str, value)
+        The run's settings that change the problem.
+
+    Returns
+    -------
+    tetherocp.periodic.PeriodicOrbit
+        The orbit of the changed problem, without stability.
 
     Raises
     ------
@@ -144,6 +205,11 @@ def trace_arrays(result) -> dict[str, np.ndarray]:
     ----------
     result : tetherocp.simulation.RunResult
         The run.
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+        The run's datasets by HDF5 path, in the run file's units.
     """
     from tetherocp.simulation.runfile import run_arrays
 

@@ -76,7 +76,14 @@ class TunedScenario:
     seconds: float
 
     def table(self) -> str:
-        """Before and after, as a Markdown table."""
+        """Before and after, as a Markdown table.
+
+        Returns
+        -------
+        str
+            Settings, ANEES / nx with its band, mean position error (m), diverged runs and the
+            score, at the start and tuned.
+        """
         s, b = self.result.start, self.result.best
         rows = [("setting", "start", "tuned")]
         rows += [(k, f"{self.start[k]:.3g}", f"{self.tuned[k]:.3g}") for k in self.keys]
