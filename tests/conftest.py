@@ -6,6 +6,8 @@ computing them from ``__file__``.
 
 from __future__ import annotations
 
+import importlib
+import pkgutil
 from pathlib import Path
 
 import pytest
@@ -26,6 +28,14 @@ SOLUTIONS = ROOT / "solutions"
 README = ROOT / "README.md"
 CHANGELOG = ROOT / "CHANGELOG.md"
 DOCS = ROOT / "docs"
+
+
+def package_modules() -> list:
+    """Every module of the package, imported, in name order (the root first)."""
+    import tetherocp
+
+    names = ["tetherocp"] + [m.name for m in pkgutil.walk_packages(tetherocp.__path__, "tetherocp.")]
+    return [importlib.import_module(n) for n in sorted(names)]
 
 
 @pytest.fixture(scope="session", autouse=True)

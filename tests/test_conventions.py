@@ -1,13 +1,8 @@
-"""The package's own conventions: documented parameters, resolvable ``__all__``, no mutable
-defaults, a ``--help``, a README entry and a documentation entry for every sub-command,
-loadable shipped files, a wheel that carries every package, a README example that runs, and
-a documentation settings reference that is the generated one.
-
-Scope of "public function" (the docstring check): a module-level function named in its
-module's ``__all__``; in a module without ``__all__``, a module-level function defined there
-whose name does not start with an underscore. Methods and classes are not checked. A
-parameter is documented when it has an entry in the numpydoc ``Parameters`` section
-(``name : type`` or ``a, b : type``).
+"""The package's own conventions: resolvable ``__all__``, no mutable defaults, a ``--help``,
+a README entry and a documentation entry for every sub-command, loadable shipped files, a
+wheel that carries every package, a README example that runs, and a documentation settings
+reference that is the generated one. The docstrings' sections are checked in
+``tests/test_docstrings.py``.
 """
 
 from __future__ import annotations
@@ -15,8 +10,6 @@ from __future__ import annotations
 import ast
 import importlib
 import importlib.util
-import inspect
-import pkgutil
 import re
 import tomllib
 from pathlib import Path
@@ -24,121 +17,13 @@ from pathlib import Path
 import pytest
 
 import tetherocp
-from tests.conftest import DOCS, PROBLEMS, README, ROOT
+from tests.conftest import DOCS, PROBLEMS, README, ROOT, package_modules
 from tetherocp import data
 from tetherocp.cli import build_parser, main
 
 PACKAGE = ROOT / "tetherocp"
 
-# Modules whose public functions do not yet all document their parameters. The check
-# skips them; it fails when a listed module has become fully documented (delete its line
-# then), so the list only shrinks. A listed module that no longer exists is skipped, since
-# modules move.
-UNDOCUMENTED_MODULES = {
-    "tetherocp.cli",
-    "tetherocp.estimation.factorizations",
-    "tetherocp.io",
-    "tetherocp.models.base",
-    "tetherocp.models.dumbbell",
-    "tetherocp.models.flexible",
-    "tetherocp.onboard.cli",
-    "tetherocp.periodic.orbit",
-    "tetherocp.plots",
-    "tetherocp.problem",
-    "tetherocp.paper.report",
-    "tetherocp.simulation",
-    "tetherocp.simulation.angles",
-    "tetherocp.simulation.experiment",
-    "tetherocp.simulation.initial",
-    "tetherocp.simulation.metrics",
-    "tetherocp.simulation.noise",
-    "tetherocp.simulation.runfile",
-    "tetherocp.sweep.cli",
-    "tetherocp.sweep.execute",
-    "tetherocp.sweep.report",
-    "tetherocp.sweep.spec",
-    "tetherocp.sweep.store",
-    "tetherocp.sweep.tasks",
-}
-
-
-def _modules():
-    names = ["tetherocp"] + [m.name for m in pkgutil.walk_packages(tetherocp.__path__, "tetherocp.")]
-    return [importlib.import_module(n) for n in sorted(names)]
-
-
-MODULES = _modules()
-
-
-def _public_functions(module):
-    names = getattr(module, "__all__", None)
-    if names is None:
-        names = [n for n, obj in vars(module).items() if not n.startswith("_")
-                 and inspect.isfunction(obj) and obj.__module__ == module.__name__]
-    for name in names:
-        obj = getattr(module, name, None)
-        if inspect.isfunction(obj) and obj.__module__ == module.__name__:
-            yield name, obj
-
-
-_SECTION = re.compile(r"^Parameters\n-{3,}\n", re.M)
-_ENTRY = re.compile(r"^(\*{0,2}\w+(?:\s*,\s*\*{0,2}\w+)*)\s*(?::|$)")
-
-
-def _documented_parameters(doc: str) -> set[str]:
-    match = _SECTION.search(doc)
-    if not match:
-        return set()
-    names: set[str] = set()
-    lines = doc[match.end():].splitlines()
-    for line, after in zip(lines, lines[1:] + [""], strict=True):
-        if re.fullmatch(r"-{3,}", after.strip()):
-            break  # the next section's title
-        entry = _ENTRY.match(line)  # entries start in column 0 of the cleaned docstring
-        if entry:
-            names.update(n.strip().lstrip("*") for n in entry.group(1).split(","))
-    return names
-
-
-def _undocumented(module) -> list[str]:
-    missing = []
-    for name, fn in _public_functions(module):
-        documented = _documented_parameters(inspect.getdoc(fn) or "")
-        lacking = [p for p in inspect.signature(fn).parameters
-                   if p not in ("self", "cls") and not p.startswith("_") and p not in documented]
-        if lacking:
-            missing.append(f"{module.__name__}.{name}({', '.join(lacking)})")
-    return missing
-
-
-def test_docstring_parser_reads_numpydoc_entries():
-    doc = inspect.cleandoc("""Summary.
-
-        Parameters
-        ----------
-        a, b : float
-            Two.
-        *args
-            More.
-        c : int
-
-        Returns
-        -------
-        x : float
-            Not a parameter.
-        """)
-    assert _documented_parameters(doc) == {"a", "b", "args", "c"}
-
-
-@pytest.mark.parametrize("module", MODULES, ids=lambda m: m.__name__)
-def test_public_functions_document_every_parameter(module):
-    missing = _undocumented(module)
-    if module.__name__ in UNDOCUMENTED_MODULES:
-        assert missing, (f"{module.__name__} documents every parameter now: remove it from "
-                         "UNDOCUMENTED_MODULES")
-        return
-    assert not missing, "parameters missing from the numpydoc Parameters section: " + \
-        "; ".join(missing)
+MODULES = package_modules()
 
 
 @pytest.mark.parametrize("module", [m for m in MODULES if hasattr(m, "__all__")],
