@@ -836,23 +836,6 @@ def open_h5(path: str | Path, schema_prefix: str | None = None) -> h5py.File:
     return f
 
 
-def file_schema(path: str | Path) -> str:
-    """The ``schema`` attribute of a tetherocp file.
-
-    Parameters
-    ----------
-    path : str or pathlib.Path
-        A tetherocp HDF5 file.
-
-    Returns
-    -------
-    str
-        Its kind and version (``"tetherocp.orbit/1"``).
-    """
-    with open_h5(path) as f:
-        return str(f.attrs["schema"])
-
-
 def read_array(group, name: str, path: str | Path, shape: tuple | None = None,
                kinds: str = "fiu", finite: bool = False) -> np.ndarray:
     """Read one dataset after checking that it exists and has the expected kind and shape.
