@@ -194,7 +194,8 @@ def test_the_api_reference_documents_the_public_packages(site):
 
 #: Public names of a documented package that its page leaves to another, with the reason.
 _DOCUMENTED_ELSEWHERE = {
-    "tetherocp": {"periodic"},  # a subpackage: its own page
+    # a subpackage: its own page; the reader of every result file, at home (tetherocp.results)
+    "tetherocp": {"periodic", "load_any"},
     # re-exported from the model-agnostic core, documented at home (tetherocp.collocation)
     "tetherocp.periodic": {"CollocationResult", "LGLGrid", "PeriodicCollocation",
                            "barycentric_interpolate", "barycentric_weights",
