@@ -165,7 +165,7 @@ class TruthStepper:
             The SX expansion (fastest in the VM), generating C from the MX graph that
             calls ``rhs`` thirteen times (one copy of the right-hand side in C).
         """
-        from tetherocp.codegen.compile import StructuredFunction, expand_exactly
+        from tetherocp.codegen.forms import StructuredFunction, expand_exactly
 
         name = f"truth_dop853_{self._rhs.name()}"
         F = dop853_step_function(self._rhs, self.rtol, self.atol, name)
@@ -200,12 +200,32 @@ class TruthStepper:
 
     def count_whole_steps(self, count: int) -> None:
         """Count ``count`` intervals integrated outside :meth:`step` by single accepted
-        whole-interval steps (see :meth:`whole_step_ready`)."""
+        whole-interval steps (see :meth:`whole_step_ready`).
+
+        Parameters
+        ----------
+        count : int
+            Intervals integrated so.
+        """
         self.steps_taken += int(count)
 
     # --------------------------------------------------------------------- step
     def step(self, x, nu0: float, u) -> np.ndarray:
         """State at ν0 + h from ``x`` at ν0 under the constant control ``u``.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            The truth state at ``nu0``.
+        nu0 : float
+            True anomaly at the start of the interval, rad.
+        u : float or array_like
+            The control held over the interval (ε̄ or A).
+
+        Returns
+        -------
+        numpy.ndarray, shape (nx,)
+            The state at ``nu0 + h``.
 
         Raises
         ------
