@@ -12,7 +12,9 @@ What is required, read with numpydoc's own parser (:mod:`numpydoc.docscrape`):
 - a ``Parameters`` section with an entry for every parameter but ``self`` and ``cls``
   (``*args`` and ``**kwargs`` included, private ``_name`` ones excepted); a class documents
   its constructor's parameters in its own docstring, under ``Parameters`` or, for the
-  fields of a data class, ``Attributes``;
+  fields of a data class, ``Attributes``; a settings table (a
+  :class:`tetherocp.settings.Table` data class) documents each field with the description
+  its :func:`~tetherocp.settings.setting` declaration gives instead;
 - a ``Returns`` section when the function returns something: its return annotation is not
   ``None``, or, without one, a ``return`` statement gives a value. A generator documents
   what it yields under ``Yields`` (a context manager's bare ``yield`` gives nothing).
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import ast
 import contextlib
+import dataclasses
 import inspect
 import textwrap
 import warnings
@@ -31,17 +34,7 @@ import pytest
 from numpydoc.docscrape import NumpyDocString
 
 from tests.conftest import package_modules
-
-# Modules whose sections are not filled yet, and only they: the check skips them, and fails
-# for one that has become complete, so that its name leaves the list (which then stays
-# empty).
-NOT_YET_CHECKED = {
-    "tetherocp.problem",
-    "tetherocp.scenario",
-    "tetherocp.settings",
-    "tetherocp.periodic.family",
-    "tetherocp.periodic.optimal",
-}
+from tetherocp.settings import Table, setting
 
 _NO_RESULT = {"None", "NoReturn", "Never"}
 
@@ -123,6 +116,12 @@ def _names(entries) -> set[str]:
     return {n.strip().lstrip("*") for entry in entries for n in entry.name.split(",")}
 
 
+def _undescribed_settings(table: type) -> list[str]:
+    """The fields of a settings table whose ``setting()`` declaration gives no description."""
+    return [f.name for f in dataclasses.fields(table)
+            if not str(f.metadata.get("allowed") or "").strip()]
+
+
 def _problems(qualname: str, obj, kind: str) -> list[str]:
     doc = inspect.getdoc(obj.fget if kind == "property" else obj)
     if not doc:
@@ -137,6 +136,13 @@ def _problems(qualname: str, obj, kind: str) -> list[str]:
         init = vars(obj).get("__init__")
         if init is None:
             return []
+        if issubclass(obj, Table) and dataclasses.is_dataclass(obj):
+            # A settings table's keys are documented by their setting() descriptions, which
+            # the settings reference (docs/settings.rst) prints; a docstring would only
+            # repeat them. Every field must have one.
+            missing = _undescribed_settings(obj)
+            return [f"{qualname}: no setting() description for {', '.join(missing)}"] \
+                if missing else []
         target, documented = init, _names(parsed["Parameters"]) | _names(parsed["Attributes"])
     else:
         target, documented = obj, _names(parsed["Parameters"])
@@ -157,15 +163,7 @@ def _problems(qualname: str, obj, kind: str) -> list[str]:
 @pytest.mark.parametrize("module", MODULES, ids=lambda m: m.__name__)
 def test_every_public_name_documents_its_parameters_and_result(module):
     problems = [p for args in _public_objects(module) for p in _problems(*args)]
-    if module.__name__ in NOT_YET_CHECKED:
-        assert problems, f"{module.__name__} is complete now: remove it from NOT_YET_CHECKED"
-        pytest.skip("its sections are not filled yet (NOT_YET_CHECKED)")
     assert not problems, "numpydoc sections missing:\n" + "\n".join(problems)
-
-
-def test_the_modules_not_yet_checked_exist():
-    # A name that no longer matches a module would silently check nothing.
-    assert NOT_YET_CHECKED <= {m.__name__ for m in MODULES}
 
 
 def test_the_check_reads_sections_and_results():
@@ -233,3 +231,23 @@ def test_the_check_reads_sections_and_results():
     assert _result(generator) == "Yields" and _problems("generator", generator, "function") == []
     assert _result(quiet) is None and _problems("quiet", quiet, "function") == []
     assert _result(block.__wrapped__) is None
+
+
+def test_a_settings_table_documents_its_fields_by_their_settings():
+    @dataclasses.dataclass(frozen=True)
+    class Described(Table):
+        """Summary."""
+
+        step_s: float = setting(1.0, "a step > 0 s", lambda v: v > 0)
+
+    @dataclasses.dataclass(frozen=True)
+    class Undescribed(Table):
+        """Summary."""
+
+        step_s: float = setting(1.0, "a step > 0 s")
+        seed: int = setting(0, " ")
+        plain: int = 0
+
+    assert _problems("Described", Described, "class") == []
+    assert _problems("Undescribed", Undescribed, "class") == [
+        "Undescribed: no setting() description for seed, plain"]

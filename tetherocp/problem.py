@@ -264,7 +264,19 @@ class CurrentLaw:
                              np.array((0.0,) + tuple(self.sin)))
 
     def expression(self, nu):
-        """The law as a CasADi expression (or float) of ν."""
+        """The law as a CasADi expression (or float) of ν.
+
+        Parameters
+        ----------
+        nu : float or casadi.SX or casadi.MX
+            True anomaly, rad.
+
+        Returns
+        -------
+        float or casadi.SX or casadi.MX
+            u(ν), in the law's unit (:attr:`unit`: A, or the dimensionless ε̄); a float
+            for a numeric ν.
+        """
         return self.expression_of(nu, self.mean, self.amplitude)
 
     def expression_of(self, nu, mean, amplitude):
@@ -276,6 +288,12 @@ class CurrentLaw:
             True anomaly, rad.
         mean, amplitude : float or casadi.SX
             In the law's unit; the Fourier terms, if any, are added unchanged.
+
+        Returns
+        -------
+        float or casadi.SX or casadi.MX
+            u(ν) = mean + amplitude sin(kν) [+ the Fourier terms], in the law's unit; a
+            float when every argument is numeric.
         """
         u = mean + amplitude * ca.sin(self.harmonic * nu)
         if self.is_fourier:
@@ -284,7 +302,18 @@ class CurrentLaw:
         return u
 
     def values(self, nu) -> np.ndarray:
-        """The law at numeric ν (array_like, rad), as an array."""
+        """The law at numeric ν, as an array.
+
+        Parameters
+        ----------
+        nu : array_like
+            True anomaly, rad.
+
+        Returns
+        -------
+        numpy.ndarray
+            u(ν), shaped like ``nu``, in the law's unit (A, or the dimensionless ε̄).
+        """
         nu = np.asarray(nu, dtype=float)
         u = self.mean + self.amplitude * np.sin(self.harmonic * nu)
         return u + self.series(nu) if self.is_fourier else u
@@ -481,7 +510,20 @@ class Problem:
 
 
 def to_toml(data: dict) -> str:
-    """Serialise a problem dictionary (top-level strings and tables of scalars) as TOML."""
+    """Serialise a problem dictionary (top-level strings and tables of scalars) as TOML.
+
+    Parameters
+    ----------
+    data : dict
+        Top-level keys with string values, and tables (dicts) of numbers, strings, flags
+        and lists of numbers.
+
+    Returns
+    -------
+    str
+        The TOML text: the top-level keys first, then one ``[table]`` per dict, in the
+        dictionary's order.
+    """
     lines = []
     for key, value in data.items():
         if not isinstance(value, dict):
@@ -514,6 +556,11 @@ def load_problem(path: str | Path) -> Problem:
         A TOML problem file, or the name of a shipped one (``"flexible_n8_fig9"``); a path
         that exists wins (:func:`tetherocp.data.resolve`).
 
+    Returns
+    -------
+    Problem
+        The validated problem; its name is the file stem unless the file gives one.
+
     Raises
     ------
     ProblemError
@@ -530,7 +577,25 @@ def load_problem(path: str | Path) -> Problem:
 
 
 def parse_problem(text: str, source: str = "<string>") -> Problem:
-    """Validate problem TOML ``text``; see :func:`load_problem`."""
+    """Validate problem TOML ``text``; see :func:`load_problem`.
+
+    Parameters
+    ----------
+    text : str
+        The problem as TOML.
+    source : str
+        Where the text came from, for messages and :attr:`Problem.source`.
+
+    Returns
+    -------
+    Problem
+        The validated problem (its name empty unless the text gives one).
+
+    Raises
+    ------
+    ProblemError
+        As for :func:`load_problem`.
+    """
     return _from_data(parse_toml(text, source), text, source)
 
 

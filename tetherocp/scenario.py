@@ -383,6 +383,17 @@ class Scenario:
             ``"table.key"``, e.g. ``"sensors.tension_std_N"``.
         value : object
             The new value, checked like a value in a file.
+
+        Returns
+        -------
+        Scenario
+            The copy, its :attr:`text` regenerated with the change and the change listed
+            in :attr:`overrides`.
+
+        Raises
+        ------
+        ProblemError
+            For an unknown key, or a value the scenario does not allow.
         """
         table, _, name = key.partition(".")
         if table not in TABLES or name not in TABLES[table].keys_declared():
@@ -417,6 +428,16 @@ class Scenario:
             Where the settings come from (``"--set"``): an error then names the setting as
             given there (``--set run.orbits=-1: [run] orbits = -1.0 is not allowed; …``)
             rather than the scenario file, which is not at fault.
+
+        Returns
+        -------
+        Scenario
+            The copy with every setting applied, each listed in :attr:`overrides`.
+
+        Raises
+        ------
+        ProblemError
+            For an unknown key, or a value the scenario or its problem does not allow.
         """
         scenario = self
         for key, value in (items.items() if isinstance(items, Mapping) else items):
@@ -444,14 +465,28 @@ class Scenario:
         return replace(self, problem=problem, overrides=(*self.overrides, f"{key}={value!r}"))
 
     def truth_problem(self) -> Problem:
-        """The truth model's problem (``truth.segments`` applied)."""
+        """The truth model's problem (``truth.segments`` applied).
+
+        Returns
+        -------
+        Problem
+            :attr:`problem` itself when ``truth.segments`` is unset or already its
+            segment count, else a copy with ``tether.segments`` changed.
+        """
         n = self.truth.segments
         if n is None or n == self.problem.params.segments:
             return self.problem
         return self.problem.with_value("tether.segments", n)
 
     def filter_problem(self) -> Problem:
-        """The filter model's problem (``filter.segments`` applied)."""
+        """The filter model's problem (``filter.segments`` applied).
+
+        Returns
+        -------
+        Problem
+            :attr:`problem` itself when ``filter.segments`` is unset or already its
+            segment count, else a copy with ``tether.segments`` changed.
+        """
         n = self.filter.segments
         if n is None or n == self.problem.params.segments:
             return self.problem
@@ -492,6 +527,12 @@ def load_scenario(path: str | Path) -> Scenario:
         A TOML scenario file, or the name of a shipped one (``"simulate_case4_filtered"``);
         a path that exists wins. The problem and reference orbit it names are relative to
         it, else to the shipped problems folder (:func:`tetherocp.data.resolve_reference`).
+
+    Returns
+    -------
+    Scenario
+        The validated scenario, with its problem loaded; its name is the file stem unless
+        the file gives one.
 
     Raises
     ------
@@ -537,6 +578,13 @@ def settings_reference() -> str:
     allows; the documentation's settings page is made from this text when the site is
     built (docs/_ext/settings_reference.py), and a test checks that it is reproduced
     exactly.
+
+    Returns
+    -------
+    str
+        Markdown: for each table of problem files, then of scenario files, a heading line
+        and a table with one row (key, type, default, allowed) per key, in declaration
+        order.
     """
     from tetherocp.problem import _ALL_TABLES
 

@@ -182,6 +182,12 @@ def setting(default: Any, allowed: str, check: Callable[[Any], bool] | None = No
         What the key accepts, in the words an error message uses.
     check : callable, optional
         ``check(value) -> bool`` on a value that already has the field's type.
+
+    Returns
+    -------
+    dataclasses.Field
+        The field, its default ``default`` (None for a required key) and its metadata
+        ``allowed``, ``check`` and ``required``.
     """
     meta = {"allowed": allowed, "check": check, "required": default is REQUIRED}
     return dataclasses.field(default=None if default is REQUIRED else default, metadata=meta)
@@ -210,6 +216,11 @@ def finite_number(value: Any) -> bool:
     ----------
     value : object
         Anything read from a file.
+
+    Returns
+    -------
+    bool
+        Whether ``value`` is a finite number.
     """
     return (isinstance(value, int | float) and not isinstance(value, bool)
             and math.isfinite(value))
@@ -234,7 +245,13 @@ class Table(Mapping):
 
     @classmethod
     def keys_declared(cls) -> tuple[str, ...]:
-        """Every key the table accepts, in declaration order."""
+        """Every key the table accepts, in declaration order.
+
+        Returns
+        -------
+        tuple of str
+            The names of the dataclass fields.
+        """
         return tuple(f.name for f in dataclasses.fields(cls))
 
     def frozen_items(self) -> tuple[tuple[str, Any], ...]:
@@ -341,6 +358,13 @@ def describe(cls: type) -> list[tuple[str, str, str, str]]:
     ----------
     cls : type
         A :class:`Table` dataclass.
+
+    Returns
+    -------
+    list of (str, str, str, str)
+        Per key: its name; its type (``"float"``, ``"int"``, ``"str"``, ``"bool"`` or
+        ``"list of numbers"``); its default, as text (``"required"`` for a
+        required key, ``"—"`` for an optional key without one); what it allows.
     """
     rows = []
     for f in dataclasses.fields(cls):
@@ -378,6 +402,12 @@ def parse_table(cls: type, raw: Any, source: str, table: str, missing_ok: bool =
         The table's name, for messages; ``""`` for the keys at a file's top level.
     missing_ok : bool
         Whether a file without the table is allowed (its keys then take their defaults).
+
+    Returns
+    -------
+    Table
+        An instance of ``cls``: every given key checked (an int given for a float key
+        converted), the others at their defaults.
 
     Raises
     ------
@@ -422,6 +452,11 @@ def replace_value(settings, key: str, value: Any, source: str, table: str):
         Where the table came from, for messages.
     table : str
         The table's name, for messages.
+
+    Returns
+    -------
+    Table
+        A copy of ``settings`` with ``key`` set to the checked (and converted) value.
 
     Raises
     ------

@@ -273,8 +273,38 @@ class Optimum:
 class OptimalOrbit(PeriodicOrbit):
     """A periodic orbit whose problem carries the optimal ``fourier`` law, with the optimum.
 
+    The fields of :class:`~tetherocp.periodic.orbit.PeriodicOrbit`, then ``optimum``.
+
     Attributes
     ----------
+    problem : Problem
+        The problem with the optimal law as its ``[current]`` table.
+    nu : numpy.ndarray, shape (N + 1,)
+        True anomaly at the orbit's global LGL nodes, rad (also for ``segments`` > 1,
+        whose optimum is evaluated there).
+    tau : numpy.ndarray, shape (N + 1,)
+        Those LGL nodes on [−1, 1] (nondimensional), ν = π (τ + 1).
+    x : numpy.ndarray, shape (N + 1, nx)
+        States at the nodes in the models' order ``[q; q']``: angles in rad, their rates
+        in rad per unit ν; x[0] = x[N].
+    current : numpy.ndarray, shape (N + 1,)
+        Optimal control at the nodes, in the model's unit (the dimensionless ε̄ for the
+        dumbbell, A for the flexible tether).
+    status : str
+        IPOPT's return status (e.g. ``"Solve_Succeeded"``).
+    iterations : int
+        IPOPT iterations.
+    solve_seconds : float
+        Wall time of the NLP (build and solve), s.
+    max_residual : float
+        Largest residual of the global collocation at the nodes, in state units per unit
+        τ; for ``segments`` > 1 what interpolating the segments' optimum there loses (the
+        NLP's own residual is ``optimum.nlp_residual``).
+    solver : str
+        ``"ipopt"``.
+    stability : dict of str to Stability
+        Floquet stability by method (the ``stability`` methods of :func:`optimize`,
+        ``"collocation"`` first when present); empty when none was asked for.
     optimum : Optimum or None
         The objective, active constraints and multipliers.
     """
@@ -282,7 +312,18 @@ class OptimalOrbit(PeriodicOrbit):
     optimum: Optimum | None = None
 
     def save(self, path: str | Path) -> Path:
-        """Write the orbit and its optimum to ``path`` atomically."""
+        """Write the orbit and its optimum to ``path`` atomically.
+
+        Parameters
+        ----------
+        path : str or pathlib.Path
+            Output HDF5 file (:func:`save_optimum`).
+
+        Returns
+        -------
+        pathlib.Path
+            The file written.
+        """
         return save_optimum(self, path)
 
 
@@ -1012,6 +1053,11 @@ def save_optimum(orbit: OptimalOrbit, path: str | Path) -> Path:
         The optimal orbit.
     path : str or pathlib.Path
         Output HDF5 file.
+
+    Returns
+    -------
+    pathlib.Path
+        The file written.
     """
     path = Path(path)
     opt = orbit.optimum
@@ -1075,6 +1121,12 @@ def load_optimum(path: str | Path) -> OptimalOrbit:
     ----------
     path : str or pathlib.Path
         The HDF5 file, or the name of a shipped one (``"optimal_dumbbell_fig8"``).
+
+    Returns
+    -------
+    OptimalOrbit
+        The orbit, its problem and stored stability, with its :class:`Optimum` read from
+        ``/optimum``.
 
     Raises
     ------
