@@ -875,6 +875,12 @@ class NmpcController:
                 return w
         return w + dw
 
+    def _follows(self, nu: float) -> bool:
+        """Whether a call at ``nu`` is the next interval after the last one (so the last
+        solution, shifted by one interval, is a warm start)."""
+        return self.w is not None and \
+            abs(nu - self.nu_last - self.core.dnu) <= _SHIFT_SLACK * max(1.0, abs(nu))
+
     def warm_start(self, x, nu: float) -> np.ndarray:
         """The starting point for a call at ``nu``: the previous solution shifted, or a
         cold start (the prediction under the reference law) when there is none.
@@ -892,9 +898,7 @@ class NmpcController:
             The NLP variables w to start from.
         """
         x = np.asarray(x, dtype=float).ravel()
-        follows = (self.w is not None and
-                   abs(nu - self.nu_last - self.core.dnu) <= _SHIFT_SLACK * max(1.0, abs(nu)))
-        if follows:
+        if self._follows(nu):
             s = self._shift
             s.inputs[0][:], s.inputs[1][0] = self.w, nu
             s()
@@ -921,8 +925,7 @@ class NmpcController:
             next call's warm start.
         """
         x = np.asarray(x, dtype=float).ravel()
-        cold = not (self.w is not None and abs(nu - self.nu_last - self.core.dnu)
-                    <= _SHIFT_SLACK * max(1.0, abs(nu)))
+        cold = not self._follows(nu)
         w = self.warm_start(x, nu)
         if self.solver == "ipopt":
             w, stats = self.core.solve_ipopt(x, nu, w)
