@@ -41,6 +41,7 @@ from scipy.optimize import root
 import tetherocp
 from tetherocp.codegen.kernel import Kernel, kernel_for
 from tetherocp.collocation.floquet import floquet_multipliers, monodromy_by_integration
+from tetherocp.collocation.start import COARSE_NODES
 from tetherocp.collocation.transcription import COMPILE_MAX_INSTRUCTIONS
 from tetherocp.models import propagate
 from tetherocp.periodic import orbit as orbit_api
@@ -175,8 +176,8 @@ HEADER = ("method", "wall s", "cpu s", "iterations", "mesh", "|x(2pi)-x(0)|", "n
 
 def build_collocations(problem, nodes: int):
     """The collocations a solve from the equilibrium uses: the coarse start's and N's."""
-    if nodes > orbit_api.COARSE_NODES:
-        orbit_api.collocation_for(problem, orbit_api.COARSE_NODES)
+    if nodes > COARSE_NODES:
+        orbit_api.collocation_for(problem, COARSE_NODES)
     return orbit_api.collocation_for(problem, nodes)
 
 
@@ -188,7 +189,7 @@ def lgl_rows(problem, nodes: int = 150, stability=True):
     resid = periodicity_residual(problem, orb.x[0])
     rows = [
         (f"LGL N={nodes} build (cached)", f"{t_build:.3f}", f"{c_build:.3f}", "", "", "",
-         f"once per model structure and N (and N={orbit_api.COARSE_NODES}, the coarse "
+         f"once per model structure and N (and N={COARSE_NODES}, the coarse "
          "start)"),
         (f"LGL N={nodes} solve", f"{t_solve:.3f}", f"{c_solve:.3f}", orb.iterations,
          orb.nodes, f"{resid:.1e}", f"{orb.solver}, {orb.status}"),
@@ -313,12 +314,12 @@ def scaling_table(name: str, nodes=SCALING_NODES, repeat: int = QUICK_REPEAT):
                      f"{t_d * 1e3:.1f}", f"{c_d * 1e3:.1f}", res.iterations, how,
                      f"{t_build:.2f}"))
         fit_direct.append((n, c_d))
-        if n > orbit_api.COARSE_NODES:
+        if n > COARSE_NODES:
             fit_api.append((n, c))
     header = ("N", "solve ms", "cpu ms", "Newton steps", "|x(2pi)-x(0)|",
               "N alone ms", "cpu ms", "steps", "linear solves", "build s")
     print_table(f"Cost of a periodic solve vs N: {name} (best of {repeat}; 'solve' = "
-                f"orbit.solve from the equilibrium, coarse start N={orbit_api.COARSE_NODES} "
+                f"orbit.solve from the equilibrium, coarse start N={COARSE_NODES} "
                 "above it, steps of all grids; 'N alone' = Newton on N from the "
                 "equilibrium)", header, rows)
     for label, fit in (("solve", fit_api), ("N alone", fit_direct)):

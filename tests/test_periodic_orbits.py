@@ -10,16 +10,9 @@ import tetherocp
 from tests.conftest import PROBLEMS, SOLUTIONS
 from tests.contract import assert_converged_close
 from tetherocp.cli import main
+from tetherocp.collocation.start import COARSE_NODES, COARSE_TOL, prolongation
 from tetherocp.periodic.family import family_parameters
-from tetherocp.periodic.orbit import (
-    COARSE_NODES,
-    COARSE_TOL,
-    SolveError,
-    _prolongation,
-    collocation_for,
-    load,
-    solve,
-)
+from tetherocp.periodic.orbit import SolveError, collocation_for, load, solve
 
 pytestmark = pytest.mark.contract
 
@@ -72,7 +65,7 @@ def test_coarse_start_prolongation_is_the_result_interpolant():
     res = coarse.solve(np.zeros((COARSE_NODES + 1, 4)), family_parameters(problem),
                        tol=COARSE_TOL)
     assert res.success and res.max_residual <= COARSE_TOL
-    np.testing.assert_array_equal(_prolongation(coarse, fine) @ res.x,
+    np.testing.assert_array_equal(prolongation(coarse, fine) @ res.x,
                                   res.interpolate(fine.nu))
 
 

@@ -2,8 +2,10 @@
 
 Model-agnostic core: everything here works for any CasADi right-hand side
 ``(x[nx], nu[1], p[n_param]) -> xdot[nx]`` with a fixed forcing period in ``nu``; it knows
-nothing about tethers. The tether orbits of a problem, built on it, are the layer above,
-:mod:`tetherocp.periodic`.
+nothing about tethers. A solve without a guess starts from rest
+(:mod:`tetherocp.collocation.start`: a coarse grid first, then a homotopy in the forcing
+entries of ``p`` that the caller names). The tether orbits of a problem, built on it, are
+the layer above, :mod:`tetherocp.periodic`.
 """
 
 from tetherocp.collocation.floquet import (
@@ -22,6 +24,7 @@ from tetherocp.collocation.lgl import (
     lgl_nodes,
     lgl_weights,
 )
+from tetherocp.collocation.start import forcing_homotopy, prolongation, solve_from_rest
 from tetherocp.collocation.transcription import CollocationResult, PeriodicCollocation
 
 __all__ = [
@@ -32,6 +35,7 @@ __all__ = [
     "barycentric_weights",
     "floquet_exponents",
     "floquet_multipliers",
+    "forcing_homotopy",
     "interpolation_matrix",
     "lgl",
     "lgl_barycentric_weights",
@@ -39,4 +43,6 @@ __all__ = [
     "lgl_nodes",
     "lgl_weights",
     "monodromy_by_integration",
+    "prolongation",
+    "solve_from_rest",
 ]

@@ -22,6 +22,10 @@ from tetherocp.problem import Problem, ProblemError
 
 #: Order of the entries of p.
 PARAMETERS = ("mean", "amplitude", "inclination_deg", "perigee_deg")
+#: The entries of p that carry the current. With them at zero the equilibrium (the
+#: straight, vertical tether, x = 0) is the exact orbit: the forcing a solve from rest
+#: continues from zero (:func:`tetherocp.collocation.start.forcing_homotopy`).
+CURRENT_ENTRIES = (PARAMETERS.index("mean"), PARAMETERS.index("amplitude"))
 
 
 def family_rhs(problem: Problem) -> ca.Function:

@@ -21,36 +21,24 @@ import numpy as np
 
 from tetherocp import progress
 from tetherocp.collocation.floquet import floquet_multipliers, monodromy_by_integration
-from tetherocp.collocation.lgl import interpolation_matrix
+from tetherocp.collocation.start import solve_from_rest
 from tetherocp.collocation.transcription import CollocationResult, PeriodicCollocation
 from tetherocp.constants import NODES_RANGE
 from tetherocp.data import resolve
 from tetherocp.h5attrs import DIMENSIONLESS, label, mark_frame, state_unit, state_units
 from tetherocp.io import FileFormatError, atomic_h5, ipopt_version, open_h5, read_array
-from tetherocp.periodic.family import family_parameters, family_rhs, structure_key
+from tetherocp.periodic.family import (
+    CURRENT_ENTRIES,
+    family_parameters,
+    family_rhs,
+    structure_key,
+)
 from tetherocp.problem import Problem, ProblemError, parse_problem
 
 ORBIT_SCHEMA = "tetherocp.orbit/1"
 PERIOD = 2.0 * np.pi
 
 _COLLOCATIONS: dict[tuple, PeriodicCollocation] = {}
-
-#: Degree of the coarse grid a solve from the equilibrium starts on (nested iteration):
-#: its orbit, interpolated to the requested nodes, is within the fine Newton iteration's
-#: quadratic range (1-2 steps instead of 4-6). Measured at N = 150: 30 and 40 left 2-3
-#: fine steps, 60 one or two, for the dumbbell and the n = 4 and n = 8 flexible orbits.
-#: With chord steps (dumbbell): 30 and 40 leave one factorisation and 2 / 1 chord steps,
-#: 60 one Newton step; the whole solve takes the same time within 0.2 ms.
-COARSE_NODES = 60
-#: Max-norm residual the coarse start stops at: the fine grid finishes the solve, and the
-#: coarse orbit's interpolation error (a fine-grid residual of about 1e-5 for the
-#: dumbbell at N = 150) dominates the coarse iteration's error below this level, so the
-#: fine iteration takes as many steps as from a fully converged coarse orbit.
-COARSE_TOL = 1e-6
-
-#: Interpolation matrices from the coarse start's nodes to a solve's, by (coarse, fine)
-#: degree: computing one costs about as much as a coarse Newton step.
-_PROLONGATIONS: dict[tuple[int, int], np.ndarray] = {}
 
 
 class SolveError(RuntimeError):
@@ -255,16 +243,6 @@ def collocation_for(problem: Problem, nodes: int, solver: str | None = None) -> 
     return _COLLOCATIONS[key]
 
 
-def _prolongation(coarse: PeriodicCollocation, fine: PeriodicCollocation) -> np.ndarray:
-    """The (cached) matrix of :meth:`CollocationResult.interpolate` from ``coarse``'s nodes
-    to ``fine``'s: the same interpolant, the same numbers."""
-    key = (coarse.n, fine.n)
-    if key not in _PROLONGATIONS:
-        tau_eval = 2.0 * np.mod(fine.nu, coarse.period) / coarse.period - 1.0
-        _PROLONGATIONS[key] = interpolation_matrix(coarse.grid.tau, tau_eval)
-    return _PROLONGATIONS[key]
-
-
 def _guess_states(problem: Problem, colloc: PeriodicCollocation, guess) -> np.ndarray | None:
     """Guess at the collocation nodes from None, an orbit, a file, or an array."""
     nx = 4 * problem.params.segments
@@ -300,10 +278,11 @@ def solve(problem: Problem, nodes: int = 150, guess=None, solver: str | None = N
         N, the polynomial degree; the orbit has N+1 LGL nodes (the paper used 150).
     guess : None, PeriodicOrbit, path or array, optional
         Initial guess: None starts from the equilibrium (the straight, vertical tether),
-        solved first on :data:`COARSE_NODES` nodes when ``nodes`` is larger (that orbit,
-        interpolated, starts the solve on ``nodes``) and, if that fails, from the
-        equilibrium on ``nodes`` itself and then by continuing the current from zero in
-        ``homotopy_steps`` steps;
+        solved first on :data:`~tetherocp.collocation.start.COARSE_NODES` nodes when
+        ``nodes`` is larger (that orbit, interpolated, starts the solve on ``nodes``) and,
+        if that fails, from the equilibrium on ``nodes`` itself and then by continuing the
+        current from zero in ``homotopy_steps`` steps
+        (:func:`~tetherocp.collocation.start.solve_from_rest`);
         a stored orbit (object or HDF5 path, interpolated to the new nodes); or states.
     solver : str, optional
         Back end of :class:`~tetherocp.collocation.PeriodicCollocation`.
@@ -337,31 +316,16 @@ def _solve(problem: Problem, nodes: int, guess, solver: str | None, homotopy_ste
     """The orbit of :func:`solve` without its stability, the transcription and parameters."""
     colloc = collocation_for(problem, nodes, solver)
     p = family_parameters(problem)
-    nx = colloc.nx
     x_guess = _guess_states(problem, colloc, guess)
     start = time.perf_counter()
-    result, iterations = None, 0
-    if x_guess is None and nodes > COARSE_NODES:
-        coarse = collocation_for(problem, COARSE_NODES, solver)
-        start_coarse = coarse.solve(np.zeros((COARSE_NODES + 1, nx)), p, tol=COARSE_TOL)
-        iterations += start_coarse.iterations
-        if start_coarse.success:
-            result = colloc.solve(_prolongation(coarse, colloc) @ start_coarse.x, p)
-            iterations += result.iterations
-    if result is None or not result.success:
-        result = colloc.solve(x_guess if x_guess is not None else np.zeros((nodes + 1, nx)), p)
-        iterations += result.iterations
-    if not result.success and guess is None:
-        # The equilibrium is the exact orbit at zero current: continue from there.
-        x_prev = np.zeros((nodes + 1, nx))
-        for s in np.linspace(0.0, 1.0, homotopy_steps + 1)[1:]:
-            ps = p.copy()
-            ps[:2] *= s
-            result = colloc.solve(x_prev, ps)
-            iterations += result.iterations
-            if not result.success:
-                break
-            x_prev = result.x
+    if x_guess is None:
+        # From the equilibrium, which is the exact orbit at zero current: the homotopy
+        # continues the current's entries of p from zero.
+        result, iterations = solve_from_rest(lambda n: collocation_for(problem, n, solver),
+                                             nodes, p, CURRENT_ENTRIES, homotopy_steps)
+    else:
+        result = colloc.solve(x_guess, p)
+        iterations = result.iterations
     if not result.success:
         raise SolveError(
             f"{problem.name}: periodic orbit not found at N = {nodes} ({result.solver}: "
