@@ -35,9 +35,8 @@ import time
 import numpy as np
 
 import tetherocp
-import tetherocp.periodic.optimal as optimal
 from tetherocp.periodic import solve
-from tetherocp.periodic.optimal import optimize, with_bounds
+from tetherocp.periodic.optimal import nlp, optimize, with_bounds
 from tetherocp.periodic.orbit import compute_stability
 
 #: IPOPT option sets measured beside the defaults (METIS ordering, exact Hessian, MUMPS).
@@ -65,7 +64,7 @@ def _flexible(segments: int):
 
 def _cold(problem, opts, reuse):
     if not reuse:
-        optimal._CACHE.clear()  # every repeat builds its NLP, as a first call does
+        nlp._CACHE.clear()  # every repeat builds its NLP, as a first call does
     return optimize(problem, stability=(), ipopt_options=opts)
 
 

@@ -29,6 +29,7 @@ from tetherocp.periodic.optimal import (
     load_optimum,
     mean_force,
     optimize,
+    with_bounds,
 )
 
 DUMBBELL = (PROBLEMS / "optimize_dumbbell_drag.toml").read_text(encoding="utf-8")
@@ -350,30 +351,30 @@ def test_paper_family_optimum_matches_a_brute_force_grid_and_free_form_is_no_wor
 def test_nlp_cache_key_is_the_structure_of_the_typed_settings():
     # A bound's value enters only lbg/ubg; whether it is there, and every other key, is
     # the NLP's structure.
-    import tetherocp.periodic.optimal as optimal
+    from tetherocp.periodic.optimal import nlp
 
     problem = tetherocp.parse_problem(_dumbbell('objective = "drag"\ntheta_max_deg = 25.0'))
-    key = optimal._structure(problem)
+    key = nlp._structure(problem)
     hash(key)
-    assert optimal._structure(optimal.with_bounds(problem, theta_max_deg=15.0)) == key
-    assert optimal._structure(optimal.with_bounds(problem, phi_max_deg=15.0)) != key
-    assert optimal._structure(optimal.with_bounds(problem, harmonics=2)) != key
-    assert optimal._structure(problem.with_value("orbit.inclination_deg", 30.0)) != key
+    assert nlp._structure(with_bounds(problem, theta_max_deg=15.0)) == key
+    assert nlp._structure(with_bounds(problem, phi_max_deg=15.0)) != key
+    assert nlp._structure(with_bounds(problem, harmonics=2)) != key
+    assert nlp._structure(problem.with_value("orbit.inclination_deg", 30.0)) != key
 
 
 @pytest.mark.slow
 def test_nlp_reused_across_bounds_gives_what_a_fresh_build_gives():
     # Only lbg/ubg change with a bound's value: the cached NLP must solve the new bound,
     # not the old one.
-    import tetherocp.periodic.optimal as optimal
+    from tetherocp.periodic.optimal import nlp
 
     problem = tetherocp.parse_problem(_dumbbell(
         'objective = "drag"\nharmonics = 2\nnodes = 40\ntheta_max_deg = 25.0\n'
         'phi_max_deg = 25.0', name="cache"))
     optimize(problem, stability=())
-    tighter = optimal.with_bounds(problem, theta_max_deg=15.0, phi_max_deg=15.0)
+    tighter = with_bounds(problem, theta_max_deg=15.0, phi_max_deg=15.0)
     reused = optimize(tighter, stability=()).optimum.objective_value
-    optimal._CACHE.clear()
+    nlp._CACHE.clear()
     fresh = optimize(tighter, stability=()).optimum.objective_value
     assert reused == pytest.approx(fresh, rel=1e-8)
 
@@ -411,7 +412,7 @@ def test_shipped_tracking_scenario_clips_the_current_at_the_tethers_limits():
 def test_assembled_hessian_is_casadis_ad_hessian(table, current):
     # The NLP's Hessian is assembled from per-node SX Hessians; CasADi's AD of the whole
     # NLP (custom Jacobian included) is the oracle, at random points and multipliers.
-    import tetherocp.periodic.optimal as optimal
+    from tetherocp.periodic.optimal import nlp
 
     if current == "flexible":
         head = (PROBLEMS / "optimize_flexible_n4_drag.toml").read_text(encoding="utf-8")
@@ -419,7 +420,7 @@ def test_assembled_hessian_is_casadis_ad_hessian(table, current):
         problem = tetherocp.parse_problem(text + "[optimize]\n" + table + "\n")
     else:
         problem = tetherocp.parse_problem(_dumbbell(table))
-    tr = optimal._Transcription(problem, optimal._nodes(problem, None), None, ())
+    tr = nlp.Transcription(problem, nlp.node_count(problem, None), None, ())
     reference = ca.nlpsol("ad", "ipopt", tr.nlp, {}).get_function("nlp_hess_l")
     assembled = tr.solver.get_function("nlp_hess_l")
     rng = np.random.default_rng(7)
