@@ -25,7 +25,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tests.conftest import PROBLEMS, SOLUTIONS
-from tetherocp.cli import _metric_window, main
+from tetherocp.cli import main
+from tetherocp.cli.simulate import _metric_window
 from tetherocp.io import (
     FileFormatError,
     OutputPathError,

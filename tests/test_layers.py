@@ -42,7 +42,7 @@ LAYERS = [
     ("sweeps, report, demo", ["tetherocp.sweep", "tetherocp.sweep.*", "tetherocp.paper",
                               "tetherocp.paper.*",
                               "tetherocp.demo", "tetherocp.results"]),
-    ("cli", ["tetherocp.cli"]),
+    ("cli", ["tetherocp.cli", "tetherocp.cli.*"]),
 ]
 
 # Imports that run up the layers today (importer, imported). Each is to be removed by moving

@@ -20,7 +20,7 @@ import pytest
 
 from tests.conftest import PROBLEMS
 from tests.contract import assert_run_close, run_contract
-from tetherocp.onboard.cli import add_parser, cmd_codegen
+from tetherocp.cli.codegen import register
 from tetherocp.onboard.export import export_onboard, mark_unused_parameters
 from tetherocp.problem import ProblemError
 from tetherocp.scenario import load_scenario
@@ -37,7 +37,7 @@ needs_cc = pytest.mark.skipif(CC is None, reason="no C compiler on this machine"
 
 def _parser():
     parser = argparse.ArgumentParser(prog="tetherocp")
-    add_parser(parser.add_subparsers(dest="command"))
+    register(parser.add_subparsers(dest="command"))
     return parser
 
 
@@ -140,7 +140,7 @@ def test_bad_input_raises_problem_error(tmp_path):
         export_onboard(tmp_path / "missing.toml", tmp_path / "out")
     args = _parser().parse_args(["codegen", str(SCENARIO), "--onboard"])
     with pytest.raises(ProblemError, match="-o DIR"):
-        cmd_codegen(args)
+        args.func(args)
     exact = load_scenario(SCENARIO).with_value("control.mode", "exact")
     with pytest.raises(ProblemError, match="exact"):
         export_onboard(exact, tmp_path / "out")

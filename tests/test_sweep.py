@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 
 from tests.conftest import PROBLEMS
+from tetherocp.cli.sweep import register
 from tetherocp.problem import ProblemError
 from tetherocp.sweep import load_results, load_sweep, plot_sweep, run_sweep, show_sweep
-from tetherocp.sweep.cli import add_parser
 from tetherocp.sweep.spec import expand_axis
 
 FIG6 = PROBLEMS / "estimate_dumbbell_fig6.toml"
@@ -346,7 +346,7 @@ traces = true
 # -- the command -------------------------------------------------------------------------------
 def test_cli(tmp_path, capsys):
     parser = argparse.ArgumentParser(prog="tetherocp")
-    add_parser(parser.add_subparsers(dest="command"))
+    register(parser.add_subparsers(dest="command"))
     path = _tiny(tmp_path, seeds=1)
     out = tmp_path / "cli.h5"
     args = parser.parse_args(["sweep", str(path), "-o", str(out), "--workers", "0", "-q"])

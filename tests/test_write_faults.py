@@ -304,7 +304,7 @@ def test_a_figure_that_cannot_be_written_does_not_blame_the_input(tmp_path, monk
 def test_a_reader_that_goes_away_is_not_a_bad_input():
     """``show`` of a run or sweep prints from inside the readers' net: a closed pipe there
     is the reader's business (exit status 141), not an inconsistent input."""
-    from tetherocp.cli import _Reading
+    from tetherocp.cli.view import _Reading
 
     with pytest.raises(BrokenPipeError), _Reading(ORBIT):
         raise BrokenPipeError(errno.EPIPE, os.strerror(errno.EPIPE))

@@ -1,4 +1,9 @@
-"""The ``tetherocp codegen`` command (registered by :func:`add_parser`)."""
+"""``tetherocp codegen``: the standalone onboard C export, or the compiled-kernel cache.
+
+With ``--onboard`` the scenario's onboard step becomes a C99 package
+(:func:`tetherocp.onboard.export_onboard`); without it the kernels a run calls are compiled
+into the kernel cache.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +11,8 @@ import argparse
 import time
 
 from tetherocp.problem import ProblemError
+
+__all__ = ["register"]
 
 _DESCRIPTION = """\
 With --onboard: write a standalone C99 package for FILE's filter, controller and models
@@ -23,18 +30,14 @@ sensors, controller, truth step) into the kernel cache, so later runs with
 """
 
 
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Register ``tetherocp codegen`` on an ``argparse`` sub-parsers object.
+def register(subparsers) -> None:
+    """Register ``tetherocp codegen`` on the ``tetherocp`` sub-parsers.
 
     Parameters
     ----------
     subparsers : argparse._SubParsersAction
-        From ``ArgumentParser.add_subparsers``.
-
-    Returns
-    -------
-    argparse.ArgumentParser
-        The sub-command's parser (its ``func`` default is :func:`cmd_codegen`).
+        From ``ArgumentParser.add_subparsers``; the parser it adds sets ``func`` to its
+        handler.
     """
     p = subparsers.add_parser(
         "codegen", help="export onboard C code, or build the compiled-kernel cache",
@@ -45,11 +48,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", metavar="DIR", help="output directory (with --onboard)")
     p.add_argument("-q", "--quiet", action="store_true", help="print no progress on stderr "
                    "(what is being built or compiled)")
-    p.set_defaults(func=cmd_codegen)
-    return p
+    p.set_defaults(func=_cmd_codegen)
 
 
-def cmd_codegen(args) -> int:
+def _cmd_codegen(args) -> int:
     """Run ``tetherocp codegen``; returns the exit status (0).
 
     Parameters
