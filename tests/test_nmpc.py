@@ -121,6 +121,22 @@ def test_linear_nmpc_with_active_limits_equals_the_brute_force_solution(qp_solve
     assert np.max(np.abs(ctrl.core.split(w_ipopt)[1] - expected)) < 1e-8
 
 
+def test_a_step_that_is_not_finite_falls_back_to_the_reference_law(monkeypatch):
+    """A step whose solution overflowed gives the guess law's decision (here 0), counts a
+    restart, and the next call warm-starts from that guess, not from the NaNs."""
+    ctrl = NmpcController(_linear_core(4))
+    x0 = np.array([0.7, -0.4])
+    good = ctrl._sqp_step
+    monkeypatch.setattr(ctrl, "_sqp_step", lambda w, x, nu: np.full_like(w, np.nan))
+    assert ctrl(x0, 0.0) == 0.0
+    assert ctrl.restarts == 1 and np.all(np.isfinite(ctrl.w))
+    monkeypatch.setattr(ctrl, "_sqp_step", good)
+    u = ctrl(x0, ctrl.core.dnu)  # follows the last call: shifted from the guess
+    assert math.isfinite(u) and ctrl.restarts == 1
+    # a linear-quadratic problem: one step from the shifted guess is the LQR's control
+    assert abs(u - _lqr_controls(4, x0)[0]) < 1e-9
+
+
 def test_periodic_riccati_of_a_time_invariant_system_is_the_dare():
     M = 5
     rep = lambda a: np.repeat(a[None], M, axis=0)  # noqa: E731

@@ -797,6 +797,10 @@ class NmpcController:
         Thread CPU time of every call, s.
     qp_failures : int
         Calls whose QP (or NLP) did not report success; their step is still taken.
+    restarts : int
+        Calls whose solution was not finite (the model's roll-out overflowed along the
+        step): their decision is the reference law's, and the next call starts from the
+        prediction under it.
     """
 
     core: ShootingNmpc
@@ -855,6 +859,7 @@ class NmpcController:
         self.nu_last = math.nan
         self.cpu_seconds = []
         self.qp_failures = 0
+        self.restarts = 0
         self.calls = 0
 
     def _sqp_step(self, w: np.ndarray, x, nu: float) -> np.ndarray:
@@ -938,6 +943,13 @@ class NmpcController:
                 w = w_new
                 if done:
                     break
+        if not np.all(np.isfinite(w)):
+            # nothing to warm-start from: the prediction under the reference law
+            self.restarts += 1
+            g = self._guess
+            g.inputs[0][:], g.inputs[1][0] = x, nu
+            g()
+            w = g.outputs[0].copy()
         self.w, self.nu_last = w, float(nu)
         return w
 
