@@ -672,9 +672,10 @@ def test_model_at_points_shares_work_and_keeps_every_bit(augmented):
     ukf = SquareRootUKF(f, h, augmented=augmented)
     x, S, p = ca.MX.sym("x", 4), ca.MX.sym("S", 4, 4), ca.MX.sym("p", 1)
     sq = ca.MX.sym("sqrtQ", 2, 2)
-    X, V = _sigma_set(x, ca.tril(S), ca.tril(sq) if augmented else None, ukf.weights.gamma)
+    sset = ukf.sigma.sigma_set(ukf.L, ukf.L - ukf.nw)  # predict's points
+    X, V = _sigma_set(x, ca.tril(S), ca.tril(sq) if augmented else None, sset)
     npts = X.shape[1]
-    got = ukf._at_points(f, X, V, p, cse=False)
+    got = ukf._at_points(f, X, V, p, cse=False, sset=sset)
     plain = f.map(npts)(*([X, V] if augmented else [X]), ca.repmat(p, 1, npts))
     F = ca.Function("points", [x, S, sq, p], [got, plain])
     rng = np.random.default_rng(11)

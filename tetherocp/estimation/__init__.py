@@ -3,14 +3,22 @@
 Public names
 ------------
 SigmaPoints
-    Scaled sigma-point scheme (alpha, beta, kappa; kappa None means 3 - L).
+    Scaled sigma-point scheme (alpha, beta, kappa; kappa None means 3 - L), the default.
+SimplexSigmaPoints, CubatureSigmaPoints
+    The spherical simplex set (L + 2 points) and the cubature rule (2L points).
 SquareRootUKF
     Builds ``predict``/``update`` casadi.Functions from a process and a measurement model.
 run_filter
     Plain-Python multi-rate driver around a :class:`SquareRootUKF`.
 """
 
-from tetherocp.estimation.sigma import SigmaPoints, SigmaWeights
+from tetherocp.estimation.sigma import (
+    CubatureSigmaPoints,
+    SigmaPoints,
+    SigmaSet,
+    SigmaWeights,
+    SimplexSigmaPoints,
+)
 from tetherocp.estimation.srukf import SquareRootUKF
 from tetherocp.estimation.stepper import (
     FilterResult,
@@ -20,11 +28,14 @@ from tetherocp.estimation.stepper import (
 )
 
 __all__ = [
+    "CubatureSigmaPoints",
     "FilterResult",
     "FilterStepper",
     "NonFiniteFilterError",
     "SigmaPoints",
+    "SigmaSet",
     "SigmaWeights",
+    "SimplexSigmaPoints",
     "SquareRootUKF",
     "run_filter",
 ]

@@ -34,6 +34,10 @@ Design choices (see also the class docstring):
   is factored with a pivot floor (tiny diagonal jitter only where needed).
   All branches are guarded (floored square roots and divisors, identity rotations for
   failed pivots) so the untaken one is finite too.
+* Sigma points: the paper's scaled symmetric set by default; the spherical simplex and
+  the cubature sets are options (:mod:`tetherocp.estimation.sigma`). Each is a
+  :class:`~tetherocp.estimation.sigma.SigmaSet`: at most one central point, one common
+  weight for the others (one QR), the centre a rank-1 update, downdate or nothing.
 * Augmented noise (Eq. 22): points along noise directions a model does not take
   (measurement noise in predict, process noise in update) coincide with the central
   point; they are merged into the central weight instead of being evaluated.
@@ -58,19 +62,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import casadi as ca
-import numpy as np
 
 from tetherocp.codegen.forms import StructuredFunction, expand_exactly
 from tetherocp.codegen.lanes import lane_map
 from tetherocp.estimation.factorizations import (
     DEFAULT_RTOL,
     chol,
-    cholupdate,
     cholupdate_columns,
     kalman_gain,
-    tria,
 )
-from tetherocp.estimation.sigma import SigmaPoints, SigmaWeights
+from tetherocp.estimation.sigma import SigmaPoints, SigmaSet
 
 __all__ = ["SquareRootUKF"]
 
@@ -83,84 +84,25 @@ _FLAT_CODEGEN_LIMIT = 20_000
 
 
 # --------------------------------------------------------------------------- helpers
-def _center_weights(w: SigmaWeights, n_inactive: int) -> tuple[float, float, float]:
-    """Central weights after merging points that perturb only inactive noise dimensions.
-
-    In the augmented filter the points along a noise direction the model does not take
-    (the measurement noise in predict, the process noise in update) map exactly onto the
-    central point. Their ``2 n_inactive`` weights are merged into the centre, which gives
-    the same mean and covariance as evaluating those copies.
-
-    Returns
-    -------
-    (W0_mean, W0_cov, Wi) : tuple of float
-    """
-    extra = 2 * n_inactive * w.Wi
-    return w.W0_mean + extra, w.W0_cov + extra, w.Wi
-
-
-def _sigma_set(x, S, noise_factor, gamma: float):
+def _sigma_set(x, S, noise_factor, sset: SigmaSet):
     """Sigma points around ``[x; 0]`` with factor ``blockdiag(S, noise_factor)``.
 
     Returns
     -------
-    X : casadi.MX, shape (nx, 2 n_a + 1)
-        State part, columns ``[x, x + gamma S, x (nn times), x - gamma S, x (nn times)]``.
-    N : casadi.MX or None, shape (nn, 2 n_a + 1)
+    X : casadi.MX, shape (nx, sset.count)
+        State part, in the set's point order (for the scaled set ``[x, x + gamma S,
+        x (nn times), x - gamma S, x (nn times)]``).
+    N : casadi.MX or None, shape (nn, sset.count)
         Noise part (None if ``noise_factor`` is None).
     """
     nn = 0 if noise_factor is None else noise_factor.shape[0]
-    na = S.shape[0] + nn
     center = ca.vertcat(x, ca.MX.zeros(nn, 1))
     D = S if noise_factor is None else ca.diagcat(S, noise_factor)
-    C = ca.repmat(center, 1, na)
-    pts = ca.horzcat(center, C + gamma * D, C - gamma * D)
+    pts = sset.draw(center, D)
     if noise_factor is None:
         return pts, None
     nx = S.shape[0]
     return pts[:nx, :], pts[nx:, :]
-
-
-def _moments(Y, Wi: float):
-    """Weighted mean ``W0m Y_0 + Wi sum_{i>0} Y_i`` (Eqs. 26, 33) and the deviations.
-
-    Evaluated as ``Y_0 + t`` with ``t = Wi sum_{i>0} (Y_i - Y_0)`` (the weights sum to
-    one): the large negative W0m of alpha = 0.5 (-41.7 for L = 32) would otherwise
-    multiply the rounding of ``Y_0`` by ``|W0m|``. The central deviation is ``-t``
-    itself, which is what ``Y_0 - (Y_0 + t)`` is exactly; written so, it has no
-    cancellation, and CasADi's SX simplification (which rewrites ``a - (a + b)`` to
-    ``-b``) gives the expanded and the MX forms the same operations.
-
-    Returns
-    -------
-    mean : MX, shape (n, 1)
-    dY : MX, shape (n, N)
-        ``Y - mean``, column 0 being ``-t``.
-    """
-    y0 = Y[:, 0]
-    t = Wi * ca.sum2(Y[:, 1:] - ca.repmat(y0, 1, Y.shape[1] - 1))
-    mean = y0 + t
-    return mean, ca.horzcat(-t, Y[:, 1:] - ca.repmat(mean, 1, Y.shape[1] - 1))
-
-
-def _sqrt_cov(dY, W0c: float, Wi: float, sqrt_noise, rtol: float):
-    """Square-root covariance of deviations ``dY`` (Eqs. 28-29 / 34-35).
-
-    Returns
-    -------
-    S_sr : MX
-        ``Cholupdate(qr([sqrt(Wi) dY_1:, sqrt_noise]), dY_0, W0c)``.
-    ok : MX
-        Downdate flag (1 if ``W0c >= 0``).
-    S_qr : MX
-        The QR factor before the central update (the covariance without the centre).
-    """
-    cols = [np.sqrt(Wi) * dY[:, 1:]]
-    if sqrt_noise is not None:
-        cols.append(ca.tril(sqrt_noise))
-    S_qr = tria(ca.horzcat(*cols))
-    S_sr, ok = cholupdate(S_qr, dY[:, 0], W0c, rtol)
-    return S_sr, ok, S_qr
 
 
 def _split_shared(fun: ca.Function, shared: Sequence[int]) -> tuple[ca.Function, ca.Function]:
@@ -290,8 +232,7 @@ class _LazyGraph:
         return ca.Function(fname, syms, final, names_in, names_out)
 
 
-def _predict_moments(graph: _LazyGraph, Xp, sqrtQ, W0c: float, Wi: float, rtol: float,
-                     name: str):
+def _predict_moments(graph: _LazyGraph, Xp, sqrtQ, sset: SigmaSet, rtol: float, name: str):
     """Predicted mean and factor from propagated points (Eqs. 26, 28, 29 + fallback).
 
     Parameters
@@ -299,11 +240,11 @@ def _predict_moments(graph: _LazyGraph, Xp, sqrtQ, W0c: float, Wi: float, rtol: 
     graph : _LazyGraph
         Receives the fallback branch.
     Xp : MX, shape (nx, N)
-        Propagated sigma points, centre first.
+        Propagated sigma points, in the set's order.
     sqrtQ : MX or None
         Additive process-noise root (None in the augmented filter).
-    W0c, Wi : float
-        Central (merged) and non-central covariance weights.
+    sset : SigmaSet
+        The points' set (central weights merged).
     rtol : float
         Positive-definiteness margin.
     name : str
@@ -313,9 +254,10 @@ def _predict_moments(graph: _LazyGraph, Xp, sqrtQ, W0c: float, Wi: float, rtol: 
     -------
     x_pred : MX (nx, 1); S_pred : MX (nx, nx); ok : MX scalar
     """
-    xm, dX = _moments(Xp, Wi)
-    S_sr, ok_sr, S_qr = _sqrt_cov(dX, W0c, Wi, sqrtQ, rtol)
+    xm, dX = sset.mean(Xp)
+    S_sr, ok_sr, S_qr = sset.sqrt_cov(dX, sqrtQ, rtol)
     S_sr = ca.densify(S_sr)
+    W0c = sset.W0_cov
     if W0c >= 0:
         return xm, S_sr, ok_sr  # an update cannot fail
 
@@ -330,8 +272,8 @@ def _predict_moments(graph: _LazyGraph, Xp, sqrtQ, W0c: float, Wi: float, rtol: 
     return xm, S_pred, ok_sr
 
 
-def _update_moments(graph: _LazyGraph, x, S, Y, y, sqrtR, W0c: float, Wi: float, gamma: float,
-                    rtol: float, name: str):
+def _update_moments(graph: _LazyGraph, x, S, Y, y, sqrtR, sset: SigmaSet, rtol: float,
+                    name: str):
     """Measurement update from the redrawn points (Eqs. 33-39 + fallback).
 
     Parameters
@@ -343,13 +285,13 @@ def _update_moments(graph: _LazyGraph, x, S, Y, y, sqrtR, W0c: float, Wi: float,
     S : MX, shape (nx, nx)
         Lower-triangular predicted factor the points were drawn from.
     Y : MX, shape (ny, N)
-        Measurement sigma points, ordered ``[centre, +gamma S, +noise, -gamma S, -noise]``.
+        Measurement sigma points, in the set's order.
     y : MX, shape (ny, 1)
         Measurement.
     sqrtR : MX or None
         Additive measurement-noise root (None in the augmented filter).
-    W0c, Wi, gamma : float
-        Central (merged) and non-central covariance weights, spread.
+    sset : SigmaSet
+        The points' set (central weights merged).
     rtol : float
         Positive-definiteness margin.
     name : str
@@ -359,14 +301,12 @@ def _update_moments(graph: _LazyGraph, x, S, Y, y, sqrtR, W0c: float, Wi: float,
     -------
     x_new, S_new, ok, innovation, Sy : MX
     """
-    nx, npts = S.shape[0], Y.shape[1]
-    na = (npts - 1) // 2
-    yhat, dY = _moments(Y, Wi)
+    W0c = sset.W0_cov
+    yhat, dY = sset.mean(Y)
     nu = y - yhat
-    Sy_sr, oky, Sy_qr = _sqrt_cov(dY, W0c, Wi, sqrtR, rtol)
+    Sy_sr, oky, Sy_qr = sset.sqrt_cov(dY, sqrtR, rtol)
     Sy_sr, Sy_qr = ca.densify(Sy_sr), ca.densify(Sy_qr)
-    # Eq. 36 with the redrawn points: dX_0 = 0, dX_j = +-gamma S_j, dX = 0 along noise
-    Pxy = (Wi * gamma) * (S @ (dY[:, 1 : nx + 1] - dY[:, na + 1 : na + nx + 1]).T)
+    Pxy = sset.cross(S, dY)  # Eq. 36 with the redrawn points
 
     K, Z = kalman_gain(Pxy, Sy_sr)
     S_sr, okd = cholupdate_columns(S, Z.T, -1.0, rtol)  # Eq. 39, U = K Sy = Z^T
@@ -434,8 +374,10 @@ class SquareRootUKF:
     h : casadi.Function
         Measurement model. Additive: ``h(x[nx], p[np_h]) -> y[ny]`` with ``y + w``,
         ``w ~ N(0, R)``. Augmented: ``h(x[nx], w[nw], p[np_h]) -> y[ny]``.
-    sigma : SigmaPoints, optional
-        Sigma-point scheme (default ``SigmaPoints()``: alpha 0.5, beta 2, kappa 3 - L).
+    sigma : SigmaPoints, SimplexSigmaPoints or CubatureSigmaPoints, optional
+        Sigma-point scheme (default ``SigmaPoints()``: the scaled set of 2L + 1 points,
+        alpha 0.5, beta 2, kappa 3 - L); any object whose ``sigma_set(L, n)`` returns a
+        :class:`~tetherocp.estimation.sigma.SigmaSet` works.
     augmented : bool, default False
         Use the augmented state of Eq. 22, L = nx + nv + nw (weights and spread are those
         of L in both predict and update); otherwise L = nx and the noise is additive.
@@ -462,8 +404,10 @@ class SquareRootUKF:
         ``[nw,nw]`` (augmented).
     nx, ny, nv, nw, np_f, np_h, L : int
         Dimensions (``nv = nw = 0`` for additive noise).
-    weights : SigmaWeights
-        Weights for dimension ``L``.
+    weights : SigmaSet
+        The set of dimension ``L`` along all ``L`` coordinates (its weights, spread and
+        point count; predict and update merge the points along the noise they do not
+        take).
 
     Notes
     -----
@@ -481,7 +425,7 @@ class SquareRootUKF:
         self,
         f: ca.Function,
         h: ca.Function,
-        sigma: SigmaPoints | None = None,
+        sigma=None,
         augmented: bool = False,
         name: str = "ukf",
         expand: bool = True,
@@ -507,14 +451,7 @@ class SquareRootUKF:
         self.np_h = h.size1_in(n_in - 1)
         self.ny = h.size1_out(0)
         self.L = self.nx + self.nv + self.nw
-        self.weights = self.sigma.weights(self.L)
-        wc = self.weights.W_cov
-        wm = self.weights.W_mean
-        if not (np.all(wc[1:] == wc[1]) and wc[1] > 0 and np.all(wm[1:] == wc[1])):
-            raise ValueError("SquareRootUKF: the non-central mean and covariance weights must "
-                             "be equal and positive (one QR factors them)")
-        if abs(wm.sum() - 1.0) > 1e-12:
-            raise ValueError("SquareRootUKF: the mean weights must sum to one")
+        self.weights = self.sigma.sigma_set(self.L)
         self.predict = self._build_predict()
         self.update = self._build_update(h, self.name + "_update")
         self._update_cache: dict[tuple[int, ...], ca.Function] = {
@@ -589,7 +526,7 @@ class SquareRootUKF:
             F = graph.finish(fname, inputs, outputs, names_in, names_out, pieces=True)
         return StructuredFunction(flat, F)
 
-    def _at_points(self, fun: ca.Function, X, N, p, cse: bool):
+    def _at_points(self, fun: ca.Function, X, N, p, cse: bool, sset: SigmaSet):
         """``fun`` at every sigma point (Eqs. 25, 32), shared work done once.
 
         The points share the parameters ``p``; in the augmented filter the centre and the
@@ -611,6 +548,8 @@ class SquareRootUKF:
             Parameters.
         cse : bool
             Merge common subexpressions of ``fun`` first (simplification off: same values).
+        sset : SigmaSet
+            The points' set (which of them keep the centre's state).
 
         Returns
         -------
@@ -632,34 +571,42 @@ class SquareRootUKF:
         nn = 0 if N is None else N.shape[0]
         if nn == 0:
             return _mapped(body, inputs, shared, range(npts))
-        # the centre and the points along the noise directions share the centre's state
-        nx = X.shape[0]
-        na = nx + nn
-        centred = [0, *range(1 + nx, 1 + na), *range(1 + na + nx, 1 + 2 * na)]
-        state = [*range(1, 1 + nx), *range(1 + na, 1 + na + nx)]
+        # the centre and the points along the noise directions alone share the centre's
+        # state
+        centred = sset.state_free(X.shape[0])
+        state = [i for i in range(npts) if i not in centred]
         pre_c, body_c = _split_shared(body, [0, *shared])
-        x0 = X[:, 0]
+        x0 = X[:, centred[0]]
         Yc = _mapped(body_c, [x0, N, p, inputs[-1], pre_c(x0, p, inputs[-1])],
                      [0, *shared, ip + 2], centred)
         Ys = _mapped(body, inputs, shared, state)
-        # back to the points' order: [centre, +state, +noise, -state, -noise]
-        return ca.horzcat(Yc[:, 0], Ys[:, :nx], Yc[:, 1:1 + nn], Ys[:, nx:], Yc[:, 1 + nn:])
+        # back to the points' order, a block for each run of points from one part
+        blocks, i = [], 0
+        while i < npts:
+            part, index = (Yc, centred) if i in centred else (Ys, state)
+            j = i
+            while j + 1 < npts and (j + 1 in centred) == (i in centred):
+                j += 1
+            start = index.index(i)
+            blocks.append(part[:, start:start + j - i + 1])
+            i = j + 1
+        return ca.horzcat(*blocks)
 
     def _build_predict(self) -> ca.Function:
         nx, nq = self.nx, (self.nv if self.augmented else self.nx)
-        gamma = self.weights.gamma
-        _, W0c, Wi = _center_weights(self.weights, self.nw)
+        # the measurement noise is the last of the augmented coordinates (predict: [x; v])
+        sset = self.sigma.sigma_set(self.L, self.L - self.nw)
 
         def build(cse: bool):
             x, S = ca.MX.sym("x", nx), ca.MX.sym("S", nx, nx)
             p, sq = ca.MX.sym("p", self.np_f), ca.MX.sym("sqrtQ", nq, nq)
             # 1) sigma points: state part and, if augmented, process-noise part (Eqs. 22-24)
-            X, V = _sigma_set(x, ca.tril(S), ca.tril(sq) if self.augmented else None, gamma)
+            X, V = _sigma_set(x, ca.tril(S), ca.tril(sq) if self.augmented else None, sset)
             # 2) the process model at every point (Eq. 25)
-            Xn = self._at_points(self.f, X, V, p, cse)
+            Xn = self._at_points(self.f, X, V, p, cse, sset)
             # 3) moments of the propagated points (Eqs. 26, 28, 29)
             graph = _LazyGraph()
-            outs = _predict_moments(graph, Xn, None if self.augmented else sq, W0c, Wi,
+            outs = _predict_moments(graph, Xn, None if self.augmented else sq, sset,
                                     self.rtol, f"{self.name}_predict")
             return graph, [x, S, p, sq], list(outs)
 
@@ -669,8 +616,8 @@ class SquareRootUKF:
     def _build_update(self, h: ca.Function, fname: str) -> ca.Function:
         nx, ny = self.nx, h.size1_out(0)
         nr = self.nw if self.augmented else ny
-        gamma = self.weights.gamma
-        _, W0c, Wi = _center_weights(self.weights, self.nv)
+        # the process noise is ordered last (update: [x; w])
+        sset = self.sigma.sigma_set(self.L, self.L - self.nv)
 
         def build(cse: bool):
             x, S = ca.MX.sym("x_pred", nx), ca.MX.sym("S_pred", nx, nx)
@@ -678,13 +625,13 @@ class SquareRootUKF:
             sr = ca.MX.sym("sqrtR", nr, nr)
             # 1) redraw sigma points from the prediction (Eq. 31, redraw variant)
             Sl = ca.tril(S)
-            X, Wn = _sigma_set(x, Sl, ca.tril(sr) if self.augmented else None, gamma)
+            X, Wn = _sigma_set(x, Sl, ca.tril(sr) if self.augmented else None, sset)
             # 2) the measurement model at every point (Eq. 32)
-            Y = self._at_points(h, X, Wn, p, cse)
+            Y = self._at_points(h, X, Wn, p, cse, sset)
             # 3) moments, gain and factor update (Eqs. 33-39)
             graph = _LazyGraph()
-            outs = _update_moments(graph, x, Sl, Y, y, None if self.augmented else sr, W0c,
-                                   Wi, gamma, self.rtol, fname)
+            outs = _update_moments(graph, x, Sl, Y, y, None if self.augmented else sr, sset,
+                                   self.rtol, fname)
             return graph, [x, S, y, p, sr], list(outs)
 
         return self._finish(build, fname, ["x_pred", "S_pred", "y", "p", "sqrtR"],
