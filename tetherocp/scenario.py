@@ -43,6 +43,9 @@ experiment tracks or repeats a periodic orbit, the stored reference orbit::
     alpha = 0.5                 # unscented spread, and
     beta = 2.0                  # prior-knowledge weight (paper's values)
     kappa = …                   # optional; default 3 − L (L the filter's sigma dimension)
+    sigma_points = "scaled"     # the scaled set of alpha, beta, kappa (2L + 1 points), or
+                                # "simplex" (L + 2) or "cubature" (2L)
+    simplex_w0 = 0.0            # the simplex set's central weight, in [0, 1)
     process_noise_shape_angle = …   # optional: Q on the chain's shape (angles), apart
     process_noise_shape_rate = …    # from its common motion (default: the same Q)
     startup = "none"            # or "ensemble": an ensemble Kalman filter (Monte Carlo
@@ -128,6 +131,10 @@ def _words(*options) -> str:
 #: How the filter's Q enters (see :mod:`tetherocp.simulation.noise`).
 NOISE_MODELS = ("held", "held_closed_form", "density", "per_step")
 
+#: The filter's sigma-point sets (see :mod:`tetherocp.estimation.sigma`): the paper's
+#: scaled symmetric set, the spherical simplex and the cubature rule.
+SIGMA_SETS = ("scaled", "simplex", "cubature")
+
 
 @dataclass(frozen=True)
 class RunSettings(Table):
@@ -188,6 +195,9 @@ class FilterSettings(Table):
     alpha: float = setting(0.5, "a number in (0, 1]", lambda v: 0 < v <= 1)
     beta: float = setting(2.0, "a number >= 0", lambda v: v >= 0)
     kappa: float | None = setting(None, "a finite number (default 3 - L)")
+    sigma_points: str = setting("scaled", _words(*SIGMA_SETS), one_of(*SIGMA_SETS))
+    simplex_w0: float = setting(0.0, "a weight in [0, 1) (sigma_points = 'simplex')",
+                                lambda v: 0 <= v < 1)
     # Q on the chain's shape (the part of each block of angles or rates that is not the
     # chain's common motion); None: the same Q as its common motion.
     process_noise_shape_angle: float | None = setting(None, "a variance >= 0 (rad^2)",
@@ -279,8 +289,22 @@ def _check_together(problem: Problem, tables: dict, reference, source: str) -> N
             f"truth.initial = {initial!r} / control.mode = {mode!r}"
         )
     _check_cost(problem, tables["run"], tables["filter"], source)
+    _check_sigma_points(tables["filter"], source)
     if tables["control"].law == "nmpc":
         _check_nmpc(problem, tables, source)
+
+
+def _check_sigma_points(filt: FilterSettings, source: str) -> None:
+    """Refuse a parameter of one sigma-point set given for another (it would be ignored)."""
+    defaults = FilterSettings()
+    if filt.sigma_points != "scaled":
+        given = [k for k in ("alpha", "beta", "kappa") if getattr(filt, k) != getattr(defaults, k)]
+        if given:
+            raise ProblemError(f"{source}: [filter] {', '.join(given)} set the scaled sigma "
+                               f"points, not sigma_points = {filt.sigma_points!r}")
+    if filt.sigma_points != "simplex" and filt.simplex_w0 != defaults.simplex_w0:
+        raise ProblemError(f"{source}: [filter] simplex_w0 = {filt.simplex_w0!r} sets the "
+                           f"simplex set, not sigma_points = {filt.sigma_points!r}")
 
 
 #: Samples of the reference law checked against the current limits (per orbit), and the

@@ -30,10 +30,15 @@ from pathlib import Path
 import numpy as np
 
 from tetherocp.control import EnergyRateController, ReferenceEnergy
-from tetherocp.estimation import SigmaPoints, SquareRootUKF
+from tetherocp.estimation import (
+    CubatureSigmaPoints,
+    SigmaPoints,
+    SimplexSigmaPoints,
+    SquareRootUKF,
+)
 from tetherocp.models import TetherModel
 from tetherocp.problem import ProblemError
-from tetherocp.scenario import Scenario
+from tetherocp.scenario import FilterSettings, Scenario
 from tetherocp.simulation.initial import bow_state, offset_state, resample_state
 from tetherocp.simulation.noise import (
     filter_functions,
@@ -155,6 +160,25 @@ def noise_roots(scenario: Scenario, model: TetherModel, h: float) -> tuple[np.nd
     if model.kind == "flexible":
         r = np.concatenate([r, np.full(3, sensors.gps_std_m ** 2)])
     return sqrt_q, np.diag(np.sqrt(r))
+
+
+def sigma_scheme(filt: FilterSettings):
+    """The sigma-point scheme of a scenario's ``[filter]`` table.
+
+    Parameters
+    ----------
+    filt : FilterSettings
+        The table (``sigma_points`` and the chosen set's parameters).
+
+    Returns
+    -------
+    SigmaPoints, SimplexSigmaPoints or CubatureSigmaPoints
+    """
+    if filt.sigma_points == "simplex":
+        return SimplexSigmaPoints(w0=filt.simplex_w0)
+    if filt.sigma_points == "cubature":
+        return CubatureSigmaPoints()
+    return SigmaPoints(alpha=filt.alpha, beta=filt.beta, kappa=filt.kappa)
 
 
 def _initial_factor(scenario: Scenario, model: TetherModel) -> np.ndarray:
@@ -375,8 +399,7 @@ def build_experiment(scenario: Scenario, reference=None) -> Experiment:
                                     filt.initial_error, rng)
 
     f, hy, augmented = filter_functions(filter_model, h, filt.process_noise)
-    sigma = SigmaPoints(alpha=filt.alpha, beta=filt.beta, kappa=filt.kappa)
-    ukf = SquareRootUKF(f, hy, sigma=sigma, augmented=augmented,
+    ukf = SquareRootUKF(f, hy, sigma=sigma_scheme(filt), augmented=augmented,
                         name=f"{filter_model.kind}{filter_model.n}")
     sqrt_q, sqrt_r = noise_roots(scenario, filter_model, h)
 
