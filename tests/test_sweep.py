@@ -382,10 +382,12 @@ name = "long"
 scenario = "{FIG6}"
 backend = "vm"
 [axes]
-"run.orbits" = [0.2, 15.0, 15.5]
+"run.orbits" = [0.2, 40.0, 40.5]
 """, "long.toml")
     out = tmp_path / "long.h5"
-    # The short run ends first; then both workers are inside a 15-orbit run (seconds).
+    # The short run ends first; then both workers are inside a 40-orbit run (some 10 s:
+    # long enough that the interrupt still finds them when this process, starved by the
+    # other test worker's compiles, reads the progress late; 15 orbits once were not).
     proc = subprocess.Popen([str(exe), "sweep", str(path), "-o", str(out), "--workers", "2"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
