@@ -385,10 +385,11 @@ backend = "vm"
 "run.orbits" = [0.2, 40.0, 40.5]
 """, "long.toml")
     out = tmp_path / "long.h5"
-    # The short run ends first; then both workers are inside a 40-orbit run (some 10 s:
-    # long enough that the interrupt still finds them when this process, starved by the
-    # other test worker's compiles, reads the progress late; 15 orbits once were not).
-    proc = subprocess.Popen([str(exe), "sweep", str(path), "-o", str(out), "--workers", "2"],
+    # One worker takes the runs in their order: the short run ends first, then the
+    # interrupt finds the worker inside a 40-orbit run (some 5 s). With two workers the
+    # scheduler may start both long runs first; the short one then ends a moment after
+    # them, and the interrupt came too late twice in full runs of the suite.
+    proc = subprocess.Popen([str(exe), "sweep", str(path), "-o", str(out), "--workers", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     err: list[str] = []
@@ -399,9 +400,10 @@ backend = "vm"
         assert proc.poll() is None, "".join(err)
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGINT)
-    assert proc.wait(timeout=60) == 130
+    code = proc.wait(timeout=60)
     reader.join(timeout=10)
     text = "".join(err)
+    assert code == 130, text
     last = text.replace("\r", "\n").strip().splitlines()[-1]
     assert last.startswith("tetherocp sweep: interrupted; 1 of 3 runs kept"), text
     assert last.endswith("--resume")
