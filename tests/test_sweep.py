@@ -382,16 +382,16 @@ name = "long"
 scenario = "{FIG6}"
 backend = "vm"
 [axes]
-"run.orbits" = [0.2, 40.0, 40.5]
+"run.orbits" = [0.2, 15.0, 15.5]
 """, "long.toml")
     out = tmp_path / "long.h5"
-    # One worker takes the runs in their order: the short run ends first, then the
-    # interrupt finds the worker inside a 40-orbit run (some 5 s). With two workers the
-    # scheduler may start both long runs first; the short one then ends a moment after
-    # them, and the interrupt came too late twice in full runs of the suite.
-    proc = subprocess.Popen([str(exe), "sweep", str(path), "-o", str(out), "--workers", "1"],
+    # The short run ends first; then both workers are inside a 15-orbit run (seconds).
+    # The sweep starts with SIGINT at its default, as a terminal's foreground job does: a
+    # job started with `&` from a script (`make test &`) inherits it ignored.
+    proc = subprocess.Popen([str(exe), "sweep", str(path), "-o", str(out), "--workers", "2"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     err: list[str] = []
     reader = threading.Thread(target=lambda: err.extend(iter(lambda: proc.stderr.read(1), "")))
     reader.start()
