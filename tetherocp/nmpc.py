@@ -908,6 +908,10 @@ class NmpcController:
             s.inputs[0][:], s.inputs[1][0] = self.w, nu
             s()
             return s.outputs[0].copy()
+        return self._prediction(x, nu)
+
+    def _prediction(self, x: np.ndarray, nu: float) -> np.ndarray:
+        """The cold start: the model's prediction from ``x`` at ``nu`` under the guess law."""
         g = self._guess
         g.inputs[0][:], g.inputs[1][0] = x, nu
         g()
@@ -946,10 +950,7 @@ class NmpcController:
         if not np.all(np.isfinite(w)):
             # nothing to warm-start from: the prediction under the reference law
             self.restarts += 1
-            g = self._guess
-            g.inputs[0][:], g.inputs[1][0] = x, nu
-            g()
-            w = g.outputs[0].copy()
+            w = self._prediction(x, nu)
         self.w, self.nu_last = w, float(nu)
         return w
 
