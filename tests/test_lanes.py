@@ -1,9 +1,11 @@
-"""Maps run two points at a time in generated C (:mod:`tetherocp.codegen.lanes`).
+"""Maps run two or four points at a time in generated C (:mod:`tetherocp.codegen.lanes`).
 
-Oracles: the same library built without lanes (the scalar loop), which the two-lane form
-must equal bit for bit (same machine, same compiler, the same IEEE operations per lane), and
-CasADi's virtual machine evaluating the same map, to the per-step contract
-(:func:`tests.contract.assert_step_close`: another back end).
+Oracles: the same library built without lanes (the scalar loop), which the two-lane form of
+the portable build must equal bit for bit (same machine, same compiler, the same IEEE
+operations per lane), and CasADi's virtual machine evaluating the same map, to the
+per-step contract (:func:`tests.contract.assert_step_close`: another back end). The native
+build's four lanes (fused multiply-adds, libmvec) are held to the contract against both,
+and to the same bits from one call to the next.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import numpy as np
 import pytest
 
 from tests.contract import assert_same_bits, assert_step_close
-from tetherocp.codegen import compile_functions, find_compiler, lanes
+from tetherocp.codegen import Build, compile_functions, find_compiler, lanes, target
 from tetherocp.codegen.kernel import Kernel
 
 COMMAND = find_compiler()
@@ -63,15 +65,22 @@ def evaluate(f, args):
     return [np.asarray(o) for o in (Kernel(f)(*args) if f.n_out() > 1 else [Kernel(f)(*args)])]
 
 
+def native_or_skip() -> Build:
+    build = target.native_build(COMMAND)
+    if build is None:
+        pytest.skip("no native build on this machine (no -march=native or no AVX2)")
+    return build
+
+
 @pytest.mark.parametrize("n, shared", [(2, [1, 2]), (7, [1, 2]), (16, [2]), (9, [])])
 def test_two_lanes_equal_the_vm_and_the_scalar_loop(cache, n, shared, monkeypatch):
     point = point_step()
     g = graph(point, n, shared)
-    lib = compile_functions([g], name=f"lanes_{n}_{len(shared)}")
+    lib = compile_functions([g], name=f"lanes_{n}_{len(shared)}", build=Build.portable())
     assert "two per call of the lane kernel" in lib.source_path.read_text()
     assert lib.source_path.with_suffix(".cpp").is_file()
     monkeypatch.setattr(lanes, "cxx_available", lambda command: False)
-    scalar = compile_functions([g], name=f"scalar_{n}_{len(shared)}")
+    scalar = compile_functions([g], name=f"scalar_{n}_{len(shared)}", build=Build.portable())
     assert not scalar.source_path.with_suffix(".cpp").exists()
     for seed in range(5):
         args = inputs(point, n, shared, seed)
@@ -80,6 +89,41 @@ def test_two_lanes_equal_the_vm_and_the_scalar_loop(cache, n, shared, monkeypatc
                              want, strict=True):
             assert_same_bits(got, s, "lanes vs scalar loop")
             assert_step_close(got, w, "lanes vs VM")
+
+
+@pytest.mark.parametrize("n, shared", [(4, [1, 2]), (7, [1, 2]), (16, [2]), (9, [])])
+def test_four_native_lanes_agree_with_the_vm_and_repeat_their_bits(cache, n, shared,
+                                                                    monkeypatch):
+    build = native_or_skip()
+    point = point_step()
+    g = graph(point, n, shared)
+    lib = compile_functions([g], name=f"native_{n}_{len(shared)}", build=build)
+    text = lib.source_path.read_text()
+    assert "four per call of the lane kernel" in text
+    cpp = lib.source_path.with_suffix(".cpp").read_text()
+    for name in build.vector_math:  # every function the point uses comes from libmvec
+        assert target.mvec_symbol(name) in cpp
+    monkeypatch.setattr(lanes, "cxx_available", lambda command: False)
+    scalar = compile_functions([g], name=f"native_scalar_{n}_{len(shared)}", build=build)
+    for seed in range(5):
+        args = inputs(point, n, shared, seed)
+        want = evaluate(g, args)
+        first = evaluate(lib[g.name()], args)
+        for got, again, s, w in zip(first, evaluate(lib[g.name()], args),
+                                    evaluate(scalar[g.name()], args), want, strict=True):
+            assert_same_bits(got, again, "native lanes, called twice")
+            assert_step_close(got, s, "native lanes vs the native scalar loop")
+            assert_step_close(got, w, "native lanes vs VM")
+
+
+def test_lane_header_takes_the_named_functions_from_libmvec():
+    two = lanes.lane_header(2)
+    assert "vector_size(16)" in two and "_ZGV" not in two
+    four = lanes.lane_header(4, ("sin", "atan2"))
+    assert "vector_size(32)" in four
+    assert "TETHEROCP_VECTOR(sin, _ZGVdN4v_sin)" in four
+    assert "TETHEROCP_VECTOR2(atan2, _ZGVdN4vv_atan2)" in four
+    assert "TETHEROCP_LANEWISE(cos)" in four and "::F(a.v[3])" in four
 
 
 def test_point_function_with_fabs_keeps_the_scalar_loop(cache):
@@ -110,7 +154,7 @@ def test_maps_of_two_point_functions_of_one_name_stay_apart(cache):
     assert lanes.lane_map(a, 4, [1]).name() != lanes.lane_map(other, 4, [1]).name()
     ga, go = graph(a, 4, [1, 2]), graph(other, 4, [1, 2])
     go = ca.Function("g_other", go.mx_in(), go.call(go.mx_in()))
-    lib = compile_functions([ga, go], name="lanes_two")
+    lib = compile_functions([ga, go], name="lanes_two", build=Build.portable())
     assert lib.source_path.read_text().count("two per call of the lane kernel") == 2
     for f, point in ((ga, a), (go, other)):
         args = inputs(point, 4, [1, 2])

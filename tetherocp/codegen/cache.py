@@ -90,7 +90,7 @@ def cache_dir() -> Path:
 
 
 def entry_key(source: str, command: Sequence[str], flags: Sequence[str], version: str,
-              lanes_source: str = "") -> str:
+              lanes_source: str = "", build: Sequence[str] = ()) -> str:
     """The cache key of a library: sha256 over everything its bytes depend on.
 
     Parameters
@@ -105,6 +105,10 @@ def entry_key(source: str, command: Sequence[str], flags: Sequence[str], version
         The compiler's version line (:func:`~tetherocp.codegen.compiler.compiler_version`).
     lanes_source : str, optional
         The C++ of the lane kernels, when the library has any.
+    build : sequence of str, optional
+        What the build adds (:meth:`~tetherocp.codegen.target.Build.key_fields`): its kind,
+        lanes, libmvec functions, the resolved ``-march=native`` and the machine, so that
+        a cache is never shared across processors.
 
     Returns
     -------
@@ -121,6 +125,7 @@ def entry_key(source: str, command: Sequence[str], flags: Sequence[str], version
         f"compiler-version={version}",
         source,
         "lanes=" + lanes_source,
+        *build,
     ]
     for field in fields:
         data = field.encode()
@@ -203,7 +208,7 @@ def _locked(lock_path: Path):
 
 
 def _build(command: Sequence[str], flags: Sequence[str], files: Mapping[str, str],
-           directory: Path, stem: str) -> float:
+           directory: Path, stem: str, libraries: Sequence[str]) -> float:
     """Build entry ``stem`` from ``files`` (suffix to text); return the compiler's seconds.
 
     Everything is produced in a private temporary directory and moved into place with
@@ -221,7 +226,7 @@ def _build(command: Sequence[str], flags: Sequence[str], files: Mapping[str, str
         for suffix, text in files.items():
             _write_private(work / f"{stem}{suffix}", text.encode())
         seconds = build_library(command, flags, [f"{stem}{suffix}" for suffix in files], so_name,
-                                work, directory / so_name)
+                                work, directory / so_name, libraries)
         so_tmp = work / so_name
         os.chmod(so_tmp, 0o600)
         digest = _sha256_file(so_tmp)
@@ -253,7 +258,8 @@ def _building_text(what: str, files: Mapping[str, str], directory: Path) -> str:
 
 
 def fetch(directory: Path, stem: str, command: Sequence[str], flags: Sequence[str],
-          files: Mapping[str, str], what: str) -> tuple[bytes, float | None]:
+          files: Mapping[str, str], what: str,
+          libraries: Sequence[str] = ()) -> tuple[bytes, float | None]:
     """The verified bytes of entry ``stem``, built first when it is missing or untrusted.
 
     Parameters
@@ -271,6 +277,8 @@ def fetch(directory: Path, stem: str, command: Sequence[str], flags: Sequence[st
         kept beside the library.
     what : str
         What is being compiled, for the progress line (``"3 kernels"``).
+    libraries : sequence of str, optional
+        Libraries to link besides libm (``-lmvec``; part of the key through the build).
 
     Returns
     -------
@@ -306,7 +314,7 @@ def fetch(directory: Path, stem: str, command: Sequence[str], flags: Sequence[st
             for stale in (sidecar, so_path):
                 _drop(stale)
             with progress.task(_building_text(what, files, directory), delay=0.0):
-                seconds = _build(command, flags, files, directory, stem)
+                seconds = _build(command, flags, files, directory, stem, libraries)
             data = _verified(so_path, sidecar)
             if data is None:
                 raise CacheError(f"cache entry {so_path} changed right after it was built")

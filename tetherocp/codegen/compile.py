@@ -17,6 +17,7 @@ Function's name. Only the Functions' API is exported from the shared object
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import re
 import warnings
@@ -25,16 +26,18 @@ from pathlib import Path
 
 import casadi as ca
 
-from tetherocp.codegen import cache, lanes
+from tetherocp.codegen import cache, lanes, target
 from tetherocp.codegen.compiler import (
     VISIBILITY_FLAGS,
     CodegenError,
+    CompilerError,
     CompilerUnavailable,
     compiler_version,
     find_compiler,
     no_compiler_reason,
 )
 from tetherocp.codegen.forms import codegen_form
+from tetherocp.codegen.target import Build
 
 __all__ = [
     "DEFAULT_BACKEND",
@@ -133,6 +136,8 @@ class CompiledLibrary(Mapping[str, ca.Function]):
         Whether the library was loaded from the cache.
     functions : dict of str to casadi.Function
         The loaded Functions by name.
+    build : tetherocp.codegen.target.Build
+        How it was built.
 
     Attributes
     ----------
@@ -148,6 +153,8 @@ class CompiledLibrary(Mapping[str, ca.Function]):
         Wall time of the compiler run; 0.0 when loaded from the cache.
     from_cache : bool
         True when an existing, verified library was loaded without compiling.
+    build : tetherocp.codegen.target.Build
+        How it was built (native or portable, lanes, libmvec).
     """
 
     def __init__(
@@ -159,6 +166,7 @@ class CompiledLibrary(Mapping[str, ca.Function]):
         build_seconds: float,
         from_cache: bool,
         functions: dict[str, ca.Function],
+        build: Build,
     ):
         self.name = name
         self.path = path
@@ -167,6 +175,7 @@ class CompiledLibrary(Mapping[str, ca.Function]):
         self.build_seconds = build_seconds
         self.from_cache = from_cache
         self._functions = functions
+        self.build = build
 
     def __getitem__(self, fname: str) -> ca.Function:
         try:
@@ -212,7 +221,8 @@ def _generate_source(functions: Sequence[ca.Function], name: str) -> str:
 def compile_functions(
     functions: Sequence[ca.Function],
     name: str,
-    flags: Sequence[str] = ("-O3",),
+    flags: Sequence[str] | None = None,
+    build: Build | None = None,
 ) -> CompiledLibrary:
     """Generate C for ``functions``, build (or reuse) a cached shared library, load it.
 
@@ -223,10 +233,14 @@ def compile_functions(
         Functions they call are generated along with them.
     name : str
         Library name (a C identifier): file prefix and prefix of internal C symbols.
-    flags : sequence of str
-        Compiler flags besides ``-fPIC -shared`` (e.g. ``("-O3",)``, ``("-O1", "-g")``).
-        ``-march=native`` is allowed; the compiler version is in the cache key but the
-        CPU is not, so do not share such a cache between machines.
+    flags : sequence of str, optional
+        Compiler flags besides ``-fPIC -shared`` (e.g. ``("-O1", "-g")``), for a build of
+        two lanes and scalar libm; a flag with ``native`` in it puts the resolved target
+        in the cache key. Default: the flags of ``build``.
+    build : tetherocp.codegen.target.Build, optional
+        How to build (:mod:`tetherocp.codegen.target`). Default: ``$TETHEROCP_BUILD``,
+        native when unset. A native build that the compiler rejects is made again
+        portable, with one warning per process.
 
     Returns
     -------
@@ -268,7 +282,6 @@ def compile_functions(
         if fname in names:
             raise ValueError(f"two Functions are named {fname!r}; names must be unique in a library")
         names.append(fname)
-    flags = tuple(str(flag) for flag in flags)
 
     command = find_compiler()
     if command is None:
@@ -276,19 +289,45 @@ def compile_functions(
             f"no C compiler found ({no_compiler_reason()}); install gcc or clang, set $CC, "
             f"or use backend='vm'"
         )
+    if build is None:
+        build = target.default_build(command) if flags is None else _build_with(flags, command)
     source = _generate_source(functions, name)
+    try:
+        return _compile_source(source, functions, names, name, command, build)
+    except CompilerError as err:
+        if build.kind is not target.BuildKind.NATIVE:
+            raise
+        target.native_build_failed(command, str(err).splitlines()[0])
+        return _compile_source(source, functions, names, name, command, target.Build.portable())
+
+
+def _build_with(flags: Sequence[str], command: Sequence[str]) -> Build:
+    """The build of explicit ``flags``: two lanes, scalar libm, and the resolved target in
+    the key when a flag asks for this processor (``-march=native``, ``-mcpu=native``)."""
+    build = target.Build.portable(flags)
+    if any("native" in flag for flag in build.flags):
+        build = dataclasses.replace(build, target=target.native_target(tuple(command)) or "?")
+    return build
+
+
+def _compile_source(source: str, functions: Sequence[ca.Function], names: Sequence[str],
+                    name: str, command: Sequence[str], build: Build) -> CompiledLibrary:
+    """Build (or fetch) and load the library of ``source`` under ``build``."""
+    flags = build.flags
     source, lanes_source = lanes.rewrite(source, [codegen_form(f) for f in functions], name,
-                                         command)
+                                         command, build.lanes, build.vector_math)
     # only when the source marks its API with the macro, else nothing would be exported
     if "CASADI_SYMBOL_EXPORT" in source:
         flags = (*flags, *VISIBILITY_FLAGS)
-    key = cache.entry_key(source, command, flags, compiler_version(command), lanes_source)
+    libraries = build.link_flags if lanes_source else ()
+    key = cache.entry_key(source, command, flags, compiler_version(command), lanes_source,
+                          [*build.key_fields(), *libraries])
     directory = cache.cache_dir()
     stem = f"{name}-{key[:16]}"
     files = {".c": source, ".cpp": lanes_source} if lanes_source else {".c": source}
     k = len(functions)
     data, build_seconds = cache.fetch(directory, stem, command, flags, files,
-                                      f"{k} kernel{'s' if k != 1 else ''}")
+                                      f"{k} kernel{'s' if k != 1 else ''}", libraries)
     return CompiledLibrary(
         name=name,
         path=directory / f"{stem}.so",
@@ -297,18 +336,19 @@ def compile_functions(
         build_seconds=0.0 if build_seconds is None else build_seconds,
         from_cache=build_seconds is None,
         functions=cache.load(directory, f"{stem}.so", data, names),
+        build=build,
     )
 
 
-def compiled(f: ca.Function, flags: Sequence[str] = ("-O3",)) -> ca.Function:
+def compiled(f: ca.Function, flags: Sequence[str] | None = None) -> ca.Function:
     """Compiled version of one Function (a library named after it).
 
     Parameters
     ----------
     f : casadi.Function
         Function to compile.
-    flags : sequence of str
-        Compiler flags, as in :func:`compile_functions`.
+    flags : sequence of str, optional
+        Compiler flags, as in :func:`compile_functions` (default: the build's).
 
     Returns
     -------
@@ -322,7 +362,7 @@ def select(
     functions: Mapping[str, ca.Function],
     backend: str | Backend = DEFAULT_BACKEND,
     name: str = "kernels",
-    flags: Sequence[str] = ("-O3",),
+    flags: Sequence[str] | None = None,
 ) -> dict[str, ca.Function]:
     """The Functions to run for a back end: compiled for ``"c"``, the originals for ``"vm"``.
 
@@ -335,8 +375,8 @@ def select(
         with a warning, when there is no compiler).
     name : str
         Library name when compiling.
-    flags : sequence of str
-        Compiler flags when compiling.
+    flags : sequence of str, optional
+        Compiler flags when compiling (default: the build's, :mod:`.target`).
 
     Returns
     -------

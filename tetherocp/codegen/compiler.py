@@ -169,7 +169,8 @@ def compiler_version(argv: Sequence[str]) -> str:
 
 
 def build_library(command: Sequence[str], flags: Sequence[str], sources: Sequence[str],
-                  so_name: str, work: Path, destination: Path) -> float:
+                  so_name: str, work: Path, destination: Path,
+                  libraries: Sequence[str] = ()) -> float:
     """Run the C compiler on ``sources`` inside ``work``, producing ``work/so_name``.
 
     Parameters
@@ -189,6 +190,8 @@ def build_library(command: Sequence[str], flags: Sequence[str], sources: Sequenc
         temporary files there too.
     destination : pathlib.Path
         Where the library is going, named in the error when the compiler cannot write it.
+    libraries : sequence of str, optional
+        Libraries to link besides libm (e.g. ``-lmvec``), after the sources.
 
     Returns
     -------
@@ -208,7 +211,7 @@ def build_library(command: Sequence[str], flags: Sequence[str], sources: Sequenc
     # symbol) depends on the temporary directory's random name.
     has_cxx = any(source.endswith(".cpp") for source in sources)
     cmd = [*command, *flags, *_FIXED_FLAGS, *(_LANES_FLAGS if has_cxx else ()),
-           "-o", so_name, *sources, "-lm"]
+           "-o", so_name, *sources, *libraries, "-lm"]
     # The compiler's own temporary files go into ``work`` too: then a full disk while
     # building is always the cache's, and a full /tmp does not stop a build.
     env = {**os.environ, "TMPDIR": str(work)}

@@ -1,21 +1,25 @@
-"""Maps over points, run two points at a time in the lanes of a vector register.
+"""Maps over points, run two or four points at a time in the lanes of a vector register.
 
 The SR-UKF evaluates its model at every sigma point: the same instructions on different
 data. In the generated C a ``Function.map`` is a loop of scalar calls, which the
-compilers do not vectorise. This module gives such maps a two-lane form:
+compilers do not vectorise. This module gives such maps a vector form:
 
 * :func:`lane_map` is the map to build graphs with (a ``serial`` map under a name that
   marks it, so the VM and every other use see an ordinary map);
 * :func:`rewrite` (called by :func:`tetherocp.codegen.compile_functions`) finds the marked
   maps of the Functions being compiled, generates their point Function once more as C++
-  with ``casadi_real`` a two-lane vector type, and replaces each map's loop in the C
-  source by one that packs two points into the lanes, calls that kernel and unpacks.
+  with ``casadi_real`` a vector type of two or four doubles (:func:`lane_header`), and
+  replaces each map's loop in the C source by one that packs points into the lanes, calls
+  that kernel and unpacks.
 
-Each lane performs the point Function's operations in the same order; elementary
-arithmetic on a vector register is IEEE arithmetic per lane, and every libm function is
-called lane by lane, so the results equal the scalar loop's bit for bit (tested). No
-``-march`` is needed: two doubles are what the x86-64 baseline (SSE2) and AArch64 (NEON)
-registers hold. Without a C++ compiler the maps stay scalar loops.
+Each lane performs the point Function's operations in the same order. With two lanes (the
+portable build, :mod:`.target`) elementary arithmetic on a vector register is IEEE
+arithmetic per lane and every libm function is called lane by lane, so the results equal
+the scalar loop's bit for bit (tested); two doubles are what the x86-64 baseline (SSE2)
+and AArch64 (NEON) registers hold. With four lanes (the native build: AVX2) the compiler
+may fuse multiply-adds and sin, cos, exp, ... may come from libmvec four at a time, so
+the results agree with the scalar loop within the numerical contract instead. Without a
+C++ compiler the maps stay scalar loops.
 """
 
 from __future__ import annotations
@@ -29,19 +33,20 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-__all__ = ["LANE_HEADER", "PREFIX", "cxx_available", "lane_map", "rewrite"]
+__all__ = ["LANE_HEADER", "PREFIX", "cxx_available", "lane_header", "lane_map", "rewrite"]
 
-#: Name prefix of the maps :func:`rewrite` gives two lanes.
+#: Name prefix of the maps :func:`rewrite` gives vector lanes.
 PREFIX = "lanes"
 
-#: The C++ lane type and the operations CasADi's generated point code uses on it.
-LANE_HEADER = r"""
+#: The C++ lane type and the operations CasADi's generated point code uses on it; the
+#: vector width and the functions from libmvec are filled in by :func:`lane_header`.
+_HEADER_TEMPLATE = r"""
 #include <math.h>
-typedef double tetherocp_lane_vec __attribute__((vector_size(16)));
+typedef double tetherocp_lane_vec __attribute__((vector_size(@BYTES@)));
 struct tetherocp_lane {
   tetherocp_lane_vec v;
   tetherocp_lane() = default;
-  constexpr tetherocp_lane(double x) : v{x, x} {}
+  constexpr tetherocp_lane(double x) : v{@SPLAT@} {}
   constexpr tetherocp_lane(tetherocp_lane_vec x) : v(x) {}
 };
 typedef tetherocp_lane TL;
@@ -56,20 +61,59 @@ static inline TL& operator-=(TL& a, TL b) { a.v -= b.v; return a; }
 static inline TL& operator*=(TL& a, TL b) { a.v *= b.v; return a; }
 static inline TL& operator/=(TL& a, TL b) { a.v /= b.v; return a; }
 #define TETHEROCP_LANEWISE(F) \
-  static inline TL F(TL a) { return tetherocp_lane_vec{::F(a.v[0]), ::F(a.v[1])}; }
-TETHEROCP_LANEWISE(sin) TETHEROCP_LANEWISE(cos) TETHEROCP_LANEWISE(tan)
-TETHEROCP_LANEWISE(asin) TETHEROCP_LANEWISE(acos) TETHEROCP_LANEWISE(atan)
-TETHEROCP_LANEWISE(sinh) TETHEROCP_LANEWISE(cosh) TETHEROCP_LANEWISE(tanh)
-TETHEROCP_LANEWISE(exp) TETHEROCP_LANEWISE(log) TETHEROCP_LANEWISE(sqrt)
-TETHEROCP_LANEWISE(floor) TETHEROCP_LANEWISE(ceil)
-static inline TL atan2(TL a, TL b) {
-  return tetherocp_lane_vec{::atan2(a.v[0], b.v[0]), ::atan2(a.v[1], b.v[1])};
-}
-static inline TL pow(TL a, TL b) {
-  return tetherocp_lane_vec{::pow(a.v[0], b.v[0]), ::pow(a.v[1], b.v[1])};
-}
+  static inline TL F(TL a) { return tetherocp_lane_vec{@UNARY@}; }
+#define TETHEROCP_LANEWISE2(F) \
+  static inline TL F(TL a, TL b) { return tetherocp_lane_vec{@BINARY@}; }
+#define TETHEROCP_VECTOR(F, S) extern "C" tetherocp_lane_vec S(tetherocp_lane_vec); \
+  static inline TL F(TL a) { return S(a.v); }
+#define TETHEROCP_VECTOR2(F, S) \
+  extern "C" tetherocp_lane_vec S(tetherocp_lane_vec, tetherocp_lane_vec); \
+  static inline TL F(TL a, TL b) { return S(a.v, b.v); }
+@FUNCTIONS@
 #define casadi_real tetherocp_lane
 """
+
+#: The libm functions of the point code, each lane by lane unless taken from libmvec.
+_UNARY = ("sin", "cos", "tan", "asin", "acos", "atan", "sinh", "cosh", "tanh", "exp", "log",
+          "sqrt", "floor", "ceil")
+_BINARY = ("atan2", "pow")
+
+
+def lane_header(lanes: int = 2, vector_math: Sequence[str] = ()) -> str:
+    """The C++ lane type of ``lanes`` doubles and its operations.
+
+    Parameters
+    ----------
+    lanes : {2, 4}
+        Doubles per vector: 2 (16 bytes: SSE2, NEON) or 4 (32 bytes: AVX2).
+    vector_math : sequence of str
+        Functions evaluated by libmvec's AVX2 variants, four lanes in one call
+        (:func:`tetherocp.codegen.target.mvec_symbol`); the others lane by lane.
+
+    Returns
+    -------
+    str
+        C++ declarations; ``casadi_real`` is defined as the lane type.
+    """
+    from tetherocp.codegen.target import mvec_symbol  # the target knows libmvec's names
+
+    lines = []
+    for name in (*_UNARY, *_BINARY):
+        two = "2" if name in _BINARY else ""
+        if name in vector_math:
+            lines.append(f"TETHEROCP_VECTOR{two}({name}, {mvec_symbol(name)})")
+        else:
+            lines.append(f"TETHEROCP_LANEWISE{two}({name})")
+    lane = range(int(lanes))
+    return (_HEADER_TEMPLATE.replace("@BYTES@", str(8 * int(lanes)))
+            .replace("@SPLAT@", ", ".join("x" for _ in lane))
+            .replace("@UNARY@", ", ".join(f"::F(a.v[{k}])" for k in lane))
+            .replace("@BINARY@", ", ".join(f"::F(a.v[{k}], b.v[{k}])" for k in lane))
+            .replace("@FUNCTIONS@", "\n".join(lines)))
+
+
+#: The two-lane header (the portable build's).
+LANE_HEADER = lane_header()
 
 #: SX operations the lane type provides: a point Function with any other (a comparison,
 #: a conditional, fmin/fmax, or fabs, which CasADi writes as a conditional) keeps its
@@ -91,7 +135,7 @@ class _LaneMap:
 
 
 def lane_map(point: ca.Function, n: int, shared: Sequence[int]) -> ca.Function:
-    """``point.map(..., "serial", n, shared, [])``, marked for two lanes in generated C.
+    """``point.map(..., "serial", n, shared, [])``, marked for vector lanes in generated C.
 
     Parameters
     ----------
@@ -118,7 +162,7 @@ _MARKER = re.compile(rf"^/\* {PREFIX}\d+_\w+_[0-9a-f]{{10}}:", re.MULTILINE)
 
 
 def _marked_maps(functions: Sequence[ca.Function]) -> list[_LaneMap]:
-    """The marked maps called by ``functions`` that two lanes can run, by name."""
+    """The marked maps called by ``functions`` that lanes can run, by name."""
     found: dict[str, _LaneMap] = {}
     for f in functions:
         for g in [f, *f.find_functions()]:
@@ -159,21 +203,23 @@ def _kernel_source(point: ca.Function, kernel: str) -> str:
     return code + "\n#undef CASADI_PREFIX\n"
 
 
-def _driver(m: _LaneMap, kernel: str) -> str:
-    """C body of the map ``m``: points in pairs through ``kernel`` (the last one twice when
-    ``n`` is odd, only its first lane kept)."""
+def _driver(m: _LaneMap, kernel: str, width: int) -> str:
+    """C body of the map ``m``: points ``width`` at a time through ``kernel`` (the last one
+    repeated when ``width`` does not divide ``n``, only its first lanes kept)."""
     p = m.point
     nnz_in = [p.nnz_in(i) for i in range(p.n_in())]
     nnz_out = [p.nnz_out(i) for i in range(p.n_out())]
     off_in = [sum(nnz_in[:i]) for i in range(len(nnz_in))]
     off_out = [sum(nnz_out[:i]) for i in range(len(nnz_out))]
+    w, align = int(width), 8 * int(width)
+    words = {2: "two", 4: "four"}.get(w, str(w))
     lines = [
-        f"  /* {m.n} points, two per call of the lane kernel {kernel} */",
+        f"  /* {m.n} points, {words} per call of the lane kernel {kernel} */",
         f"  extern int {kernel}(const casadi_real** arg, casadi_real** res, casadi_int* iw, "
         "casadi_real* w, int mem);",
-        f"  casadi_real lin[{2 * max(1, sum(nnz_in))}] __attribute__((aligned(16)));",
-        f"  casadi_real lout[{2 * max(1, sum(nnz_out))}] __attribute__((aligned(16)));",
-        f"  casadi_real lw[{2 * max(1, p.sz_w())}] __attribute__((aligned(16)));",
+        f"  casadi_real lin[{w * max(1, sum(nnz_in))}] __attribute__((aligned({align})));",
+        f"  casadi_real lout[{w * max(1, sum(nnz_out))}] __attribute__((aligned({align})));",
+        f"  casadi_real lw[{w * max(1, p.sz_w())}] __attribute__((aligned({align})));",
         f"  casadi_int liw[{max(1, p.sz_iw())}];",
         f"  const casadi_real* larg[{max(1, p.sz_arg())}];",
         f"  casadi_real* lres[{max(1, p.sz_res())}];",
@@ -181,29 +227,28 @@ def _driver(m: _LaneMap, kernel: str) -> str:
         "  const casadi_real* src;",
     ]
     for i, off in enumerate(off_in):
-        lines.append(f"  larg[{i}] = lin + {2 * off};")
+        lines.append(f"  larg[{i}] = lin + {w * off};")
     for o, off in enumerate(off_out):
-        lines.append(f"  lres[{o}] = lout + {2 * off};")
-    for i in m.shared:  # the same in both lanes and for every pair
+        lines.append(f"  lres[{o}] = lout + {w * off};")
+    for i in m.shared:  # the same in every lane and for every group of points
         lines += [f"  src = arg[{i}];",
-                  f"  for (k = 0; k < {nnz_in[i]}; ++k) "
-                  f"lin[{2 * off_in[i]} + 2 * k] = lin[{2 * off_in[i]} + 2 * k + 1] = "
-                  "src ? src[k] : 0;"]
-    lines += [f"  for (j = 0; j < {m.n}; j += 2) {{",
-              "    for (l = 0; l < 2; ++l) {",
+                  f"  for (k = 0; k < {nnz_in[i]}; ++k) for (l = 0; l < {w}; ++l) "
+                  f"lin[{w * off_in[i]} + {w} * k + l] = src ? src[k] : 0;"]
+    lines += [f"  for (j = 0; j < {m.n}; j += {w}) {{",
+              f"    for (l = 0; l < {w}; ++l) {{",
               f"      jj = j + l < {m.n} ? j + l : {m.n - 1};"]
     for i in range(p.n_in()):
         if i in m.shared:
             continue
         lines += [f"      src = arg[{i}] ? arg[{i}] + {nnz_in[i]} * jj : 0;",
                   f"      for (k = 0; k < {nnz_in[i]}; ++k) "
-                  f"lin[{2 * off_in[i]} + 2 * k + l] = src ? src[k] : 0;"]
+                  f"lin[{w * off_in[i]} + {w} * k + l] = src ? src[k] : 0;"]
     lines += ["    }",
               f"    if ({kernel}(larg, lres, liw, lw, 0)) return 1;",
-              f"    for (l = 0; l < 2 && j + l < {m.n}; ++l) {{"]
+              f"    for (l = 0; l < {w} && j + l < {m.n}; ++l) {{"]
     for o in range(p.n_out()):
         lines.append(f"      if (res[{o}]) for (k = 0; k < {nnz_out[o]}; ++k) "
-                     f"res[{o}][{nnz_out[o]} * (j + l) + k] = lout[{2 * off_out[o]} + 2 * k + l];")
+                     f"res[{o}][{nnz_out[o]} * (j + l) + k] = lout[{w * off_out[o]} + {w} * k + l];")
     lines += ["    }", "  }", "  return 0;"]
     return "\n".join(lines)
 
@@ -238,8 +283,9 @@ def cxx_available(command: tuple[str, ...]) -> bool:
 
 
 def rewrite(source: str, functions: Sequence[ca.Function], library: str,
-            command: Sequence[str]) -> tuple[str, str]:
-    """Give the marked maps of ``functions`` two lanes in ``source``.
+            command: Sequence[str], width: int = 2,
+            vector_math: Sequence[str] = ()) -> tuple[str, str]:
+    """Give the marked maps of ``functions`` vector lanes in ``source``.
 
     Parameters
     ----------
@@ -251,6 +297,11 @@ def rewrite(source: str, functions: Sequence[ca.Function], library: str,
         Library name: prefixes the lane kernels' symbols.
     command : sequence of str
         The C compiler: without C++ support the source stays as it is.
+    width : {2, 4}
+        Points per lane-kernel call (the build's
+        :attr:`~tetherocp.codegen.target.Build.lanes`).
+    vector_math : sequence of str
+        Functions the lane kernels take from libmvec (4 lanes only).
 
     Returns
     -------
@@ -269,11 +320,11 @@ def rewrite(source: str, functions: Sequence[ca.Function], library: str,
         if not ops <= _LANE_OPS:
             continue
         kernel = f"{library}_lane{len(kernels)}"
-        new = _replace_body(source, m.name, _driver(m, kernel))
+        new = _replace_body(source, m.name, _driver(m, kernel, width))
         if new is None:
             continue
         source = new
         kernels.append(_kernel_source(p, kernel))
     if not kernels:
         return source, ""
-    return source, LANE_HEADER + "".join(kernels)
+    return source, lane_header(width, vector_math) + "".join(kernels)
