@@ -8,7 +8,7 @@
 * both commands also run from ``--old REV`` (a git revision, checked out in a temporary
   worktree) when given, so that a change is measured against the code before it in one run;
 * the flexible n = 8 SR-UKF predict, compiled, additive and augmented (the default "held"
-  noise), with the default flags and with ``-march=native -ffp-contract=off``;
+  noise), in the portable and in the native build (:mod:`tetherocp.codegen.target`);
 * the 100-seed dumbbell Monte Carlo on one and on two Dask workers.
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_run_paths.py [--quick] [--old REV]
@@ -93,22 +93,28 @@ def filterpy_per_orbit(orbits: float) -> float:
 
 
 def predict_times(repeat: int) -> list[tuple[str, float, bool]]:
-    """Per-call time of the n = 8 predict, compiled with each set of flags (s), and whether
-    its numbers equal those of the default flags bit for bit."""
-    from tetherocp.codegen import compiled
+    """Per-call time of the n = 8 predict in each build (s), and whether its numbers equal
+    the portable build's bit for bit (they need not: the contract holds them within
+    round-off, checked in the test suite)."""
+    from tetherocp.codegen import Build, compile_functions, find_compiler
     from tetherocp.codegen.kernel import Kernel
+    from tetherocp.codegen.target import native_build
     from tetherocp.scenario import load_scenario
     from tetherocp.simulation import build_experiment
 
+    builds = {"portable": Build.portable(), "native": native_build(find_compiler())}
     rows = []
     base = load_scenario(PROBLEMS / "simulate_case4_filtered.toml")
     for noise in ("per_step", "held"):
         exp = build_experiment(base.with_value("filter.process_noise", noise))
         p = np.array([0.0, float(exp.reference_law(0.0))])
         reference = None
-        for flags in (("-O3",), ("-O3", "-march=native", "-ffp-contract=off")):
-            k = Kernel(compiled(exp.ukf.predict, flags=flags))
-            out = k(exp.x_est0, exp.s0, p, exp.sqrt_q)
+        for name, build in builds.items():
+            if build is None:
+                continue
+            f = exp.ukf.predict
+            k = Kernel(compile_functions([f], f.name(), build=build)[f.name()])
+            out = [np.array(o, copy=True) for o in k(exp.x_est0, exp.s0, p, exp.sqrt_q)]
             reference = out if reference is None else reference
             same = all(np.array_equal(a, b) for a, b in zip(out, reference, strict=True))
 
@@ -119,7 +125,7 @@ def predict_times(repeat: int) -> list[tuple[str, float, bool]]:
                 return (time.perf_counter() - t0) / n
 
             label = f"{'additive' if noise == 'per_step' else 'augmented'} (L = {exp.ukf.L}), " \
-                    f"{' '.join(flags)}"
+                    f"{name} build"
             rows.append((label, median_of(calls, repeat), same))
     return rows
 

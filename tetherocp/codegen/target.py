@@ -162,13 +162,26 @@ class Build:
         return (_MVEC_LIB,) if self.vector_math else ()
 
     def key_fields(self) -> list[str]:
-        """What the cache key takes from the build (besides the flags)."""
+        """What the cache key takes from the build (besides the flags).
+
+        Returns
+        -------
+        list of str
+            ``name=value`` fields: kind, lanes, libmvec functions, resolved target and
+            machine.
+        """
         return [f"build={self.kind.value}", f"lanes={self.lanes}",
                 "vector_math=" + ",".join(self.vector_math), f"target={self.target}",
                 f"machine={platform.machine()}"]
 
     def describe(self) -> str:
-        """One line for messages: the kind, lanes and libm."""
+        """One line for messages: the kind, flags, lanes and libm.
+
+        Returns
+        -------
+        str
+            E.g. ``native build (-O3 -march=native -ffp-contract=fast; 4 lanes, libmvec)``.
+        """
         libm = "libmvec" if self.vector_math else "scalar libm"
         return f"{self.kind.value} build ({' '.join(self.flags)}; {self.lanes} lanes, {libm})"
 
@@ -227,6 +240,17 @@ def native_target(command: tuple[str, ...]) -> str | None:
             if "-march=" in target or "-target-cpu" in target:
                 return target
     return None
+
+
+@functools.lru_cache(maxsize=8)
+def _driver_runs(command: tuple[str, ...]) -> bool:
+    """Whether the compiler driver answers the target query without ``-march=native``."""
+    try:
+        proc = subprocess.run([*command, "-###", "-E", "-x", "c", os.devnull],
+                              capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return False
+    return proc.returncode == 0
 
 
 def _has_avx2(target: str) -> bool:
@@ -318,6 +342,9 @@ def native_build(command: Sequence[str], lanes: int = 4,
         return None
     target = native_target(command)
     if target is None:
+        if not _driver_runs(command):
+            # a compiler that runs nothing: its build error will say so, in one line
+            return None
         warn_once(f"the C compiler {command[0]!r} cannot build for -march=native; "
                   f"kernels are built portable (${BUILD_ENV}=portable silences this)")
         return None
