@@ -139,6 +139,16 @@ def montecarlo(workers: int, tmp: Path) -> float:
     return time.perf_counter() - t0
 
 
+class _Rows(list):
+    """The table's rows, each also printed when it is measured (a long run that fails
+    later keeps what it measured)."""
+
+    def append(self, row) -> None:
+        super().append(row)
+        label, value, unit = row
+        print(f"  {label}: {value:.4g} {unit}", flush=True)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short runs, no Monte Carlo")
@@ -146,7 +156,7 @@ def main(argv=None) -> int:
     parser.add_argument("--repeat", type=int, default=3, help="runs per figure (median)")
     args = parser.parse_args(argv)
     orbits_case4 = 1.0 if args.quick else 15.0
-    rows = []
+    rows = _Rows()
     with tempfile.TemporaryDirectory() as tmpdir:
         tmp = Path(tmpdir)
         trees = {"now": None}

@@ -29,12 +29,16 @@ BACKENDS = ["vm", "c"] if find_compiler() is not None else ["vm"]
 
 #: Filtered feedback on the dumbbell (truth, sensors, filter, controller, NEES), the n = 8
 #: filter in closed loop (compiled only: the VM takes minutes for it), and the n = 8
-#: filter's ensemble start-up (its members' draws from their own generator).
-CASES = [("filtered", b, ()) for b in BACKENDS] + [
-    pytest.param("case4_filtered", BACKENDS[-1], (), marks=pytest.mark.slow),
+#: filter's ensemble start-up (its members' draws from their own generator); compiled in
+#: the default (native) build, and the n = 8 loop also in the portable one
+#: (``$TETHEROCP_BUILD``, docs/guide/codegen.rst).
+CASES = [("filtered", b, (), "native") for b in BACKENDS] + [
+    pytest.param("case4_filtered", BACKENDS[-1], (), "native", marks=pytest.mark.slow),
+    pytest.param("case4_filtered", BACKENDS[-1], (), "portable", marks=pytest.mark.slow),
     pytest.param("diverged_estimate", BACKENDS[-1],
                  (("filter.startup", "ensemble"), ("filter.startup_s", 60.0),
-                  ("filter.startup_members", 100)), marks=pytest.mark.slow)]
+                  ("filter.startup_members", 100)), "native", marks=pytest.mark.slow)]
+PARAMS = ("name", "backend", "overrides", "build")
 
 _CHILD = """
 import sys
@@ -54,13 +58,17 @@ def _run(name: str, backend: str, overrides) -> dict:
     return run_arrays(run(build_experiment(scenario), backend=backend))
 
 
-@pytest.mark.parametrize(("name", "backend", "overrides"), CASES)
-def test_a_run_repeated_in_one_process_gives_the_same_bits(name, backend, overrides):
+@pytest.mark.parametrize(PARAMS, CASES)
+def test_a_run_repeated_in_one_process_gives_the_same_bits(name, backend, overrides, build,
+                                                           monkeypatch):
+    monkeypatch.setenv("TETHEROCP_BUILD", build)
     assert_same_bits(_run(name, backend, overrides), _run(name, backend, overrides), name)
 
 
-@pytest.mark.parametrize(("name", "backend", "overrides"), CASES)
-def test_a_run_in_another_process_gives_the_same_bits(name, backend, overrides, tmp_path):
+@pytest.mark.parametrize(PARAMS, CASES)
+def test_a_run_in_another_process_gives_the_same_bits(name, backend, overrides, build,
+                                                      tmp_path, monkeypatch):
+    monkeypatch.setenv("TETHEROCP_BUILD", build)
     out = tmp_path / "run.npz"
     code = _CHILD.format(root=str(ROOT), name=name, backend=backend, out=str(out),
                          overrides=list(overrides))

@@ -101,7 +101,8 @@ def test_four_native_lanes_agree_with_the_vm_and_repeat_their_bits(cache, n, sha
     text = lib.source_path.read_text()
     assert "four per call of the lane kernel" in text
     cpp = lib.source_path.with_suffix(".cpp").read_text()
-    for name in build.vector_math:  # every function the point uses comes from libmvec
+    assert lib.build.vector_math == target.vector_math_links(tuple(COMMAND))
+    for name in lib.build.vector_math:  # every function that links comes from libmvec
         assert target.mvec_symbol(name) in cpp
     monkeypatch.setattr(lanes, "cxx_available", lambda command: False)
     scalar = compile_functions([g], name=f"native_scalar_{n}_{len(shared)}", build=build)

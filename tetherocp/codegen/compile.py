@@ -313,6 +313,9 @@ def _build_with(flags: Sequence[str], command: Sequence[str]) -> Build:
 def _compile_source(source: str, functions: Sequence[ca.Function], names: Sequence[str],
                     name: str, command: Sequence[str], build: Build) -> CompiledLibrary:
     """Build (or fetch) and load the library of ``source`` under ``build``."""
+    # libmvec is probed (a compile and a run, ~0.1 s) only for a library with lane maps
+    build = build.resolved(command) if lanes.has_marked_maps(source) else \
+        dataclasses.replace(build, vector_math=build.vector_math or ())
     flags = build.flags
     source, lanes_source = lanes.rewrite(source, [codegen_form(f) for f in functions], name,
                                          command, build.lanes, build.vector_math)

@@ -33,7 +33,8 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-__all__ = ["LANE_HEADER", "PREFIX", "cxx_available", "lane_header", "lane_map", "rewrite"]
+__all__ = ["LANE_HEADER", "PREFIX", "cxx_available", "has_marked_maps", "lane_header",
+           "lane_map", "rewrite"]
 
 #: Name prefix of the maps :func:`rewrite` gives vector lanes.
 PREFIX = "lanes"
@@ -270,6 +271,22 @@ def _replace_body(source: str, name: str, body: str) -> str | None:
     return source[:opening + 1] + body + source[end:]
 
 
+def has_marked_maps(source: str) -> bool:
+    """Whether generated C ``source`` contains a map marked by :func:`lane_map`.
+
+    Parameters
+    ----------
+    source : str
+        C written by :class:`casadi.CodeGenerator`.
+
+    Returns
+    -------
+    bool
+        True when :func:`rewrite` may give it lanes.
+    """
+    return bool(_MARKER.search(source))
+
+
 @functools.lru_cache(maxsize=8)
 def cxx_available(command: tuple[str, ...]) -> bool:
     """Whether the C compiler ``command`` also compiles C++ (``-x c++``)."""
@@ -301,7 +318,8 @@ def rewrite(source: str, functions: Sequence[ca.Function], library: str,
         Points per lane-kernel call (the build's
         :attr:`~tetherocp.codegen.target.Build.lanes`).
     vector_math : sequence of str
-        Functions the lane kernels take from libmvec (4 lanes only).
+        Functions the lane kernels take from libmvec (4 lanes only; resolved by the
+        caller).
 
     Returns
     -------
@@ -311,7 +329,7 @@ def rewrite(source: str, functions: Sequence[ca.Function], library: str,
     """
     # the compiler is asked (a subprocess, ~40 ms once a process) only for a library
     # with marked maps
-    if not _MARKER.search(source) or not cxx_available(tuple(command)):
+    if not has_marked_maps(source) or not cxx_available(tuple(command)):
         return source, ""
     kernels = []
     for m in _marked_maps(functions):

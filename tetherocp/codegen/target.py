@@ -126,9 +126,11 @@ class Build:
         Compiler flags besides those the compiler module always adds.
     lanes : int
         Points per call of a lane kernel (:mod:`.lanes`): 2 (SSE2, NEON) or 4 (AVX2).
-    vector_math : tuple of str
+    vector_math : tuple of str or None
         The libm functions the lane kernels take from libmvec, four at a time (4 lanes
-        only; :func:`vector_math_links`).
+        only). None: all that link (:func:`vector_math_links`), found out when a library
+        with lane kernels is built (:meth:`resolved`), so that other processes do not
+        pay for the probe.
     target : str
         The resolved ``-march=native`` (empty for the portable build): part of the cache
         key.
@@ -137,7 +139,7 @@ class Build:
     kind: BuildKind
     flags: tuple[str, ...]
     lanes: int = 2
-    vector_math: tuple[str, ...] = ()
+    vector_math: tuple[str, ...] | None = ()
     target: str = ""
 
     @classmethod
@@ -156,6 +158,24 @@ class Build:
         """
         return cls(BuildKind.PORTABLE, tuple(str(f) for f in flags))
 
+    def resolved(self, command: Sequence[str]) -> Build:
+        """This build with :attr:`vector_math` found out (the libmvec probe) if it is None.
+
+        Parameters
+        ----------
+        command : sequence of str
+            The C compiler command.
+
+        Returns
+        -------
+        Build
+            The same build with a tuple of functions.
+        """
+        if self.vector_math is not None:
+            return self
+        names = vector_math_links(tuple(command)) if self.lanes == 4 else ()
+        return dataclasses.replace(self, vector_math=names)
+
     @property
     def link_flags(self) -> tuple[str, ...]:
         """Libraries the shared object links besides libm."""
@@ -171,7 +191,7 @@ class Build:
             machine.
         """
         return [f"build={self.kind.value}", f"lanes={self.lanes}",
-                "vector_math=" + ",".join(self.vector_math), f"target={self.target}",
+                "vector_math=" + ",".join(self.vector_math or ()), f"target={self.target}",
                 f"machine={platform.machine()}"]
 
     def describe(self) -> str:
@@ -182,7 +202,8 @@ class Build:
         str
             E.g. ``native build (-O3 -march=native -ffp-contract=fast; 4 lanes, libmvec)``.
         """
-        libm = "libmvec" if self.vector_math else "scalar libm"
+        libm = ("libmvec (if it links)" if self.vector_math is None
+                else "libmvec" if self.vector_math else "scalar libm")
         return f"{self.kind.value} build ({' '.join(self.flags)}; {self.lanes} lanes, {libm})"
 
 
@@ -329,7 +350,7 @@ def native_build(command: Sequence[str], lanes: int = 4,
         measuring what each change gives).
     vector_math : sequence of str, optional
         The functions to take from libmvec; default: all that link
-        (:func:`vector_math_links`). Ignored with 2 lanes.
+        (:func:`vector_math_links`, probed when first needed). Ignored with 2 lanes.
 
     Returns
     -------
@@ -352,10 +373,11 @@ def native_build(command: Sequence[str], lanes: int = 4,
         warn_once("this processor has no AVX2; kernels are built portable "
                   f"(${BUILD_ENV}=portable silences this)")
         return None
-    if vector_math is None:
-        vector_math = vector_math_links(command)
+    if lanes != 4:
+        vector_math = ()
     return Build(BuildKind.NATIVE, NATIVE_FLAGS, lanes=lanes,
-                 vector_math=tuple(vector_math) if lanes == 4 else (), target=target)
+                 vector_math=None if vector_math is None else tuple(vector_math),
+                 target=target)
 
 
 def native_build_failed(command: Sequence[str], reason: str) -> None:
