@@ -10,12 +10,19 @@ L = 70, 141 points). Its ``predict`` and ``update`` Functions are compiled under
 3. + four lanes (AVX2), scalar libm;
 4. + libmvec: sin, cos, ... four at a time — the native build, the default;
 
-and timed in one process, one after the other, as medians of batches (wall and CPU µs per
+and timed in one process, in turn (one batch of each per round, so that a machine whose
+speed drifts slows them all alike), as medians over the rounds (wall and CPU µs per
 call). Each build's predict is compared with the portable one's (max relative
 difference of the mean and the factor), and the native build's determinism is checked
 (the same bits twice).
 
-    OPENBLAS_NUM_THREADS=1 python benchmarks/bench_kernels.py [--repeat 7] [--only additive]
+Then the predict's square-root step alone, the QR of the 32 x 96 (additive) and 32 x 128
+(augmented) compound matrix (:func:`tetherocp.estimation.factorizations.tria_function`),
+in both builds, beside LAPACK's ``dgeqrf`` of the same matrix through SciPy (OpenBLAS,
+one thread; the ~1.5 µs of a SciPy call included): the lead for a LAPACK QR inside the
+kernels.
+
+    OPENBLAS_NUM_THREADS=1 python benchmarks/bench_kernels.py [--repeat 15] [--only additive]
 
 The first run compiles 16 libraries (several minutes at n = 8); they are cached.
 """
@@ -50,19 +57,28 @@ def builds(command):
     }
 
 
-def median_time(fn, repeat: int) -> tuple[float, float]:
-    """Median wall and CPU seconds per call over ``repeat`` batches of about 50 ms."""
-    t0 = time.perf_counter()
-    fn()
-    calls = max(3, int(0.05 / max(time.perf_counter() - t0, 1e-7)))
-    wall, cpu = [], []
+def interleaved_times(fns, repeat: int) -> list[tuple[float, float]]:
+    """Median wall and CPU seconds per call of each of ``fns``, timed in turn.
+
+    Each round times one batch of about 50 ms of every function, one after the other, so
+    a machine whose speed drifts (a shared host) slows them all alike; the median over
+    ``repeat`` rounds is kept.
+    """
+    calls = []
+    for fn in fns:
+        t0 = time.perf_counter()
+        fn()
+        calls.append(max(3, int(0.05 / max(time.perf_counter() - t0, 1e-7))))
+    wall = [[] for _ in fns]
+    cpu = [[] for _ in fns]
     for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        for _ in range(calls):
-            fn()
-        wall.append((time.perf_counter() - t0) / calls)
-        cpu.append((time.process_time() - c0) / calls)
-    return float(np.median(wall)), float(np.median(cpu))
+        for i, fn in enumerate(fns):
+            t0, c0 = time.perf_counter(), time.process_time()
+            for _ in range(calls[i]):
+                fn()
+            wall[i].append((time.perf_counter() - t0) / calls[i])
+            cpu[i].append((time.process_time() - c0) / calls[i])
+    return [(float(np.median(w)), float(np.median(c))) for w, c in zip(wall, cpu, strict=True)]
 
 
 def relative(a, b) -> float:
@@ -82,7 +98,7 @@ def bench(label: str, repeat: int) -> list[tuple]:
     w = [np.zeros(ukf.nw)] if ukf.augmented else []
     y = np.asarray(ukf.h(x, *w, p)).ravel() + 0.01
     args_p, args_u = (x, S, p, exp.sqrt_q), (x, S, y, p, exp.sqrt_r)
-    rows, reference = [], None
+    built, reference = [], None
     for name, build in builds(find_compiler()).items():
         t0 = time.perf_counter()
         lib = compile_functions([ukf.predict, ukf.update], f"bench_kernels_{label}",
@@ -95,23 +111,55 @@ def bench(label: str, repeat: int) -> list[tuple]:
         if reference is None:
             reference = out
         diff = max(relative(a, b) for a, b in zip(out[:2], reference[:2], strict=True))
-        tp = median_time(lambda kp=kp: kp(*args_p), repeat)
-        tu = median_time(lambda ku=ku: ku(*args_u), repeat)
-        rows.append((label, ukf.L, name, tp, tu, diff, same, t_compile, lib.from_cache))
+        built.append((name, kp, ku, diff, same, t_compile, lib.from_cache))
         print(f"  {label} {name}: {'cached' if lib.from_cache else f'compiled in {t_compile:.0f} s'}",
               flush=True)
+    fns = [f for _, kp, ku, *_ in built
+           for f in (lambda kp=kp: kp(*args_p), lambda ku=ku: ku(*args_u))]
+    times = interleaved_times(fns, repeat)
+    rows = []
+    for k, (name, _, _, diff, same, t_compile, cached) in enumerate(built):
+        rows.append((label, ukf.L, name, times[2 * k], times[2 * k + 1], diff, same,
+                     t_compile, cached))
+    return rows
+
+
+def bench_qr(repeat: int) -> list[tuple]:
+    """The generated QR in each build and LAPACK's dgeqrf: (shape, label, wall s) rows."""
+    from scipy.linalg import lapack
+
+    from tetherocp.codegen import compile_functions, find_compiler
+    from tetherocp.codegen.kernel import Kernel
+    from tetherocp.estimation.factorizations import tria_function
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for n, m in ((32, 96), (32, 128)):
+        f = tria_function(n, m)
+        a = rng.normal(size=(n, m))
+        names, fns = [], []
+        for name, build in builds(find_compiler()).items():
+            k = Kernel(compile_functions([f], f"bench_qr_{m}", build=build)[f.name()])
+            names.append(f"generated, {name}")
+            fns.append(lambda k=k, a=a: k(a))
+        at = np.asfortranarray(a.T)
+        names.append("LAPACK dgeqrf (SciPy)")
+        fns.append(lambda at=at: lapack.dgeqrf(at))
+        for name, (wall, _) in zip(names, interleaved_times(fns, repeat), strict=True):
+            rows.append((f"{n} x {m}", name, wall))
     return rows
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeat", type=int, default=7, help="timed batches (median)")
+    parser.add_argument("--repeat", type=int, default=15,
+                        help="rounds of timed batches (median)")
     parser.add_argument("--only", choices=sorted(NOISES), help="one noise model only")
     args = parser.parse_args(argv)
     rows = []
     for label in ([args.only] if args.only else list(NOISES)):
         rows += bench(label, args.repeat)
-    print(f"\nn = 8 SR-UKF per call, medians of {args.repeat} batches (wall / CPU µs); "
+    print(f"\nn = 8 SR-UKF per call, medians of {args.repeat} rounds (wall / CPU µs); "
           "difference: predict's mean and factor against the portable build, relative")
     print(f"{'noise':<10}{'L':>4}  {'build':<32}{'predict':>16}{'update':>16}"
           f"{'vs portable':>13}{'same bits':>11}")
@@ -121,6 +169,9 @@ def main(argv=None) -> int:
         print(f"{label:<10}{L:>4}  {name:<32}{1e6 * tp[0]:>8.1f} /{1e6 * tp[1]:>6.1f}"
               f"{1e6 * tu[0]:>9.1f} /{1e6 * tu[1]:>6.1f}{diff:>13.1e}{'yes' if same else 'NO':>11}"
               f"   predict {base[label] / tp[1]:.2f}x")
+    print("\nThe QR of the predict's compound matrix alone (median wall µs a call)")
+    for shape, name, t in bench_qr(args.repeat):
+        print(f"  {shape:<10}{name:<44}{1e6 * t:>8.1f}")
     return 0 if all(r[6] for r in rows) else 1
 
 
