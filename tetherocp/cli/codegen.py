@@ -26,7 +26,10 @@ the filter struct.
 
 Without --onboard: compile the kernels a run of the scenario calls (filter predict and update,
 sensors, controller, truth step) into the kernel cache, so later runs with
---backend c (or auto) start at once, and print the time it took.
+--backend c (or auto) start at once, and print the build and the time it took. Kernels
+are built for this processor (-march=native, four AVX2 lanes, libmvec) unless
+TETHEROCP_BUILD=portable; a machine that cannot falls back to the portable build with
+one warning. The onboard export carries no -march: it is built where it runs.
 """
 
 
@@ -94,6 +97,8 @@ def _cmd_codegen(args) -> int:
 
 def _warm_cache(path) -> int:
     from tetherocp.codegen.compile import Backend
+    from tetherocp.codegen.compiler import find_compiler
+    from tetherocp.codegen.target import default_build
     from tetherocp.scenario import load_scenario
     from tetherocp.simulation import build_experiment
     from tetherocp.simulation.loop import compile_kernels
@@ -105,5 +110,8 @@ def _warm_cache(path) -> int:
     # The library a run loads is built from the run's own chunk Functions (filter, truth,
     # sensors and controller over many steps): build exactly that one.
     compile_kernels(build_experiment(scenario), "c")
-    print(f"{scenario.name}: the run's kernels are in the cache ({time.perf_counter() - t0:.1f} s)")
+    # after the build: a native build that failed has fallen back by now
+    build = default_build(find_compiler())
+    print(f"{scenario.name}: the run's kernels are in the cache, {build.kind.value} build "
+          f"({time.perf_counter() - t0:.1f} s)")
     return 0
