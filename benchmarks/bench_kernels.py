@@ -8,7 +8,9 @@ L = 70, 141 points). Its ``predict`` and ``update`` Functions are compiled under
 2. the native flags alone: ``-O3 -march=native -ffp-contract=fast`` (this processor's
    instructions, fused multiply-adds), still two lanes and scalar libm;
 3. + four lanes (AVX2), scalar libm;
-4. + libmvec: sin, cos, ... four at a time — the native build, the default;
+4. + libmvec: sin, cos, ... four at a time;
+5. + the QRs by LAPACK's dgeqrf (:mod:`tetherocp.codegen.lapack`) — the native build, the
+   default;
 
 and timed in one process, in turn (one batch of each per round, so that a machine whose
 speed drifts slows them all alike), as medians over the rounds (wall and CPU µs per
@@ -24,7 +26,7 @@ kernels.
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_kernels.py [--repeat 15] [--only additive]
 
-The first run compiles 16 libraries (several minutes at n = 8); they are cached.
+The first run compiles 20 libraries (several minutes at n = 8); they are cached.
 """
 
 from __future__ import annotations
@@ -51,9 +53,11 @@ def builds(command):
         return {"portable (-O3, 2 lanes)": Build.portable()}
     return {
         "portable (-O3, 2 lanes)": Build.portable(),
-        "native flags + FMA, 2 lanes": dataclasses.replace(native, lanes=2, vector_math=()),
-        "+ AVX2, 4 lanes": dataclasses.replace(native, vector_math=()),
-        "+ libmvec (the native build)": native,
+        "native flags + FMA, 2 lanes": dataclasses.replace(native, lanes=2, vector_math=(),
+                                                           lapack_qr=False),
+        "+ AVX2, 4 lanes": dataclasses.replace(native, vector_math=(), lapack_qr=False),
+        "+ libmvec": dataclasses.replace(native, lapack_qr=False),
+        "+ LAPACK QR (the native build)": native,
     }
 
 

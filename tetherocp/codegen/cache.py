@@ -30,7 +30,7 @@ import shutil
 import stat
 import tempfile
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -325,7 +325,8 @@ def fetch(directory: Path, stem: str, command: Sequence[str], flags: Sequence[st
         raise write_error(so_path, exc) from None
 
 
-def load(directory: Path, so_name: str, data: bytes, names: Iterable[str]) -> dict[str, ca.Function]:
+def load(directory: Path, so_name: str, data: bytes, names: Iterable[str],
+         after_load: Callable[[Path], None] | None = None) -> dict[str, ca.Function]:
     """Load the Functions ``names`` from a private copy of exactly the bytes that were checked.
 
     dlopen takes a path, so loading the cache entry itself would leave a window between
@@ -345,6 +346,9 @@ def load(directory: Path, so_name: str, data: bytes, names: Iterable[str]) -> di
         The library's bytes, as :func:`fetch` returned them.
     names : iterable of str
         The Functions to load from it.
+    after_load : callable, optional
+        Called with the private copy's path once the Functions are loaded, before the copy
+        is removed (e.g. :func:`tetherocp.codegen.lapack.attach`).
 
     Returns
     -------
@@ -366,7 +370,10 @@ def load(directory: Path, so_name: str, data: bytes, names: Iterable[str]) -> di
         try:
             copy = work / so_name
             _write_private(copy, data, durable=False)
-            return {fname: ca.external(fname, str(copy)) for fname in names}
+            functions = {fname: ca.external(fname, str(copy)) for fname in names}
+            if after_load is not None:
+                after_load(copy)  # the same path: the library just loaded
+            return functions
         finally:
             shutil.rmtree(work, ignore_errors=True)
     except OSError as exc:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import casadi as ca
 
-from tetherocp.codegen import cache, lanes, target
+from tetherocp.codegen import cache, lanes, lapack, target
 from tetherocp.codegen.compiler import (
     VISIBILITY_FLAGS,
     CodegenError,
@@ -322,6 +322,9 @@ def _compile_source(source: str, functions: Sequence[ca.Function], names: Sequen
     # only when the source marks its API with the macro, else nothing would be exported
     if "CASADI_SYMBOL_EXPORT" in source:
         flags = (*flags, *VISIBILITY_FLAGS)
+    lapack_used = False
+    if build.lapack_qr:
+        source, lapack_used = lapack.rewrite(source)
     libraries = build.link_flags if lanes_source else ()
     key = cache.entry_key(source, command, flags, compiler_version(command), lanes_source,
                           [*build.key_fields(), *libraries])
@@ -338,7 +341,8 @@ def _compile_source(source: str, functions: Sequence[ca.Function], names: Sequen
         key=key,
         build_seconds=0.0 if build_seconds is None else build_seconds,
         from_cache=build_seconds is None,
-        functions=cache.load(directory, f"{stem}.so", data, names),
+        functions=cache.load(directory, f"{stem}.so", data, names,
+                             after_load=lapack.attach if lapack_used else None),
         build=build,
     )
 

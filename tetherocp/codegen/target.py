@@ -7,8 +7,9 @@ Two builds (:class:`Build`):
   depend on the processor's vector extensions, only on libm's run-time choices.
 * ``native`` (the default): ``-O3 -march=native -ffp-contract=fast`` — the compiler may
   use every instruction of this processor and contract ``a * b + c`` into one fused
-  multiply-add — with maps run four points at a time in AVX2 registers and sin, cos, exp,
-  ... evaluated four at a time by glibc's vector math library (``libmvec``) where it links.
+  multiply-add — with maps run four points at a time in AVX2 registers, sin, cos, exp,
+  ... evaluated four at a time by glibc's vector math library (``libmvec``) where it links,
+  and the filter's QRs by LAPACK's ``dgeqrf`` (:mod:`.lapack`).
   The resolved target (the compiler's reading of ``-march=native``: CPU name and feature
   flags) is part of the kernel cache's key, so a cache is never shared across processors.
 
@@ -134,6 +135,8 @@ class Build:
     target : str
         The resolved ``-march=native`` (empty for the portable build): part of the cache
         key.
+    lapack_qr : bool
+        Whether the filter's QRs call LAPACK's ``dgeqrf`` (:mod:`.lapack`).
     """
 
     kind: BuildKind
@@ -141,6 +144,7 @@ class Build:
     lanes: int = 2
     vector_math: tuple[str, ...] | None = ()
     target: str = ""
+    lapack_qr: bool = False
 
     @classmethod
     def portable(cls, flags: Sequence[str] = PORTABLE_FLAGS) -> Build:
@@ -192,7 +196,7 @@ class Build:
         """
         return [f"build={self.kind.value}", f"lanes={self.lanes}",
                 "vector_math=" + ",".join(self.vector_math or ()), f"target={self.target}",
-                f"machine={platform.machine()}"]
+                f"lapack_qr={int(self.lapack_qr)}", f"machine={platform.machine()}"]
 
     def describe(self) -> str:
         """One line for messages: the kind, flags, lanes and libm.
@@ -377,7 +381,7 @@ def native_build(command: Sequence[str], lanes: int = 4,
         vector_math = ()
     return Build(BuildKind.NATIVE, NATIVE_FLAGS, lanes=lanes,
                  vector_math=None if vector_math is None else tuple(vector_math),
-                 target=target)
+                 target=target, lapack_qr=True)
 
 
 def native_build_failed(command: Sequence[str], reason: str) -> None:
