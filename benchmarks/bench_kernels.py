@@ -144,7 +144,7 @@ def bench_qr(repeat: int) -> list[tuple]:
         names, fns = [], []
         for name, build in builds(find_compiler()).items():
             k = Kernel(compile_functions([f], f"bench_qr_{m}", build=build)[f.name()])
-            names.append(f"generated, {name}")
+            names.append(f"kernel, {name}")
             fns.append(lambda k=k, a=a: k(a))
         at = np.asfortranarray(a.T)
         names.append("LAPACK dgeqrf (SciPy)")
