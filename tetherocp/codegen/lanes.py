@@ -33,6 +33,8 @@ from dataclasses import dataclass
 
 import casadi as ca
 
+from tetherocp.codegen.target import mvec_symbol
+
 __all__ = ["LANE_HEADER", "PREFIX", "cxx_available", "has_marked_maps", "lane_header",
            "lane_map", "rewrite"]
 
@@ -96,8 +98,6 @@ def lane_header(lanes: int = 2, vector_math: Sequence[str] = ()) -> str:
     str
         C++ declarations; ``casadi_real`` is defined as the lane type.
     """
-    from tetherocp.codegen.target import mvec_symbol  # the target knows libmvec's names
-
     lines = []
     for name in (*_UNARY, *_BINARY):
         two = "2" if name in _BINARY else ""
