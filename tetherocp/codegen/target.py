@@ -248,12 +248,8 @@ def native_target(command: tuple[str, ...]) -> str | None:
         -target-feature +avx2 ...`` for clang; None when the compiler rejects
         ``-march=native``.
     """
-    try:
-        proc = subprocess.run([*command, "-march=native", "-###", "-E", "-x", "c", os.devnull],
-                              capture_output=True, text=True, timeout=60)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    if proc.returncode != 0:
+    proc = _driver_query(command, "-march=native")
+    if proc is None:
         return None
     # The driver's -### lists the commands it would run; the first that names the resolved
     # target is the compiler proper (cc1, or clang -cc1).
@@ -270,12 +266,18 @@ def native_target(command: tuple[str, ...]) -> str | None:
 @functools.lru_cache(maxsize=8)
 def _driver_runs(command: tuple[str, ...]) -> bool:
     """Whether the compiler driver answers the target query without ``-march=native``."""
+    return _driver_query(command) is not None
+
+
+def _driver_query(command: Sequence[str], *flags: str) -> subprocess.CompletedProcess | None:
+    """The driver's ``-###`` answer (the commands it would run) with ``flags``, or None
+    when it cannot be run or fails."""
     try:
-        proc = subprocess.run([*command, "-###", "-E", "-x", "c", os.devnull],
+        proc = subprocess.run([*command, *flags, "-###", "-E", "-x", "c", os.devnull],
                               capture_output=True, text=True, timeout=60)
     except (OSError, subprocess.SubprocessError):
-        return False
-    return proc.returncode == 0
+        return None
+    return proc if proc.returncode == 0 else None
 
 
 def _has_avx2(target: str) -> bool:
