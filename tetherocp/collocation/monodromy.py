@@ -270,8 +270,11 @@ class CollocatedMonodromy:
         starts = np.arange(k) * (2.0 * h)
         # Nodes of all sub-intervals, the shared end points once: k m + 1 points.
         nu_pts = np.append((starts[:, None] + h * (tau_s[:-1] + 1.0)).ravel(), self.period)
-        x_pts = barycentric_interpolate(self.grid.tau, x, 2.0 * nu_pts / self.period - 1.0,
-                                        self.grid.bary)
+        if self.grid is None:  # segmented: the orbit's piecewise polynomial
+            x_pts = self.layout.interpolate(x, nu_pts)
+        else:
+            x_pts = barycentric_interpolate(self.grid.tau, x, 2.0 * nu_pts / self.period - 1.0,
+                                            self.grid.bary)
         a_pts = self._a_values(x_pts, nu_pts, p)
         if not np.all(np.isfinite(a_pts)):
             return np.full((nx, nx), np.nan)

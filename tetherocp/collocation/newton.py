@@ -29,8 +29,10 @@ step the factors were made for, and it costs one residual and one back-substitut
 is discarded and the Jacobian re-evaluated at the same point; the iteration converges to
 the same root.
 
-Option ``linear_solver``: ``"auto"`` (LU when the matrix it factorises has order at most
-:data:`DENSE_MAX`, else GMRES), ``"dense"``, ``"gmres"``. The residual and the Jacobian
+Option ``linear_solver``: ``"auto"`` (on segments the condensation; else LU when the matrix
+it factorises has order at most :data:`DENSE_MAX`, else GMRES), ``"dense"``, ``"gmres"``,
+``"condensed"`` (segmented transcriptions only: the block-banded matrix condensed onto the
+segments' joints, :mod:`tetherocp.collocation.condensed`; chord steps as for LU). The residual and the Jacobian
 blocks are evaluated through preallocated buffers
 (:class:`~tetherocp.codegen.kernel.Kernel`; for small models on the dense path compiled to
 C, see ``backend`` of :class:`~tetherocp.collocation.PeriodicCollocation`), and a step's
@@ -43,6 +45,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as sla
 
+from tetherocp.collocation.condensed import JointCondensation
 from tetherocp.collocation.krylov import KronSumPreconditioner, gmres
 
 __all__ = ["DENSE_MAX", "NEWTON_DEFAULTS", "CollocationNewton"]
@@ -58,9 +61,10 @@ NEWTON_DEFAULTS: dict = {
     "armijo": 1e-4,  # sufficient-decrease constant of the backtracking line search
     "min_step": 2.0**-20,  # smallest line-search step before giving up
     # "dense" (LAPACK LU of the N nx square Jacobian), "gmres" (Kronecker-sum
-    # preconditioned GMRES, LU fallback) or "auto" (dense up to N nx = 500).
+    # preconditioned GMRES, LU fallback), "condensed" (segments only: onto the joints)
+    # or "auto" (condensed on segments, else dense up to N nx = 500).
     "linear_solver": "auto",
-    # Chord steps (dense LU only): after a full Newton step that cut ||r||_2 at least by
+    # Chord steps (dense LU and condensed): after a full Newton step that cut ||r||_2 at least by
     # this factor, the next steps reuse its factorisation for as long as each cuts ||r||_2
     # by this factor again (a step that does not is discarded and the Jacobian is
     # re-evaluated at the same point). 0 disables them.
@@ -109,12 +113,11 @@ class CollocationNewton:
         ``"per"`` is the periodic (Newton) matrix, ``"ivp"`` the one with ``X_0`` given
         (the global monodromy).
         """
-        self._dmat = {"per": d_per, "ivp": d_ivp}
+        # A segmented transcription has no initial-value matrix (d_ivp is None).
+        self._dmat = {k: v for k, v in (("per", d_per), ("ivp", d_ivp)) if v is not None}
         self._dmat_sq = {k: v @ v for k, v in self._dmat.items()}
-        self._precond = {
-            "per": KronSumPreconditioner(d_per, self.nx),
-            "ivp": KronSumPreconditioner(d_ivp, self.nx),
-        }
+        self._precond = {k: KronSumPreconditioner(v, self.nx) for k, v in self._dmat.items()}
+        self._condensation = None  # built on the first segmented factorisation
         self._dense_max = DENSE_MAX
         self._gmres_maxiter = 60  # Krylov dimension per cycle (observed need: 2-25)
 
@@ -151,6 +154,16 @@ class CollocationNewton:
             stats["gmres_fallbacks"] = stats.get("gmres_fallbacks", 0) + 1
         stats["dense_factorizations"] = stats.get("dense_factorizations", 0) + 1
         return self._factorize(which, a_dense)(b)
+
+    def _factorize_condensed(self, a_dense: np.ndarray):
+        """The segmented periodic matrix's solver, by condensation onto the joints
+        (:class:`~tetherocp.collocation.condensed.JointCondensation`); ``b`` is (N nx, nb)."""
+        nx, n = self.nx, self.n
+        if self._condensation is None:
+            self._condensation = JointCondensation(self.layout.local.D, self.segments,
+                                                   self._h, nx, self._second_order)
+        blocks = a_dense.reshape(nx, n, nx).transpose(1, 0, 2)  # (N, nx, nx), A_k
+        return self._condensation.factorize(blocks)
 
     def _factorize(self, which: str, a_dense: np.ndarray):
         """Dense LU of ``kron(dmat, I) - (T/2) blockdiag(A_k)``, as a solver ``b -> x``.
@@ -217,12 +230,18 @@ class CollocationNewton:
 
     def _method(self, method: str) -> str:
         if method == "auto":
+            if self.segments > 1:
+                return "condensed"
             # Dense LU is exact and cheap for small systems; for large ones (e.g. 32 states
             # at N = 150: LU of 2400^2 after the second-order elimination ~ 0.3 s)
             # preconditioned GMRES is far cheaper.
             return "dense" if self.dense_size <= self._dense_max else "gmres"
-        if method not in ("dense", "gmres"):
-            raise ValueError(f"linear solver must be 'auto', 'dense' or 'gmres', got {method!r}")
+        if method not in ("dense", "gmres", "condensed"):
+            raise ValueError("linear solver must be 'auto', 'dense', 'gmres' or 'condensed', "
+                             f"got {method!r}")
+        if method == "condensed" and self.segments == 1:
+            raise ValueError("linear solver 'condensed' needs a segmented transcription "
+                             "(segments > 1)")
         return method
 
     def _solve_newton(self, zmat, p, tol):
@@ -265,9 +284,11 @@ class CollocationNewton:
             a = self._a_blocks_kernel(z.reshape(shape).T, p)
             if not np.all(np.isfinite(a)):
                 return z.reshape(shape), r, "Invalid_Number_Detected", False, iters
-            if method == "dense":
-                stats["dense_factorizations"] = stats.get("dense_factorizations", 0) + 1
-                solver = self._factorize("per", a)
+            if method in ("dense", "condensed"):
+                key = f"{method}_factorizations"
+                stats[key] = stats.get(key, 0) + 1
+                solver = (self._factorize("per", a) if method == "dense"
+                          else self._factorize_condensed(a))
                 dz = solver(-r[:, None])[:, 0]
             else:
                 # Inexact Newton forcing term min(1e-4, ||r||) keeps quadratic
@@ -296,7 +317,7 @@ class CollocationNewton:
                     return z.reshape(shape), r, "Solved_To_Acceptable_Level", True, iters
                 return z.reshape(shape), r, "Line_Search_Failed", False, iters
             z, r = z_try, r_try
-            if (method == "dense" and alpha == 1.0
+            if (method in ("dense", "condensed") and alpha == 1.0
                     and norm_try <= opt["chord_contraction"] * norm0):
                 chord = solver
             if alpha == 1.0 and np.max(np.abs(dz)) <= opt["step_tol"] * (1 + np.max(np.abs(z))):

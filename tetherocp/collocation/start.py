@@ -42,8 +42,8 @@ COARSE_NODES = 60
 #: fine iteration takes as many steps as from a fully converged coarse orbit.
 COARSE_TOL = 1e-6
 
-#: Interpolation matrices from a coarse grid's nodes to a fine one's, by (coarse, fine)
-#: degree: computing one costs about as much as a coarse Newton step.
+#: Interpolation matrices from a coarse grid's nodes to a fine one's, by the (degree,
+#: segments) of each: computing one costs about as much as a coarse Newton step.
 _PROLONGATIONS: dict[tuple[int, int], np.ndarray] = {}
 
 
@@ -51,9 +51,9 @@ def prolongation(coarse: PeriodicCollocation, fine: PeriodicCollocation) -> np.n
     """The matrix that interpolates node values of ``coarse`` at the nodes of ``fine``.
 
     It is the matrix of :meth:`CollocationResult.interpolate`: the same barycentric
-    interpolant, the same numbers. The fine nodes are wrapped into one period first, so
+    interpolant (piecewise for a segmented ``coarse``), the same numbers. The fine nodes are wrapped into one period first, so
     the last fine node takes the value of the first coarse one, as a periodic orbit does.
-    Cached by the two degrees.
+    Cached by the two grids' degrees and segments.
 
     Parameters
     ----------
@@ -68,10 +68,13 @@ def prolongation(coarse: PeriodicCollocation, fine: PeriodicCollocation) -> np.n
         ``prolongation(coarse, fine) @ x_coarse`` are the values at ``fine.nu``,
         dimensionless weights.
     """
-    key = (coarse.n, fine.n)
+    key = (coarse.n, coarse.segments, fine.n, fine.segments)
     if key not in _PROLONGATIONS:
-        tau_eval = 2.0 * np.mod(fine.nu, coarse.period) / coarse.period - 1.0
-        _PROLONGATIONS[key] = interpolation_matrix(coarse.grid.tau, tau_eval)
+        if coarse.grid is None:  # segmented: its piecewise polynomial
+            _PROLONGATIONS[key] = coarse.layout.interpolation_matrix(fine.nu).toarray()
+        else:
+            tau_eval = 2.0 * np.mod(fine.nu, coarse.period) / coarse.period - 1.0
+            _PROLONGATIONS[key] = interpolation_matrix(coarse.grid.tau, tau_eval)
     return _PROLONGATIONS[key]
 
 

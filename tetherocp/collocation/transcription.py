@@ -41,6 +41,14 @@ discretisation error and falls spectrally with ``N``.
 
 The problem is forced (non-autonomous) with a fixed period: there is no phase condition.
 
+**On K segments** (``segments=K``, :mod:`tetherocp.collocation.segmented`) each of K equal
+sub-intervals carries its own LGL polynomial of degree ``P = N / K``; adjacent segments
+share their joint node, each segment's rows drop its first node, and the equations keep
+the form above with ``D`` block-banded and ``T/2`` replaced by ``T/(2K)``. For K = 1 it is
+the same matrix. The Newton systems are then solved by condensation onto the joints
+(:mod:`tetherocp.collocation.condensed`), and the not-imposed rows, the diagnostic, are
+those of the K joints.
+
 Numerics
 --------
 Unknowns are ordered node-major, ``z[(k - 1) nx + i] = X_k[i]`` for ``k = 1..N``. The
@@ -92,6 +100,7 @@ from tetherocp.collocation.monodromy import (
     lobatto_integration_matrix,
 )
 from tetherocp.collocation.newton import NEWTON_DEFAULTS, CollocationNewton
+from tetherocp.collocation.segmented import segmented_lgl
 
 __all__ = ["CollocationResult", "PeriodicCollocation"]
 
@@ -129,7 +138,8 @@ class CollocationResult:
     nu : numpy.ndarray, shape (N + 1,)
         Independent variable at the nodes, ``(T/2)(tau + 1)`` (rad for the tethers).
     tau : numpy.ndarray, shape (N + 1,)
-        LGL nodes on ``[-1, 1]``.
+        The nodes mapped onto ``[-1, 1]``: the LGL nodes of degree N for the global
+        transcription.
     p : numpy.ndarray, shape (n_param,)
         Parameters the orbit was solved for.
     status : str
@@ -157,6 +167,10 @@ class CollocationResult:
         ``dense_factorizations``, ``gmres_fallbacks``, ``chord_steps`` taken and
         ``chord_rejections``: chord steps discarded for too little contraction); empty
         for IPOPT.
+    segments : int
+        K of the transcription (1: the global polynomial; else K piecewise polynomials of
+        degree N / K, joined at the K joints, and ``node0_defect`` is the largest residual
+        of the joints' rows that are not imposed).
     """
 
     x: np.ndarray
@@ -172,6 +186,7 @@ class CollocationResult:
     solver: str
     period: float = 2.0 * np.pi
     stats: dict = field(default_factory=dict)
+    segments: int = 1
 
     def interpolate(self, nu_eval: np.ndarray) -> np.ndarray:
         """Evaluate the collocation polynomial at arbitrary ``nu``.
@@ -186,6 +201,9 @@ class CollocationResult:
         numpy.ndarray, shape (K, nx)
         """
         nu_eval = np.mod(np.atleast_1d(np.asarray(nu_eval, dtype=float)), self.period)
+        if self.segments > 1:
+            layout = segmented_lgl(self.x.shape[0] - 1, self.segments, self.period)
+            return layout.interpolate(self.x, nu_eval)
         tau_eval = 2.0 * nu_eval / self.period - 1.0
         return barycentric_interpolate(self.tau, self.x, tau_eval)
 
@@ -233,13 +251,26 @@ class PeriodicCollocation(CollocationNewton, CollocatedMonodromy):
         evaluations cost a sizeable part of a step (dumbbell, N = 60, VM: 0.05 ms of a
         0.19 ms step; C: 0.01 ms). Otherwise (GMRES, large models, IPOPT) they run in the
         VM.
+    segments : int, optional
+        K, the number of equal segments the period is cut into, each with its own LGL
+        polynomial of degree ``P = N / K`` (:mod:`tetherocp.collocation.segmented`; K must
+        divide N, P >= 2). 1 (default) is the single global polynomial of degree N. With
+        K > 1 the Newton matrix is block-banded and its linear solves go by condensation
+        onto the K joints (:mod:`tetherocp.collocation.condensed`), the global
+        monodromy (``method="global"``) is not available, and results interpolate
+        piecewise.
 
     Attributes
     ----------
     n : int
-        Polynomial degree ``N``.
-    grid : LGLGrid
-        Nodes, weights, barycentric weights and ``D``.
+        Polynomial degree ``N`` (the number of intervals: N + 1 nodes).
+    segments : int
+        K (1: the global polynomial).
+    grid : LGLGrid or None
+        Nodes, weights, barycentric weights and ``D`` of the global polynomial; None
+        when K > 1.
+    layout : SegmentedLGL or None
+        The segments (K > 1), or None.
     nu : numpy.ndarray, shape (N + 1,)
         Node values of ``nu``.
     n_builds : int
@@ -258,6 +289,7 @@ class PeriodicCollocation(CollocationNewton, CollocatedMonodromy):
         solver: str = "newton",
         options: dict | None = None,
         backend: str = "auto",
+        segments: int = 1,
     ):
         if solver not in ("ipopt", "newton"):
             raise ValueError(f"solver must be 'ipopt' or 'newton', got {solver!r}")
@@ -277,15 +309,27 @@ class PeriodicCollocation(CollocationNewton, CollocatedMonodromy):
             self.options = {**NEWTON_DEFAULTS, **options}
         else:
             self.options = {**IPOPT_DEFAULTS, **options}
-        self.grid = lgl(self.n)
-        self.nu = 0.5 * self.period * (self.grid.tau + 1.0)
-        self._h = 0.5 * self.period  # dnu/dtau
-        d = self.grid.D
-        # Rows of nodes 1..N; the column of X_0 is folded into that of X_N (X_0 == X_N).
-        self._d_ivp = np.ascontiguousarray(d[1:, 1:])
-        self._d_per = self._d_ivp.copy()
-        self._d_per[:, -1] += d[1:, 0]
-        self._d_col0 = np.ascontiguousarray(d[1:, 0])
+        # Raises for a K that does not divide N or leaves a segment without interior node.
+        self.layout = None if segments == 1 else segmented_lgl(self.n, segments, self.period)
+        self.segments = 1 if self.layout is None else self.layout.segments
+        if self.segments == 1:
+            self.grid = lgl(self.n)
+            self.nu = 0.5 * self.period * (self.grid.tau + 1.0)
+            self._h = 0.5 * self.period  # dnu/dtau
+            d = self.grid.D
+            # Rows of nodes 1..N; the column of X_0 is folded into that of X_N (X_0 == X_N).
+            self._d_ivp = np.ascontiguousarray(d[1:, 1:])
+            self._d_per = self._d_ivp.copy()
+            self._d_per[:, -1] += d[1:, 0]
+            self._d_col0 = np.ascontiguousarray(d[1:, 0])
+        else:
+            # No global polynomial: the initial-value matrix of the global monodromy and
+            # its node-0 column do not exist.
+            self.grid = None
+            self.nu = self.layout.nu.copy()
+            self._h = self.layout.scale
+            self._d_per = self.layout.periodic_differentiation().toarray()
+            self._d_ivp = self._d_col0 = None
         self._init_linear_solvers(self._d_per, self._d_ivp)
         self._last_stats: dict = {}
         self.last_monodromy_stats: dict = {}
@@ -351,11 +395,7 @@ class PeriodicCollocation(CollocationNewton, CollocatedMonodromy):
         p = ca.MX.sym("p", self.n_param)
         fz = f_map(z, nu_row, p)
         r = ca.mtimes(z, ca.DM(self._d_per.T)) - h * fz
-        # Node-0 row (not imposed): X_0 = X_N, nu_0 = 0.
-        d0 = self.grid.D[0]
-        d0_eff = d0[1:].copy()
-        d0_eff[-1] += d0[0]
-        r0 = ca.mtimes(z, ca.DM(d0_eff)) - h * f_node(z[:, -1], self.nu[0], p)
+        r0 = self._dropped_rows(z, p, f_node)
         self._f_res = ca.Function("colloc_res", [z, p], [r, r0], ["X", "p"], ["r", "r0"])
         # The node-0 defect alone, for a result whose imposed residual the Newton
         # iteration has already evaluated.
@@ -374,7 +414,7 @@ class PeriodicCollocation(CollocationNewton, CollocatedMonodromy):
         newton = {"f": ca.Function("colloc_f_nodes", [z, p], [fz]),
                   "a": ca.Function("colloc_a_blocks", [z, p], [ca.densify(a_map)])}
         if (self.solver == "newton" and self.backend != "vm"
-                and self._method(self.options["linear_solver"]) == "dense"
+                and self._method(self.options["linear_solver"]) in ("dense", "condensed")
                 and jac_node.n_instructions() <= COMPILE_MAX_INSTRUCTIONS):
             newton = select(newton, self.backend, name="colloc_newton")
         self._f_nodes_kernel = Kernel(newton["f"])
@@ -384,6 +424,30 @@ class PeriodicCollocation(CollocationNewton, CollocatedMonodromy):
         if self.solver == "ipopt":
             self._build_ipopt(z, p, r, a_map, ap_map, jac_node)
         self.n_builds += 1
+
+    def _dropped_rows(self, z: ca.MX, p: ca.MX, f_node: ca.Function) -> ca.MX:
+        """The collocation rows that are not imposed, as a discretisation-error indicator.
+
+        Globally that is node 0's row (X_0 = X_N, nu_0 = 0). On K segments it is the row
+        of every segment's first node, the joints: they hold the left segment's slope
+        there, so their residual is the jump of the derivative at the joint.
+        """
+        h = self._h
+        if self.segments == 1:
+            d0 = self.grid.D[0]
+            d0_eff = d0[1:].copy()
+            d0_eff[-1] += d0[0]
+            return ca.mtimes(z, ca.DM(d0_eff)) - h * f_node(z[:, -1], self.nu[0], p)
+        k, deg, n = self.segments, self.layout.degree, self.n
+        rows = np.zeros((k, n))
+        for s in range(k):
+            np.add.at(rows[s], np.mod(s * deg + np.arange(deg + 1) - 1, n),
+                      self.layout.local.D[0])
+        joints = np.mod(np.arange(k) * deg - 1, n)  # node s P is unknown s P - 1 (X_0 = X_N)
+        z_joints = ca.horzcat(*[z[:, int(j)] for j in joints])
+        f_joints = f_node.map(k, "serial")(z_joints, ca.DM(self.nu[np.arange(k) * deg]).T,
+                                            ca.repmat(p, 1, k))
+        return ca.mtimes(z, ca.DM(rows.T)) - h * f_joints
 
     def _build_ipopt(self, z, p, r, a_map, ap_map, jac_node):
         nx, n, h = self.nx, self.n, self._h
@@ -583,7 +647,8 @@ class PeriodicCollocation(CollocationNewton, CollocatedMonodromy):
             if not np.isfinite(max_res):
                 success = False
         return CollocationResult(
-            x=self._nodes_from(zmat), nu=self.nu.copy(), tau=self.grid.tau.copy(),
+            x=self._nodes_from(zmat), nu=self.nu.copy(), tau=2.0 * self.nu / self.period - 1.0
+            if self.grid is None else self.grid.tau.copy(), segments=self.segments,
             p=p.copy(), status=status, success=bool(success), iterations=int(iters),
             solve_seconds=time.perf_counter() - t0, max_residual=max_res,
             node0_defect=node0, solver=self.solver, period=self.period,
@@ -659,4 +724,7 @@ class PeriodicCollocation(CollocationNewton, CollocatedMonodromy):
         if method not in ("global", "dense", "gmres"):
             raise ValueError("monodromy method must be 'auto', 'segmented', 'global', 'dense' "
                              f"or 'gmres', got {method!r}")
+        if self.segments > 1:
+            raise ValueError(f"monodromy method {method!r} needs the global transcription; a "
+                             "segmented one has the segmented monodromy only")
         return self._monodromy_global(x, p, self._method("auto" if method == "global" else method))
