@@ -35,6 +35,13 @@ def register(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, help="output HDF5 file")
     p.add_argument("--nodes", type=int_in(*NODES_RANGE), default=150,
                    help=f"polynomial degree N, {NODES_RANGE[0]} to {NODES_RANGE[1]} (default 150)")
+    p.add_argument("--collocation-segments", type=int_in(1, NODES_RANGE[1] // 2), default=1,
+                   metavar="K",
+                   help="solve on K equal LGL segments of degree N/K (K must divide N) "
+                   "instead of one polynomial of degree N (default 1, the paper's): a "
+                   "block-banded Newton matrix, faster where each segment still resolves "
+                   "the orbit (the dumbbell at N = 150: K = 5). The orbit is stored at the "
+                   "global LGL nodes either way")
     p.add_argument("--guess", help="orbit HDF5 to start from (default: the equilibrium)")
     p.add_argument("--no-integration", action="store_true",
                    help="skip the integrated monodromy (faster for large n)")
@@ -95,12 +102,15 @@ def _cmd_periodic(args) -> int:
     check_output(args.output, [("problem file", problem.source), ("guess orbit", args.guess)])
     methods = ("collocation",) if args.no_integration else ("collocation", "integration")
     try:
-        orbit = solve(problem, nodes=args.nodes, guess=args.guess, stability=methods)
+        orbit = solve(problem, nodes=args.nodes, guess=args.guess, stability=methods,
+                      collocation_segments=args.collocation_segments)
     except SolveError as exc:
         raise CommandError(str(exc)) from None
     orbit.save(args.output)
+    k = args.collocation_segments
+    on = f", {k} segments" if k > 1 else ""
     print(f"{problem.name}: {orbit.status} in {orbit.iterations} iterations, "
-          f"{orbit.solve_seconds:.2f} s ({orbit.solver}, N = {args.nodes})")
+          f"{orbit.solve_seconds:.2f} s ({orbit.solver}, N = {args.nodes}{on})")
     print_stability(orbit)
     print(f"wrote {args.output}")
     return 0

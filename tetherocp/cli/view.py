@@ -78,8 +78,11 @@ def _show_orbit(path, schema: str, orbit) -> None:
     print(f"  problem: {orbit.problem.name} — {orbit.problem.description}")
     print(f"  model: {orbit.problem.model!r}")
     print(f"  current: {orbit.problem.current}")
+    k = orbit.collocation_segments
+    on = f" on {k} collocation segments" if k > 1 else ""
     print(f"  solver: {orbit.solver}, status {orbit.status}, {orbit.iterations} iterations, "
-          f"{orbit.solve_seconds:.3f} s, N = {orbit.nodes - 1}, residual {orbit.max_residual:.2e}")
+          f"{orbit.solve_seconds:.3f} s, N = {orbit.nodes - 1}{on}, residual "
+          f"{orbit.max_residual:.2e}")
     print_stability(orbit)
     if getattr(orbit, "optimum", None) is not None:
         opt = orbit.optimum

@@ -21,6 +21,8 @@ import numpy as np
 
 from tetherocp import progress
 from tetherocp.collocation.floquet import floquet_multipliers, monodromy_by_integration
+from tetherocp.collocation.lgl import lgl
+from tetherocp.collocation.segmented import segmented_lgl
 from tetherocp.collocation.start import solve_from_rest
 from tetherocp.collocation.transcription import CollocationResult, PeriodicCollocation
 from tetherocp.constants import NODES_RANGE
@@ -101,6 +103,10 @@ class PeriodicOrbit:
         ``"ipopt"`` or ``"newton"``.
     stability : dict of str to Stability
         By method; ``"collocation"`` first when present.
+    collocation_segments : int
+        K of the transcription it was solved on: 1 for the global polynomial, else K LGL
+        segments whose piecewise polynomial was evaluated at these global nodes (not the
+        tether's segments).
     """
 
     problem: Problem
@@ -114,6 +120,7 @@ class PeriodicOrbit:
     max_residual: float
     solver: str = "ipopt"
     stability: dict[str, Stability] = field(default_factory=dict)
+    collocation_segments: int = 1
 
     @property
     def nodes(self) -> int:
@@ -213,7 +220,8 @@ class PeriodicOrbit:
         return save(self, path)
 
 
-def collocation_for(problem: Problem, nodes: int, solver: str | None = None) -> PeriodicCollocation:
+def collocation_for(problem: Problem, nodes: int, solver: str | None = None,
+                    collocation_segments: int = 1) -> PeriodicCollocation:
     """The (cached) collocation NLP for the problem's model structure and node count.
 
     Parameters that vary within a family — current mean and amplitude, inclination,
@@ -227,18 +235,21 @@ def collocation_for(problem: Problem, nodes: int, solver: str | None = None) -> 
         Polynomial degree N.
     solver : {"newton", "ipopt"}, optional
         Back end (default: that of :class:`~tetherocp.collocation.PeriodicCollocation`).
+    collocation_segments : int, optional
+        K equal LGL segments of degree N / K (1: the global polynomial).
 
     Returns
     -------
     PeriodicCollocation
-        Built once per model structure, node count and solver.
+        Built once per model structure, node count, solver and segments.
     """
-    key = (structure_key(problem), int(nodes), solver)
+    key = (structure_key(problem), int(nodes), solver, int(collocation_segments))
     if key not in _COLLOCATIONS:
         rhs = family_rhs(problem)
         kwargs = {"solver": solver} if solver else {}
         _COLLOCATIONS[key] = PeriodicCollocation(
-            rhs, rhs.size1_in(0), nodes=nodes, period=PERIOD, n_param=rhs.size1_in(2), **kwargs
+            rhs, rhs.size1_in(0), nodes=nodes, period=PERIOD, n_param=rhs.size1_in(2),
+            segments=collocation_segments, **kwargs
         )
     return _COLLOCATIONS[key]
 
@@ -267,7 +278,7 @@ def _guess_states(problem: Problem, colloc: PeriodicCollocation, guess) -> np.nd
 
 def solve(problem: Problem, nodes: int = 150, guess=None, solver: str | None = None,
           stability: tuple[str, ...] = ("collocation", "integration"),
-          homotopy_steps: int = 8) -> PeriodicOrbit:
+          homotopy_steps: int = 8, collocation_segments: int = 1) -> PeriodicOrbit:
     """Find the problem's 2π-periodic orbit.
 
     Parameters
@@ -290,6 +301,16 @@ def solve(problem: Problem, nodes: int = 150, guess=None, solver: str | None = N
         Monodromy methods to compute: ``"collocation"`` and/or ``"integration"``.
     homotopy_steps : int
         Steps of the current homotopy used when the direct solve fails.
+    collocation_segments : int
+        K: solve on K equal LGL segments of degree N / K
+        (:mod:`tetherocp.collocation.segmented`), whose Newton matrix is block-banded
+        (:mod:`tetherocp.collocation.condensed`), instead of the paper's single
+        polynomial of degree N (1, the default). The orbit is returned, and stored, at the
+        N + 1 global LGL nodes all the same: the piecewise polynomial is evaluated there,
+        so files, interpolation and every consumer are those of a global solve. Each
+        segment's degree must resolve the orbit on it: for the dumbbell orbits at N = 150,
+        K = 5 and 6 (P = 30, 25) agree with the global solve to 1e-15, K = 15 (P = 10)
+        only to 5e-10.
 
     Returns
     -------
@@ -301,28 +322,40 @@ def solve(problem: Problem, nodes: int = 150, guess=None, solver: str | None = N
     SolveError
         If the solver does not converge (the message gives its status).
     ProblemError
-        If ``nodes`` is not an integer within :data:`NODES_RANGE`.
+        If ``nodes`` is not an integer within :data:`NODES_RANGE`, or
+        ``collocation_segments`` not a divisor of it that leaves each segment a degree
+        of at least 2.
     """
     lo, hi = NODES_RANGE
     if isinstance(nodes, bool) or not isinstance(nodes, int | np.integer) or not lo <= nodes <= hi:
         raise ProblemError(f"nodes = {nodes!r} is not allowed; expected an integer from {lo} to {hi}")
-    with progress.task(f"{problem.name}: solving the periodic orbit (N = {nodes})"):
-        orbit, colloc, p = _solve(problem, nodes, guess, solver, homotopy_steps)
+    k = collocation_segments
+    if (isinstance(k, bool) or not isinstance(k, int | np.integer)
+            or not 1 <= k <= nodes // 2 or nodes % k):
+        raise ProblemError(f"collocation_segments = {k!r} is not allowed; expected a divisor "
+                           f"of nodes = {nodes} from 1 to {nodes // 2} (each segment of "
+                           "degree at least 2)")
+    label_k = f", {k} collocation segments" if k > 1 else ""
+    with progress.task(f"{problem.name}: solving the periodic orbit (N = {nodes}{label_k})"):
+        orbit, colloc, p = _solve(problem, nodes, guess, solver, homotopy_steps, int(k))
     orbit.stability = compute_stability(orbit, colloc, p, stability)
     return orbit
 
 
-def _solve(problem: Problem, nodes: int, guess, solver: str | None, homotopy_steps: int):
+def _solve(problem: Problem, nodes: int, guess, solver: str | None, homotopy_steps: int,
+           collocation_segments: int = 1):
     """The orbit of :func:`solve` without its stability, the transcription and parameters."""
-    colloc = collocation_for(problem, nodes, solver)
+    colloc = collocation_for(problem, nodes, solver, collocation_segments)
     p = family_parameters(problem)
     x_guess = _guess_states(problem, colloc, guess)
     start = time.perf_counter()
     if x_guess is None:
         # From the equilibrium, which is the exact orbit at zero current: the homotopy
         # continues the current's entries of p from zero.
-        result, iterations = solve_from_rest(lambda n: collocation_for(problem, n, solver),
-                                             nodes, p, CURRENT_ENTRIES, homotopy_steps)
+        # The coarse start stays global: its degree need not be a multiple of K.
+        result, iterations = solve_from_rest(
+            lambda n: colloc if n == nodes else collocation_for(problem, n, solver),
+            nodes, p, CURRENT_ENTRIES, homotopy_steps)
     else:
         result = colloc.solve(x_guess, p)
         iterations = result.iterations
@@ -339,18 +372,40 @@ def _solve(problem: Problem, nodes: int, guess, solver: str | None, homotopy_ste
 def _orbit_from(problem: Problem, result: CollocationResult, iterations: int,
                 seconds: float) -> PeriodicOrbit:
     law = problem.current
+    nu, tau, x = result.nu, result.tau, result.x
+    if result.segments > 1:
+        # The piecewise polynomial at the global LGL nodes of the same degree: an orbit
+        # has one layout whatever solved it. Node 0 and N are joints, held exactly.
+        tau, nu, to_global = _global_nodes(nu.size - 1, result.segments)
+        x = to_global @ x
     return PeriodicOrbit(
         problem=problem,
-        nu=np.asarray(result.nu, dtype=float),
-        tau=np.asarray(result.tau, dtype=float),
-        x=np.asarray(result.x, dtype=float),
-        current=law.values(result.nu),
+        nu=np.asarray(nu, dtype=float),
+        tau=np.asarray(tau, dtype=float),
+        x=np.asarray(x, dtype=float),
+        current=law.values(nu),
         status=result.status,
         iterations=int(iterations),
         solve_seconds=float(seconds),
         max_residual=float(result.max_residual),
         solver=result.solver,
+        collocation_segments=int(result.segments),
     )
+
+
+@functools.cache
+def _global_nodes(nodes: int, segments: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """LGL nodes of degree ``nodes`` (tau, nu) and the matrix from K segments' nodes to them.
+
+    Cached: building the nodes of degree 150 costs more than a segmented Newton solve.
+    The arrays are shared, so they are made read-only.
+    """
+    tau = lgl(nodes).tau
+    nu = 0.5 * PERIOD * (tau + 1.0)
+    mat = segmented_lgl(nodes, segments, PERIOD).interpolation_matrix(nu).toarray()
+    for arr in (tau, nu, mat):
+        arr.flags.writeable = False
+    return tau, nu, mat
 
 
 def compute_stability(orbit: PeriodicOrbit, colloc: PeriodicCollocation | None = None,
@@ -384,7 +439,9 @@ def compute_stability(orbit: PeriodicOrbit, colloc: PeriodicCollocation | None =
         start = time.perf_counter()
         with progress.task(f"{problem.name}: monodromy matrix by {method}"):
             if method == "collocation":
-                m = colloc.monodromy(orbit.x, p)
+                # A segmented transcription's monodromy reads the orbit at its own nodes.
+                x_nodes = orbit.x if colloc.segments == 1 else orbit.interpolate(colloc.nu)
+                m = colloc.monodromy(x_nodes, p)
             else:
                 m = monodromy_by_integration(colloc.rhs, orbit.x[0], p, PERIOD)
         out[method] = Stability(method, np.asarray(m), floquet_multipliers(m),
@@ -466,6 +523,7 @@ def write_orbit_group(g, orbit: PeriodicOrbit) -> None:
     g.attrs["iterations"] = orbit.iterations
     g.attrs["solve_seconds"] = orbit.solve_seconds
     g.attrs["max_residual"] = orbit.max_residual
+    g.attrs["collocation_segments"] = orbit.collocation_segments
     g.attrs["state_names"] = list(orbit.problem.model.state_names)
 
 
@@ -587,6 +645,7 @@ def read_orbit_group(g, problem: Problem, path="<file>") -> PeriodicOrbit:
         solve_seconds=_attr(g, "solve_seconds", path, float),
         max_residual=_attr(g, "max_residual", path, float, np.nan),
         solver=_attr(g, "solver", path, str, "ipopt"),
+        collocation_segments=_attr(g, "collocation_segments", path, int, 1),
     )
 
 

@@ -131,6 +131,8 @@ class OptimalOrbit(PeriodicOrbit):
         Floquet stability by method (the ``stability`` methods of
         :func:`~tetherocp.periodic.optimal.optimize`, ``"collocation"`` first when
         present); empty when none was asked for.
+    collocation_segments : int
+        K of the NLP's transcription, ``[optimize] segments`` (1: the global polynomial).
     optimum : Optimum or None
         The objective, active constraints and multipliers.
     """
@@ -285,4 +287,6 @@ def load_optimum(path: str | Path) -> OptimalOrbit:
             nlp_residual=float(g.attrs.get("nlp_residual", orbit.max_residual)),
         )
     fields = {k: getattr(orbit, k) for k in PeriodicOrbit.__dataclass_fields__}
+    # Files written before the orbit group said it: the optimum's own record.
+    fields["collocation_segments"] = optimum.segments
     return OptimalOrbit(**fields, optimum=optimum)

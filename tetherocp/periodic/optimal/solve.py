@@ -258,7 +258,8 @@ def _optimal_orbit(problem, tr, w, sol, status, iterations, seconds, stability):
     )
     orbit = OptimalOrbit(problem=law_problem, nu=nu, tau=tau, x=x, current=u_nodes,
                          status=status, iterations=iterations, solve_seconds=seconds,
-                         max_residual=residual, solver="ipopt", optimum=optimum)
+                         max_residual=residual, solver="ipopt", optimum=optimum,
+                         collocation_segments=s.segments)
     if stability:
         orbit.stability = compute_stability(orbit, methods=stability)
     return orbit
