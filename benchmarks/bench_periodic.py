@@ -19,9 +19,10 @@ propagator directly. Every method starts from the equilibrium (zero state).
 Quick runs are timed as the best of :data:`QUICK_REPEAT` (for every method alike); wall
 and CPU seconds are both printed because the machine may be shared (wall > CPU then).
 
-Printed: the dumbbell 25 deg table (LGL N = 150, ``solve_bvp`` at each tolerance with its
-fastest initial mesh, shooting), the flexible n = 8 Fig. 9 table (LGL N = 150 with both
-stability methods, ``solve_bvp``), the two goals, the cost of a periodic solve against N
+Printed: the dumbbell 25 deg table (LGL N = 150 on the global polynomial and on K
+segments, ``solve_bvp`` at each tolerance with its fastest initial mesh, shooting), the
+flexible n = 8 Fig. 9 table (LGL N = 150 with both stability methods, ``solve_bvp``), the
+two goals, the cost of a periodic solve against N
 with fitted exponents (alone with ``--scaling``), and the Floquet-multiplier convergence
 with N for one dumbbell and one flexible orbit.
 """
@@ -57,6 +58,8 @@ QUICK_REPEAT = 7
 #: solve_bvp settings scanned for the dumbbell: tolerance x initial mesh points.
 BVP_TOLS = (1e-6, 1e-7, 5e-8, 2e-8, 1e-8)
 BVP_MESHES = (101, 201, 401)
+#: Segments tried for the dumbbell at N = 150 (degrees 30, 25, 15).
+SEGMENTS = (5, 6, 10)
 #: "As accurate": integrated residual within this factor of LGL's (the 1e-12 yardstick
 #: itself is good to a few 1e-11 on the dumbbell, so residuals are equal only to that).
 EQUAL_RESIDUAL = 2.0
@@ -362,6 +365,23 @@ def main():
             rows.append((f"LGL N={n} solve", f"{t:.3f}", f"{c:.3f}", orb.iterations, orb.nodes,
                          f"{resid:.1e}", "smallest N (of 60, 80, 100, 125) as accurate as 150"))
             break
+    # The same N on K segments (condensed, block-banded Newton matrix), for each K whose
+    # residual is as accurate as the global polynomial's.
+    lgl_seg = {}
+    for k in SEGMENTS:
+        orbit_api.collocation_for(db, 150, collocation_segments=k)
+        orb, t, c = timed(lambda k=k: orbit_api.solve(db, 150, stability=(),
+                                                       collocation_segments=k),
+                          repeat=QUICK_REPEAT)
+        resid = periodicity_residual(db, orb.x[0])
+        diff = float(np.max(np.abs(orb.x - lgl_db["orbit"].x)))
+        equal = resid <= EQUAL_RESIDUAL * lgl_db["resid"]
+        if equal:
+            lgl_seg[k] = (t, c, resid)
+        rows.append((f"LGL N=150, K={k} segments", f"{t:.3f}", f"{c:.3f}", orb.iterations,
+                     orb.nodes, f"{resid:.1e}",
+                     f"degree {150 // k} each; max|x - global| {diff:.0e}"
+                     + ("" if equal else "; less accurate than the global polynomial")))
     bvp_db = {}
     for tol in BVP_TOLS:
         row, bvp_db[tol] = bvp_row(db, tol, 100_000, BVP_MESHES)
@@ -394,14 +414,18 @@ def main():
         t_bvp, c_bvp, r_bvp, _, mesh = ok[tol]
         ratio = t_bvp / t_lgl
         c_lgl = lgl_db["solve"][1]
-        print(f"  dumbbell: LGL N=150 solve {t_lgl * 1e3:.1f} ms (CPU {c_lgl * 1e3:.1f}; residual "
+        print(f"  dumbbell: LGL N=150 solve {t_lgl * 1e3:.2f} ms (CPU {c_lgl * 1e3:.2f}; residual "
               f"{lgl_db['resid']:.1e}) vs solve_bvp tol={tol:.0e}, {mesh} initial nodes, "
               f"{t_bvp * 1e3:.1f} ms (CPU {c_bvp * 1e3:.1f}; residual {r_bvp:.1e}, the fastest "
               f"within {EQUAL_RESIDUAL:g}x of LGL's): {ratio:.1f}x faster (CPU "
               f"{c_bvp / c_lgl:.1f}x) -> goal >= 10x {'MET' if ratio >= 10 else 'NOT MET'}")
+        for k, (t, c, r) in lgl_seg.items():
+            print(f"            LGL N=150 on K={k} segments {t * 1e3:.2f} ms (CPU "
+                  f"{c * 1e3:.2f}; residual {r:.1e}): {t_bvp / t:.1f}x faster (CPU "
+                  f"{c_bvp / c:.1f}x) -> {'MET' if t_bvp / t >= 10 else 'NOT MET'}")
         if lgl_small:
             n, t, r = lgl_small
-            print(f"            LGL N={n} solve {t * 1e3:.0f} ms (residual {r:.1e}): "
+            print(f"            LGL N={n} solve {t * 1e3:.2f} ms (residual {r:.1e}): "
                   f"{t_bvp / t:.1f}x faster -> {'MET' if t_bvp / t >= 10 else 'NOT MET'}")
     else:
         print("  dumbbell: no solve_bvp run reached LGL's integrated accuracy")
