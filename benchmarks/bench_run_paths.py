@@ -200,6 +200,10 @@ def main(argv=None) -> int:
             rows.append((f"n = 8 predict, {label}{'' if same else ' (other bits)'}",
                          1e6 * t, "us"))
         if not args.quick:
+            # The sweep's kernels built into the cache first, so that neither worker count
+            # pays their compilation (the 1-worker run would, being first).
+            timed_command(["simulate", str(PROBLEMS / "simulate_dumbbell_fig8.toml"), "-o",
+                           str(tmp / "warm.h5"), "-q", "--set", "run.orbits=0.01"])
             one, two = montecarlo(1, tmp), montecarlo(2, tmp)
             rows.append(("100-seed dumbbell Monte Carlo, 1 worker", one, "s"))
             rows.append(("100-seed dumbbell Monte Carlo, 2 workers", two, "s"))
