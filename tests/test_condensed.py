@@ -143,15 +143,23 @@ def test_segmented_orbit_of_a_linear_oscillator_is_within_the_interpolation_boun
     assert res.node0_defect <= 1e3 * bound
 
 
-def test_condensed_and_dense_newton_reach_the_same_root():
+def test_every_back_end_reaches_the_same_segmented_root():
     rhs, _, _ = _oscillator(False)
     roots = {}
-    for solver in ("condensed", "dense"):
-        colloc = PeriodicCollocation(rhs, 2, nodes=40, segments=4,
-                                     options={"linear_solver": solver})
-        roots[solver] = colloc.solve(np.zeros(2)).x
-    # One linear system: the roots differ by round-off times its conditioning (< 1e3).
-    assert_converged_close(roots["condensed"], roots["dense"], 1e-12, "roots")
+    for label, kwargs in (("condensed", {}),
+                          ("dense", {"options": {"linear_solver": "dense"}}),
+                          ("gmres", {"options": {"linear_solver": "gmres"}}),
+                          ("ipopt", {"solver": "ipopt"})):
+        colloc = PeriodicCollocation(rhs, 2, nodes=40, segments=4, **kwargs)
+        res = colloc.solve(np.zeros(2))
+        assert res.success, label
+        roots[label] = res.x
+    # One linear system, each solve converged to 1e-10 in the residual: the roots differ
+    # by that times the conditioning of the collocation matrix (< 1e2 here).
+    for label in ("dense", "gmres", "ipopt"):
+        assert_converged_close(roots[label], roots["condensed"], 1e-8, label)
+    # The same linear algebra up to the pivoting: the two LU paths agree to round-off.
+    assert_converged_close(roots["dense"], roots["condensed"], 1e-12, "dense")
 
 
 @pytest.mark.parametrize("stem", ["dumbbell_i25_eps1.2_var", "dumbbell_i45_eps1.5"])
