@@ -162,6 +162,7 @@ def test_every_back_end_reaches_the_same_segmented_root():
     assert_converged_close(roots["dense"], roots["condensed"], 1e-12, "dense")
 
 
+@pytest.mark.contract
 @pytest.mark.parametrize("stem", ["dumbbell_i25_eps1.2_var", "dumbbell_i45_eps1.5"])
 def test_dumbbell_on_segments_agrees_with_the_stored_global_orbit(tmp_path, stem):
     stored = load(SOLUTIONS / f"{stem}.h5")
