@@ -308,9 +308,9 @@ def solve(problem: Problem, nodes: int = 150, guess=None, solver: str | None = N
         polynomial of degree N (1, the default). The orbit is returned, and stored, at the
         N + 1 global LGL nodes all the same: the piecewise polynomial is evaluated there,
         so files, interpolation and every consumer are those of a global solve. Each
-        segment's degree must resolve the orbit on it: for the dumbbell orbits at N = 150,
-        K = 5 and 6 (P = 30, 25) agree with the global solve to 1e-15, K = 15 (P = 10)
-        only to 5e-10.
+        segment's degree must resolve the orbit on it: at N = 150 the dumbbell's 25° orbit
+        on K = 5 or 6 (P = 30, 25) agrees with the global solve to 1e-13, on K = 15
+        (P = 10) only to 5e-10; its 45° orbit, with larger swings, to 5e-10 on K = 5.
 
     Returns
     -------
