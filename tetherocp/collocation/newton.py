@@ -32,8 +32,8 @@ the same root.
 Option ``linear_solver``: ``"auto"`` (on segments the condensation; else LU when the matrix
 it factorises has order at most :data:`DENSE_MAX`, else GMRES), ``"dense"``, ``"gmres"``,
 ``"condensed"`` (segmented transcriptions only: the block-banded matrix condensed onto the
-segments' joints, :mod:`tetherocp.collocation.condensed`; chord steps as for LU). The residual and the Jacobian
-blocks are evaluated through preallocated buffers
+segments' joints, :mod:`tetherocp.collocation.condensed`; chord steps as for LU). The
+residual and the Jacobian blocks are evaluated through preallocated buffers
 (:class:`~tetherocp.codegen.kernel.Kernel`; for small models on the dense path compiled to
 C, see ``backend`` of :class:`~tetherocp.collocation.PeriodicCollocation`), and a step's
 Jacobian only when the line search's last residual (that of the new point) is not yet

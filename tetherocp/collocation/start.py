@@ -51,8 +51,9 @@ def prolongation(coarse: PeriodicCollocation, fine: PeriodicCollocation) -> np.n
     """The matrix that interpolates node values of ``coarse`` at the nodes of ``fine``.
 
     It is the matrix of :meth:`CollocationResult.interpolate`: the same barycentric
-    interpolant (piecewise for a segmented ``coarse``), the same numbers. The fine nodes are wrapped into one period first, so
-    the last fine node takes the value of the first coarse one, as a periodic orbit does.
+    interpolant (piecewise for a segmented ``coarse``), the same numbers. The fine nodes
+    are wrapped into one period first, so the last fine node takes the value of the first
+    coarse one, as a periodic orbit does.
     Cached by the two grids' degrees and segments.
 
     Parameters
